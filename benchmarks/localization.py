@@ -1,0 +1,218 @@
+"""Localization-from-motion benchmark: pointd's solver vs the thesis method, side by side.
+
+Reproduces the thesis's evaluation (4.4.4 accuracy, 5.2 identification) on simulated sessions
+(benchmarks/lfm_cases.py). For every window length and odometry noise sigma, each replica draws
+one pointing segment and two robots (the followed one and a decoy flying the other shape, both
+with VO noise and random frames), then runs both solvers on the same data and records the head
+position error, whether the smaller residual picks the followed robot, and the solve times.
+
+    python -m benchmarks.localization            # full run (~100 replicas per cell)
+    python -m benchmarks.localization --quick    # a few replicas, < 1 minute
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.lfm_cases import (
+    DURATIONS,
+    SESSIONS,
+    SIGMAS,
+    head_error,
+    make_rays,
+    make_robot,
+    other_session,
+    thesis_localize,
+    timed,
+)
+from pointd.localization import localize
+
+log = logging.getLogger(__name__)
+
+METHODS = {"pointd": localize, "thesis": thesis_localize}
+
+
+def run_cell(rng: np.random.Generator, duration: float, replicas: int, sigmas=SIGMAS) -> dict:
+    """All replicas of one window length, for every sigma (rays shared across sigmas)."""
+    rec = {
+        s: {
+            f"{m}_{k}": []
+            for m in METHODS
+            for k in ("err", "time", "id", "residual")
+        }
+        | {"pointd_uncertainty": []}
+        for s in sigmas
+    }
+    for rep in range(replicas):
+        session = SESSIONS[rep % len(SESSIONS)]
+        rays = make_rays(rng, session, duration)
+        decoy_session = other_session(rng, session)
+        decoy_phase = float(rng.uniform())
+        for sigma in sigmas:
+            robot = make_robot(rng, session, rays.t, rays.phase0, sigma)
+            decoy = make_robot(rng, decoy_session, rays.t, decoy_phase, sigma)
+            r = rec[sigma]
+            for name, fn in METHODS.items():
+                est, dt = timed(fn, rays.origins, rays.directions, robot.points)
+                est_decoy = fn(rays.origins, rays.directions, decoy.points)
+                r[f"{name}_err"].append(head_error(est.transform(robot.head)))
+                r[f"{name}_time"].append(dt)
+                r[f"{name}_id"].append(bool(est.residual < est_decoy.residual))
+                r[f"{name}_residual"].append(est.residual)
+                if name == "pointd":
+                    r["pointd_uncertainty"].append(est.uncertainty)
+    return rec
+
+
+def summarize(rec: dict) -> dict:
+    """Median / p90 errors, identification rate, median times for one (duration, sigma)."""
+    out = {"n": len(rec["pointd_err"])}
+    for m in METHODS:
+        err = np.asarray(rec[f"{m}_err"])
+        out[f"{m}_median_m"] = float(np.median(err))
+        out[f"{m}_p90_m"] = float(np.percentile(err, 90))
+        out[f"{m}_id_rate"] = float(np.mean(rec[f"{m}_id"]))
+        out[f"{m}_time_ms"] = float(np.median(rec[f"{m}_time"]) * 1e3)
+    ratio = np.asarray(rec["thesis_time"]) / np.asarray(rec["pointd_time"])
+    out["speedup_median"] = float(np.median(ratio))
+    unc = np.asarray(rec["pointd_uncertainty"])
+    err = np.asarray(rec["pointd_err"])
+    finite = np.isfinite(unc)
+    out["pointd_uncertainty_median_m"] = float(np.median(unc[finite])) if finite.any() else None
+    # Calibration: share of cases whose error is within twice the reported 1-sigma.
+    out["pointd_within_2sigma"] = float(np.mean(err[finite] <= 2 * unc[finite])) if finite.any() else None
+    return out
+
+
+def markdown_table(results: dict) -> str:
+    """One row per (sigma, duration): errors, identification and times, both methods."""
+    lines = [
+        "| sigma | T [s] | pointd med / p90 [m] | thesis med / p90 [m] | id pointd | id thesis "
+        "| pointd [ms] | thesis [ms] | speedup |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for key, row in results["cells"].items():
+        sigma, dur = key.split("@")
+        lines.append(
+            f"| {sigma} | {dur} | {row['pointd_median_m']:.3f} / {row['pointd_p90_m']:.3f} "
+            f"| {row['thesis_median_m']:.3f} / {row['thesis_p90_m']:.3f} "
+            f"| {100 * row['pointd_id_rate']:.0f}% | {100 * row['thesis_id_rate']:.0f}% "
+            f"| {row['pointd_time_ms']:.2f} | {row['thesis_time_ms']:.1f} "
+            f"| {row['speedup_median']:.0f}x |"
+        )
+    return "\n".join(lines)
+
+
+def verdicts(results: dict) -> list[str]:
+    """Checks of the issue's targets, as sentences."""
+    cells = results["cells"]
+    out = []
+    worse = [
+        k
+        for k, r in cells.items()
+        if 1.0 <= float(k.split("@")[1]) <= 10.0
+        and (
+            r["pointd_median_m"] > r["thesis_median_m"] + 1e-3
+            or r["pointd_p90_m"] > r["thesis_p90_m"] + 1e-3
+        )
+    ]
+    out.append(
+        "accuracy (1-10 s): pointd median and p90 <= thesis in every cell"
+        if not worse
+        else f"accuracy (1-10 s): pointd worse than thesis in {worse}"
+    )
+    three = [r for k, r in cells.items() if float(k.split("@")[1]) == 3.0]
+    if three:
+        sp = float(np.median([r["speedup_median"] for r in three]))
+        out.append(f"speed at 150 pairs (3 s): median speedup {sp:.0f}x (target >= 30x)")
+    for dur, target in ((2.0, 0.9), (5.0, 1.0)):
+        key = f"0.005@{dur:g}"
+        if key in cells:
+            rate = cells[key]["pointd_id_rate"]
+            ok = "ok" if rate >= target else "MISSED"
+            out.append(
+                f"identification sigma=0.005, {dur:g} s: {100 * rate:.0f}% "
+                f"(target {100 * target:.0f}%) {ok}"
+            )
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command-line entry: run, print progress and the table, write JSON."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="few replicas (< 1 minute)")
+    ap.add_argument("--replicas", type=int, default=None, help="replicas per cell")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--out", type=Path, default=Path("results") / "localization.json")
+    ap.add_argument(
+        "--durations", type=float, nargs="*", default=list(DURATIONS), help="window lengths, s"
+    )
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    replicas = args.replicas or (10 if args.quick else 100)
+    rng = np.random.default_rng(args.seed)
+    cells: dict[str, dict] = {}
+    raw: dict[str, dict] = {}
+    t_start = time.monotonic()
+    print(
+        f"localization benchmark: {replicas} replicas x {len(args.durations)} windows x "
+        f"{len(SIGMAS)} sigmas, pointd vs thesis (BFGS from zero)",
+        flush=True,
+    )
+    for dur in args.durations:
+        rec = run_cell(rng, dur, replicas)
+        for sigma in SIGMAS:
+            key = f"{sigma:g}@{dur:g}"
+            cells[key] = summarize(rec[sigma])
+            raw[key] = rec[sigma]
+            c = cells[key]
+            print(
+                f"  T={dur:>4g}s sigma={sigma:<5g} err med pointd {c['pointd_median_m']:.3f} "
+                f"thesis {c['thesis_median_m']:.3f} m | id {100 * c['pointd_id_rate']:.0f}% / "
+                f"{100 * c['thesis_id_rate']:.0f}% | {c['pointd_time_ms']:.2f} / "
+                f"{c['thesis_time_ms']:.1f} ms  [{time.monotonic() - t_start:.0f} s]",
+                flush=True,
+            )
+    # Sort rows by sigma then duration for the table.
+    cells = dict(sorted(cells.items(), key=lambda kv: tuple(map(float, kv[0].split("@")))))
+    results = {
+        "config": {
+            "replicas": replicas,
+            "seed": args.seed,
+            "durations_s": args.durations,
+            "sigmas": list(SIGMAS),
+            "sessions": [s.__dict__ for s in SESSIONS],
+            "python": platform.python_version(),
+            "elapsed_s": time.monotonic() - t_start,
+        },
+        "cells": cells,
+    }
+    results["verdicts"] = verdicts(results)
+    table = markdown_table(results)
+    print()
+    print(table)
+    print()
+    for v in results["verdicts"]:
+        print(v)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    results["raw"] = {
+        k: {kk: [None if isinstance(x, float) and not math.isfinite(x) else x for x in vv]
+            for kk, vv in v.items()}
+        for k, v in raw.items()
+    }
+    args.out.write_text(json.dumps(results, indent=1))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,286 @@
+"""Loop benchmark: the real Supervisor with simulated devices, in real time.
+
+For 1 user x 1 robot and 10 users x 30 robots (each user engaged with one robot and following,
+the other robots hovering) it measures
+  - tick period jitter: |period - 1/tick_hz| between consecutive ticks (p50/p99, ms), and the
+    lateness of each tick against its absolute deadline;
+  - sample-to-setpoint latency: from the arrival of the IMU sample a setpoint was computed from
+    (the newest sample of the engaged user at tick time) to the hand-over of that setpoint to the
+    robot driver (p50/p99, ms). IMU streams and the tick are not phase-locked, so this includes
+    the wait for the next tick (up to one period); the processing part alone (tick start to
+    hand-over) is reported as `tick_to_setpoint`;
+  - CPU: process CPU time over wall time (cores, including the simulated devices themselves)
+    and engine CPU per tick (thread time inside Engine.tick, ms).
+Targets: jitter p99 < 2 ms, sample-to-setpoint p99 < 5 ms, 10x30 within half a core.
+
+Usage: python benchmarks/loop.py [--seconds 10] [--quick] [--out results/loop.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import os
+import platform
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pointd.bus import Bus
+from pointd.config import parse_config
+from pointd.daemon import Supervisor
+from pointd.engine import Engine
+from pointd.sdnotify import Notifier
+
+
+class TimedEngine(Engine):
+    """The real engine, timing each tick (thread CPU) and recording when it started."""
+
+    def __init__(self, config) -> None:
+        super().__init__(config)
+        self.cpu: list[float] = []
+        self.tick_started = 0.0
+
+    def tick(self, t):
+        self.tick_started = time.monotonic()
+        c0 = time.thread_time()
+        out = super().tick(t)
+        self.cpu.append(time.thread_time() - c0)
+        return out
+
+
+class Staggered:
+    """Wraps a device so its `run()` starts `start_delay` seconds late.
+
+    Independent real devices stream at unrelated phases; simulated ones started in the same
+    loop iteration would all step in the same iteration (one burst per period, and every IMU
+    in phase with the tick lock). Staggering their starts over one period models the former.
+    """
+
+    def __init__(self, dev, start_delay: float = 0.0) -> None:
+        self._dev = dev
+        self._delay = start_delay
+        self.name = dev.name
+
+    def __getattr__(self, name):
+        return getattr(self._dev, name)
+
+    async def run(self, sink) -> None:
+        await asyncio.sleep(self._delay)
+        await self._dev.run(sink)
+
+
+class TimedRobot(Staggered):
+    """A staggered robot that records the hand-over time of every setpoint."""
+
+    def __init__(self, dev, probe: Probe, start_delay: float = 0.0) -> None:
+        super().__init__(dev, start_delay)
+        self._probe = probe
+
+    def send_setpoint(self, setpoint) -> None:
+        self._probe.setpoint(self.name, time.monotonic())
+        self._dev.send_setpoint(setpoint)
+
+
+class Probe:
+    """Observer collecting tick times and sample arrivals; pairs them with setpoints."""
+
+    def __init__(self, owner_of: dict[str, str], engine: TimedEngine) -> None:
+        self.owner_of = owner_of  # robot -> engaged user
+        self.engine = engine
+        self.last_sample: dict[str, float] = {}
+        self.ticks: list[float] = []
+        self.latency: list[float] = []
+        self.lead_latency: list[float] = []
+        self.processing: list[float] = []
+        self.measuring = False
+
+    def on_input(self, t, kind, name, obj) -> None:
+        if kind == "sample":
+            self.last_sample[name] = time.monotonic()
+
+    def on_tick(self, t, snapshot, actions) -> None:
+        if self.measuring:
+            self.ticks.append(t)
+
+    def on_events(self, events) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def setpoint(self, robot: str, now: float) -> None:
+        user = self.owner_of.get(robot)
+        if not self.measuring or user is None or user not in self.last_sample:
+            return
+        self.latency.append(now - self.last_sample[user])
+        if user == "u0":  # the user whose IMU the tick phase locks to
+            self.lead_latency.append(now - self.last_sample[user])
+        self.processing.append(now - self.engine.tick_started)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def make_config(users: int, robots: int, tick_phase: str = "input") -> dict:
+    radius = 3.0
+    fleet = []
+    for j in range(robots):
+        a = 2 * math.pi * j / robots
+        fleet.append(
+            {
+                "name": f"r{j}",
+                "kind": "sim",
+                "frame": {"x": radius * math.cos(a), "y": radius * math.sin(a), "yaw_deg": 0.0},
+                "seed": j,
+            }
+        )
+    people = []
+    for i in range(users):
+        a = 2 * math.pi * i / robots
+        target = [radius * math.cos(a), radius * math.sin(a), 1.0]
+        people.append(
+            {"name": f"u{i}", "imu": {"kind": "sim", "target": target, "seed": i, "lag_s": 0.1}}
+        )
+    return {
+        "node": "bench",
+        "tick_hz": 50,
+        "tick_phase": tick_phase,
+        "bus": {"listen": [f"tcp/127.0.0.1:{_free_port()}"], "state_hz": 20},
+        "recording": {"enabled": False},
+        "users": people,
+        "robots": fleet,
+    }
+
+
+def pct(values: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values) * 1000.0, q)) if values else float("nan")
+
+
+async def run_case(users: int, robots: int, seconds: float, tick_phase: str = "input") -> dict:
+    config = parse_config(make_config(users, robots, tick_phase))
+    engine = TimedEngine(config.engine)
+    owner_of = {f"r{i}": f"u{i}" for i in range(users)}
+    probe = Probe(owner_of, engine)
+    bus = Bus.from_config(config)  # state published at 20 Hz, as in the daemon
+    sup = Supervisor(config, engine=engine, observers=[probe, bus], notifier=Notifier({}))
+    period = 1.0 / config.tick_hz
+    sup.robots = {
+        n: TimedRobot(d, probe, start_delay=j * period / robots)
+        for j, (n, d) in enumerate(sup.robots.items())
+    }
+    sup.imus = {
+        n: Staggered(d, start_delay=i * period / users) for i, (n, d) in enumerate(sup.imus.items())
+    }
+    stop = asyncio.Event()
+    task = asyncio.create_task(sup.run(stop))
+    await asyncio.sleep(0.5)
+    for j in range(robots):
+        sup.command("takeoff", {"robot": f"r{j}"})
+    engaged = 0
+    for _ in range(100):  # wait until the robots hover, then engage one per user
+        await asyncio.sleep(0.1)
+        engaged = 0
+        for i in range(users):
+            try:
+                sup.command("engage", {"user": f"u{i}", "robot": f"r{i}"})
+                engaged += 1
+            except ValueError:
+                pass
+        if engaged == users:
+            break
+        for i in range(users):  # retry all next round
+            try:
+                sup.command("release", {"user": f"u{i}"})
+            except ValueError:
+                pass
+    await asyncio.sleep(1.0)  # settle
+    probe.measuring = True
+    engine.cpu.clear()
+    cpu0, wall0 = time.process_time(), time.monotonic()
+    await asyncio.sleep(seconds)
+    cpu1, wall1 = time.process_time(), time.monotonic()
+    probe.measuring = False
+    stop.set()
+    assert await task == 0
+    periods = np.diff(np.asarray(probe.ticks))
+    jitter = list(np.abs(periods - period))
+    t0 = probe.ticks[0]
+    lateness = [((t - t0) % period) for t in probe.ticks]
+    lateness = [min(x, period - x) for x in lateness]
+    cores = (cpu1 - cpu0) / (wall1 - wall0)
+    return {
+        "users": users,
+        "robots": robots,
+        "tick_phase": tick_phase,
+        "engaged": engaged,
+        "seconds": round(wall1 - wall0, 2),
+        "ticks": len(probe.ticks),
+        "overruns": sup.overruns,
+        "jitter_ms": {"p50": pct(jitter, 50), "p99": pct(jitter, 99), "max": pct(jitter, 100)},
+        "phase_error_ms": {"p50": pct(lateness, 50), "p99": pct(lateness, 99)},
+        "sample_to_setpoint_ms": {
+            "p50": pct(probe.latency, 50),
+            "p99": pct(probe.latency, 99),
+            "n": len(probe.latency),
+        },
+        "lead_user_sample_to_setpoint_ms": {
+            "p50": pct(probe.lead_latency, 50),
+            "p99": pct(probe.lead_latency, 99),
+        },
+        "tick_to_setpoint_ms": {"p50": pct(probe.processing, 50), "p99": pct(probe.processing, 99)},
+        "engine_cpu_per_tick_ms": {
+            "mean": float(np.mean(engine.cpu) * 1000) if engine.cpu else float("nan"),
+            "p99": pct(engine.cpu, 99),
+        },
+        "process_cpu_cores": round(cores, 3),
+        "process_cpu_per_tick_ms": round((cpu1 - cpu0) / max(1, len(probe.ticks)) * 1000, 3),
+        "state_published": bus.published,
+        "targets_met": {
+            "jitter_p99_lt_2ms": pct(jitter, 99) < 2.0,
+            "sample_to_setpoint_p99_lt_5ms": pct(probe.latency, 99) < 5.0,
+            "cpu_lt_half_core": cores < 0.5,
+        },
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--quick", action="store_true", help="3 s per case")
+    ap.add_argument("--out", default=str(Path("results") / "loop.json"))
+    ap.add_argument("--tick-phase", default="input", choices=("input", "free"))
+    args = ap.parse_args()
+    seconds = 3.0 if args.quick else args.seconds
+    results = {
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
+        "cases": [],
+    }
+    for users, robots in ((1, 1), (10, 30)):
+        r = asyncio.run(run_case(users, robots, seconds, args.tick_phase))
+        results["cases"].append(r)
+        print(
+            f"{users:>2} users x {robots:>2} robots ({r['engaged']} engaged, {r['ticks']} ticks): "
+            f"jitter p50 {r['jitter_ms']['p50']:.3f} / p99 {r['jitter_ms']['p99']:.3f} ms, "
+            f"sample->setpoint p50 {r['sample_to_setpoint_ms']['p50']:.2f} / "
+            f"p99 {r['sample_to_setpoint_ms']['p99']:.2f} ms "
+            f"(lead user p99 {r['lead_user_sample_to_setpoint_ms']['p99']:.2f} ms) "
+            f"(tick->setpoint p99 {r['tick_to_setpoint_ms']['p99']:.3f} ms), "
+            f"engine {r['engine_cpu_per_tick_ms']['mean']:.3f} ms/tick, "
+            f"process {r['process_cpu_cores']:.2f} cores, overruns {r['overruns']}"
+        )
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,154 @@
+"""Bebop 2 driver over UDP loopback: PCMD rate delivered at the drone, pose age, driver CPU.
+
+The fake Bebop 2 (tests/peers/bebop_peer.py) runs as a separate process, so this process's CPU
+time is the driver's (plus a tiny setpoint generator). The driver connects (handshake, safety
+settings), takes off, follows a moving target at 50 Hz for --seconds, and lands.
+
+    python -m benchmarks.robots_bebop [--seconds 60 | --quick] [--out DIR]
+
+Pose age: the Bebop's odometry events carry no timestamp, so a pose is stamped on arrival;
+`pose_age_ms` is how old the latest pose is when the 50 Hz loop samples it (the staleness the
+controller sees, bounded by the drone's ~5 Hz event rate), `pose_delivery_ms` the time from the
+datagram's arrival to the sink. Prints a summary and writes results/robots_bebop.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from drivers.bebop import create_robot
+from pointd.types import LinkState, Setpoint
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+class _Sink:
+    def __init__(self) -> None:
+        self.last_pose = None
+        self.delivery: list[float] = []
+        self.pose_rx: list[float] = []
+        self.latencies: list[float] = []
+        self.quality: list[float] = []
+        self.link = None
+        self.record = False
+
+    def on_pose(self, pose) -> None:
+        now = time.monotonic()
+        self.last_pose = pose
+        if self.record:
+            self.delivery.append(now - pose.t)
+            self.pose_rx.append(now)
+
+    def on_flight_state(self, state) -> None:
+        pass
+
+    def on_link(self, status) -> None:
+        self.link = status.state
+        if self.record and status.latency_ms is not None:
+            self.latencies.append(status.latency_ms)
+        if self.record and status.quality is not None:
+            self.quality.append(status.quality)
+
+    def on_battery(self, battery) -> None:
+        pass
+
+
+def _pct(values: list[float], q: float) -> float:
+    if not values:
+        return math.nan
+    s = sorted(values)
+    return s[min(len(s) - 1, int(q * len(s)))]
+
+
+def _ms(values: list[float]) -> dict:
+    return {
+        "median": round(1000 * statistics.median(values), 3),
+        "p99": round(1000 * _pct(values, 0.99), 3),
+        "max": round(1000 * max(values), 3),
+    }
+
+
+async def bench(seconds: float) -> dict:
+    peer = subprocess.Popen(
+        [sys.executable, "-m", "tests.peers.bebop_peer", "--port", "0", "--json"],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        port = json.loads(peer.stdout.readline())["port"]
+        robot = create_robot({"name": "bench", "kind": "bebop", "uri": f"127.0.0.1:{port}"})
+        sink = _Sink()
+        task = asyncio.create_task(robot.run(sink))
+        while sink.link != LinkState.CONNECTED or sink.last_pose is None:
+            await asyncio.sleep(0.05)
+        await robot.takeoff(1.0)
+        sink.record = True
+        sent0 = robot.stats["pcmd_sent"]
+        ages: list[float] = []
+        cpu0, t0 = time.process_time(), time.monotonic()
+        next_t = t0
+        while (t := time.monotonic() - t0) < seconds:
+            now = time.monotonic()
+            target = (math.cos(0.3 * t) - 1.0, math.sin(0.3 * t), 1.0 + 0.2 * math.sin(0.5 * t))
+            robot.send_setpoint(Setpoint(now, target))
+            ages.append(now - sink.last_pose.t)
+            next_t += 0.02
+            await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+        cpu, wall = time.process_time() - cpu0, time.monotonic() - t0
+        sink.record = False
+        sent = robot.stats["pcmd_sent"] - sent0
+        await robot.land()
+        stats = robot.stats
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+    finally:
+        peer.terminate()
+        out, _ = peer.communicate(timeout=10)
+    delivered = json.loads(out.strip().splitlines()[-1])
+    gaps = [b - a for a, b in zip(sink.pose_rx, sink.pose_rx[1:], strict=False)]
+    return {
+        "kind": "bebop",
+        "seconds": round(wall, 2),
+        "setpoint_rate_sent_hz": round(sent / wall, 2),
+        "setpoint_rate_delivered_hz": round(delivered["rate_hz"], 2),
+        "setpoints_delivered": delivered["pcmds_flag"],
+        "pose_rate_hz": round(len(sink.pose_rx) / wall, 2),
+        "pose_age_ms": _ms(ages),
+        "pose_delivery_ms": _ms(sink.delivery),
+        "pose_gap_ms_p99": round(1000 * _pct(gaps, 0.99), 3),
+        "ping_rtt_ms_median": round(statistics.median(sink.latencies), 3)
+        if sink.latencies
+        else None,
+        "link_quality_min": min(sink.quality) if sink.quality else None,
+        "driver_cpu_pct": round(100 * cpu / wall, 2),
+        "malformed": stats["malformed"],
+        "retries": stats["retries"],
+        "ack_timeouts": stats["ack_timeouts"],
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--quick", action="store_true", help="10 s run")
+    ap.add_argument("--out", default=str(REPO / "results"))
+    args = ap.parse_args()
+    seconds = 10.0 if args.quick else args.seconds
+    result = asyncio.run(bench(seconds))
+    print(json.dumps(result, indent=2))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "robots_bebop.json").write_text(json.dumps(result, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,147 @@
+"""MAVLink driver over UDP loopback: setpoint rate delivered at the vehicle, pose age, driver CPU.
+
+The emulated vehicle (tests/peers/mavlink_vehicle.py) runs as a separate process,
+so this process's CPU time is the driver's (plus a tiny setpoint generator). The
+driver takes off, follows a moving target at 50 Hz for --seconds, and lands.
+
+    python -m benchmarks.robots_mavlink [--seconds 60 | --quick] [--autopilot px4] [--out DIR]
+
+Prints a summary and writes results/robots_mavlink.json (relative to the repo).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from drivers.mavlink import create_robot
+from pointd.types import LinkState, Setpoint
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+class _Sink:
+    def __init__(self) -> None:
+        self.ages: list[float] = []
+        self.pose_rx: list[float] = []
+        self.latencies: list[float] = []
+        self.record = False
+
+    def on_pose(self, pose) -> None:
+        if self.record:
+            now = time.monotonic()
+            self.ages.append(now - pose.t)
+            self.pose_rx.append(now)
+
+    def on_flight_state(self, state) -> None:
+        pass
+
+    def on_link(self, status) -> None:
+        if self.record and status.latency_ms is not None:
+            self.latencies.append(status.latency_ms)
+
+    def on_battery(self, battery) -> None:
+        pass
+
+
+def _pct(values: list[float], q: float) -> float:
+    if not values:
+        return math.nan
+    s = sorted(values)
+    return s[min(len(s) - 1, int(q * len(s)))]
+
+
+async def bench(seconds: float, autopilot: str) -> dict:
+    peer = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tests.peers.mavlink_vehicle",
+            "--autopilot",
+            autopilot,
+            "--gcs-timeout",
+            "5",
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        port = json.loads(peer.stdout.readline())["port"]
+        robot = create_robot(
+            {"name": "bench", "kind": "mavlink", "uri": f"udpout:127.0.0.1:{port}"}
+        )
+        sink = _Sink()
+        task = asyncio.create_task(robot.run(sink))
+        while robot.link_state != LinkState.CONNECTED or robot.pose is None:
+            await asyncio.sleep(0.05)
+        await robot.takeoff(1.0)
+        sink.record = True
+        sent0 = robot.stats["setpoints_sent"]
+        cpu0, t0 = time.process_time(), time.monotonic()
+        next_t = t0
+        while (t := time.monotonic() - t0) < seconds:
+            robot.send_setpoint(
+                Setpoint(t, (math.cos(0.3 * t), math.sin(0.3 * t), 1.0 + 0.2 * math.sin(0.5 * t)))
+            )
+            next_t += 0.02
+            await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+        cpu, wall = time.process_time() - cpu0, time.monotonic() - t0
+        sink.record = False
+        sent = robot.stats["setpoints_sent"] - sent0
+        await robot.land()
+        stats = robot.stats
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+    finally:
+        peer.terminate()
+        out, _ = peer.communicate(timeout=10)
+    delivered = json.loads(out.strip().splitlines()[-1])
+    gaps = [b - a for a, b in zip(sink.pose_rx, sink.pose_rx[1:], strict=False)]
+    return {
+        "kind": "mavlink",
+        "autopilot": autopilot,
+        "seconds": round(wall, 2),
+        "setpoint_rate_sent_hz": round(sent / wall, 2),
+        "setpoint_rate_delivered_hz": round(delivered["rate_hz"], 2),
+        "setpoints_delivered": delivered["setpoints"],
+        "pose_rate_hz": round(len(sink.ages) / wall, 2),
+        "pose_age_ms": {
+            "median": round(1000 * statistics.median(sink.ages), 3),
+            "p99": round(1000 * _pct(sink.ages, 0.99), 3),
+            "max": round(1000 * max(sink.ages), 3),
+        },
+        "pose_gap_ms_p99": round(1000 * _pct(gaps, 0.99), 3),
+        "timesync_one_way_ms_median": round(statistics.median(sink.latencies), 3)
+        if sink.latencies
+        else None,
+        "driver_cpu_pct": round(100 * cpu / wall, 2),
+        "malformed_frames": stats["malformed_frames"],
+        "seq_lost": stats["seq_lost"],
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--quick", action="store_true", help="10 s run")
+    ap.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot")
+    ap.add_argument("--out", default=str(REPO / "results"))
+    args = ap.parse_args()
+    seconds = 10.0 if args.quick else args.seconds
+    result = asyncio.run(bench(seconds, args.autopilot))
+    print(json.dumps(result, indent=2))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "robots_mavlink.json").write_text(json.dumps(result, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1002 @@
+"""MAVLink robot driver (ArduPilot and PX4) on pymavlink, MAVLink 2.
+
+The driver speaks MAVLink 2 as a ground station: it sends a GCS heartbeat at
+1 Hz, asks the vehicle for LOCAL_POSITION_NED and ATTITUDE at the loop rate and
+for battery (SYS_STATUS, BATTERY_STATUS) and EXTENDED_SYS_STATE more slowly with
+SET_MESSAGE_INTERVAL (MAV_CMD 511), checks every COMMAND_ACK, and streams
+SET_POSITION_TARGET_LOCAL_NED (position-only mask) while it controls the
+vehicle.
+
+Flavours:
+- ArduPilot: GUIDED mode, arm, MAV_CMD_NAV_TAKEOFF, position targets, LAND mode.
+- PX4: setpoints stream first (PX4 refuses OFFBOARD without them), then
+  OFFBOARD, arm, the climb is a setpoint; landing is AUTO.LAND.
+- ``autopilot = "auto"`` picks one from the vehicle heartbeat's autopilot field.
+
+Threads: none for UDP/TCP. pymavlink's blocking parts are mavutil's
+recv/select loops; its ``MAVLink`` class is only a codec (pack and parse are
+microseconds of pure CPU), so an asyncio datagram (or stream) protocol feeds
+received bytes straight into the parser on the event loop. That keeps every
+callback on the loop with no thread hops or locks and a latency of one loop
+iteration. Only serial links use a reader thread, since pyserial's read blocks.
+
+Frames: the pose and setpoints are in the robot frame {R} (x east, y north,
+z up, yaw counter-clockwise from x); MAVLink's local frame is NED. The one
+conversion is `ned_to_enu` / `enu_to_ned` (and the yaw pair) below.
+
+Config (a ``[[robots]]`` table; unknown keys raise ValueError naming the key):
+  frame                          the runtime's T_hr (read by pointd.config, ignored here)
+  name, kind ("mavlink"), uri    pymavlink-style: ``udpout:HOST:PORT`` (send to
+                                 the vehicle), ``udpin:HOST:PORT`` / ``udp:``
+                                 (listen; reply to the sender), ``tcp:HOST:PORT``,
+                                 or a serial device ``/dev/ttyACM0:57600``.
+  autopilot = "auto"             "ardupilot" | "px4" | "auto".
+  signing_key_file               file with the 32-byte MAVLink 2 signing key
+                                 (raw 32 bytes or 64 hex characters); when set,
+                                 outgoing messages are signed and unsigned
+                                 incoming ones are dropped (counted).
+  signing_link_id = 0            link id used in signatures.
+  loop_rate_hz = 50              setpoint stream and pose request rate.
+  battery_rate_hz = 2            battery/landed-state request rate; battery
+                                 changes slowly and a 57600 radio is scarce.
+  takeoff_height = 1.0           default height (m above the local origin) used
+                                 by `takeoff_default()`.
+  max_speed = 1.5                m/s limit on how fast the streamed target moves.
+  jump_height = 0.08, jump_up_s = 0.15, jump_down_s = 0.5   the ch. 6.4 hop.
+  heartbeat_timeout = 3.0        no vehicle heartbeat for this long: link lost.
+  stale_timeout = 0.5            no pose for this long: link reported STALE.
+  connect_timeout = 5.0          wait for the first vehicle heartbeat.
+  ack_timeout = 0.5, command_retries = 3    COMMAND_LONG retransmission.
+  takeoff_timeout = 20.0, land_timeout = 30.0
+  offboard_prestream_s = 0.5     PX4: setpoints streamed before OFFBOARD.
+  source_system = 255, source_component = 190, target_system = 0 (0: first seen)
+  reconnect_max_s = 5.0          reconnect backoff ceiling.
+The vehicle has no LED: `set_led` is a no-op that logs once.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from typing import Any
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+from pointd.devices import DeviceError, DeviceTimeout, RobotSink
+from pointd.types import (
+    Battery,
+    FlightState,
+    Led,
+    LinkState,
+    LinkStatus,
+    Pose,
+    Setpoint,
+    Vec3,
+)
+
+log = logging.getLogger(__name__)
+
+# SET_POSITION_TARGET_LOCAL_NED type masks: ignore velocity, acceleration and
+# yaw rate; 3576 also ignores yaw, 2552 keeps it.
+MASK_POSITION_ONLY = 3576
+MASK_POSITION_YAW = 2552
+FORCE_DISARM_MAGIC = 21196
+SIGNING_EPOCH = 1420070400  # MAVLink 2 signing timestamps count from 2015-01-01
+RUNTIME_KEYS = frozenset({"frame"})  # read by pointd.config, not by the driver
+ARDUPILOT_MODES = {name: num for num, name in mavutil.mode_mapping_acm.items()}
+
+_LANDED_STATES = {
+    mav2.MAV_LANDED_STATE_ON_GROUND: FlightState.LANDED,
+    mav2.MAV_LANDED_STATE_IN_AIR: FlightState.FLYING,
+    mav2.MAV_LANDED_STATE_TAKEOFF: FlightState.TAKING_OFF,
+    mav2.MAV_LANDED_STATE_LANDING: FlightState.LANDING,
+}
+
+
+def ned_to_enu(v: Vec3) -> Vec3:
+    """Convert a NED vector into ENU (x east, y north, z up); its own inverse."""
+    return (v[1], v[0], -v[2])
+
+
+enu_to_ned = ned_to_enu
+
+
+def yaw_ned_to_enu(yaw: float) -> float:
+    """Convert a heading (clockwise from north) to yaw about z up from east; self-inverse."""
+    return math.remainder(math.pi / 2 - yaw, 2 * math.pi)
+
+
+yaw_enu_to_ned = yaw_ned_to_enu
+
+
+def result_name(result: int) -> str:
+    """The MAV_RESULT enum name of a COMMAND_ACK result."""
+    entry = mav2.enums["MAV_RESULT"].get(result)
+    return entry.name if entry else f"MAV_RESULT_{result}"
+
+
+def command_name(cmd: int) -> str:
+    """The MAV_CMD enum name of a command id."""
+    entry = mav2.enums["MAV_CMD"].get(cmd)
+    return entry.name if entry else f"MAV_CMD_{cmd}"
+
+
+def load_signing_key(path: str) -> bytes:
+    """Read a 32-byte signing key: raw bytes or 64 hex characters."""
+    with open(path, "rb") as f:
+        data = f.read()
+    if len(data) == 32:
+        return data
+    text = data.strip()
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text.decode("ascii"))
+        except (ValueError, UnicodeDecodeError):
+            pass
+    raise ValueError(f"signing_key_file: {path} must hold 32 raw bytes or 64 hex characters")
+
+
+@dataclass
+class MavlinkOptions:
+    """Validated per-robot options (see the module docstring)."""
+
+    name: str
+    uri: str
+    autopilot: str = "auto"
+    signing_key_file: str | None = None
+    signing_link_id: int = 0
+    loop_rate_hz: float = 50.0
+    battery_rate_hz: float = 2.0
+    takeoff_height: float = 1.0
+    max_speed: float = 1.5
+    jump_height: float = 0.08
+    jump_up_s: float = 0.15
+    jump_down_s: float = 0.5
+    heartbeat_timeout: float = 3.0
+    stale_timeout: float = 0.5
+    connect_timeout: float = 5.0
+    ack_timeout: float = 0.5
+    command_retries: int = 3
+    takeoff_timeout: float = 20.0
+    land_timeout: float = 30.0
+    offboard_prestream_s: float = 0.5
+    source_system: int = 255
+    source_component: int = 190
+    target_system: int = 0
+    reconnect_max_s: float = 5.0
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> MavlinkOptions:
+        """Validate a ``[[robots]]`` table; a bad key or value raises ValueError naming it."""
+        known = {f.name: f for f in fields(cls)}
+        kwargs: dict[str, Any] = {}
+        for key, value in cfg.items():
+            if key == "kind":
+                if value != "mavlink":
+                    raise ValueError(f"kind: expected 'mavlink', got {value!r}")
+                continue
+            if key in RUNTIME_KEYS:
+                continue
+            if key not in known:
+                raise ValueError(f"{key}: unknown key for a mavlink robot")
+            default = known[key].default
+            if isinstance(default, bool) or (isinstance(default, str) or default is None):
+                if value is not None and not isinstance(value, str):
+                    raise ValueError(f"{key}: expected a string, got {value!r}")
+            elif isinstance(default, int):
+                if isinstance(value, bool) or not isinstance(value, int):
+                    raise ValueError(f"{key}: expected an integer, got {value!r}")
+            elif isinstance(default, float):
+                if isinstance(value, bool) or not isinstance(value, int | float):
+                    raise ValueError(f"{key}: expected a number, got {value!r}")
+                value = float(value)
+                if value <= 0:
+                    raise ValueError(f"{key}: must be > 0, got {value!r}")
+            kwargs[key] = value
+        for key in ("name", "uri"):
+            if not kwargs.get(key):
+                raise ValueError(f"{key}: required for a mavlink robot")
+        if kwargs.get("autopilot", "auto") not in ("auto", "ardupilot", "px4"):
+            raise ValueError(
+                f"autopilot: expected 'auto', 'ardupilot' or 'px4', got {kwargs['autopilot']!r}"
+            )
+        opts = cls(**kwargs)
+        _parse_uri(opts.uri)  # raises ValueError("uri: ...")
+        return opts
+
+
+def _parse_uri(uri: str) -> tuple[str, str, int]:
+    """Split a pymavlink-style connection string into (scheme, host-or-device, port-or-baud)."""
+    scheme, sep, rest = uri.partition(":")
+    if sep and scheme in ("udpout", "udpin", "udp", "tcp"):
+        host, sep2, port = rest.rpartition(":")
+        if not sep2 or not port.isdigit():
+            raise ValueError(f"uri: {uri!r} needs HOST:PORT")
+        return scheme, host or "127.0.0.1", int(port)
+    device, sep, baud = uri.rpartition(":")
+    if sep and baud.isdigit() and device:
+        return "serial", device, int(baud)
+    if uri.startswith(("/dev/", "COM")):
+        return "serial", uri, 57600
+    raise ValueError(f"uri: {uri!r} is not udpout:/udpin:/udp:/tcp:HOST:PORT or DEVICE:BAUD")
+
+
+class _Transport:
+    """A byte pipe to the vehicle; `datagrams` says whether reads are whole frames."""
+
+    datagrams = True
+
+    def send(self, data: bytes) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+
+class _UdpTransport(_Transport, asyncio.DatagramProtocol):
+    """UDP: udpout sends to a fixed address; udpin replies to the last sender."""
+
+    def __init__(self, on_bytes: Callable[[bytes], None], remote: tuple[str, int] | None) -> None:
+        self._on_bytes = on_bytes
+        self._remote = remote
+        self._t: asyncio.DatagramTransport | None = None
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:  # noqa: D102
+        self._t = transport  # type: ignore[assignment]
+
+    _listening = False
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:  # noqa: D102
+        if self._remote is None or self._listening:
+            self._remote = addr
+        self._on_bytes(data)
+
+    def error_received(self, exc: Exception) -> None:  # noqa: D102
+        log.debug("udp error: %s", exc)  # ICMP port unreachable while the vehicle is down
+
+    def send(self, data: bytes) -> None:
+        if self._t is not None and self._remote is not None:
+            self._t.sendto(data, self._remote)
+
+    def close(self) -> None:
+        if self._t is not None:
+            self._t.close()
+
+
+class _TcpTransport(_Transport, asyncio.Protocol):
+    """TCP client: a byte stream, parsed across reads."""
+
+    datagrams = False
+
+    def __init__(self, on_bytes: Callable[[bytes], None]) -> None:
+        self._on_bytes = on_bytes
+        self._t: asyncio.Transport | None = None
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:  # noqa: D102
+        self._t = transport  # type: ignore[assignment]
+
+    def data_received(self, data: bytes) -> None:  # noqa: D102
+        self._on_bytes(data)
+
+    def send(self, data: bytes) -> None:
+        if self._t is not None and not self._t.is_closing():
+            self._t.write(data)
+
+    def close(self) -> None:
+        if self._t is not None:
+            self._t.close()
+
+
+class _SerialTransport(_Transport):
+    """Serial: pyserial reads block, so a reader thread hands bytes to the loop."""
+
+    datagrams = False
+
+    def __init__(self, on_bytes: Callable[[bytes], None], device: str, baud: int) -> None:
+        import serial  # only needed for serial links
+
+        self._port = serial.Serial(device, baud, timeout=0.1)
+        self._loop = asyncio.get_running_loop()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(
+            target=self._reader, args=(on_bytes,), name=f"mavlink-serial-{device}", daemon=True
+        )
+        self._thread.start()
+
+    def _reader(self, on_bytes: Callable[[bytes], None]) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self._port.read(max(1, self._port.in_waiting))
+            except Exception as exc:  # noqa: BLE001 - the port went away; the heartbeat timeout reports it
+                log.warning("serial read failed: %s", exc)
+                return
+            if data:
+                self._loop.call_soon_threadsafe(on_bytes, data)
+
+    def send(self, data: bytes) -> None:
+        self._port.write(data)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._port.close()
+
+
+class _Writer:
+    """The file-like object pymavlink's encoder writes packed frames to."""
+
+    def __init__(self) -> None:
+        self.transport: _Transport | None = None
+
+    def write(self, buf: bytes) -> None:
+        if self.transport is not None:
+            self.transport.send(bytes(buf))
+
+
+class ClockMap:
+    """Maps a device clock (s) onto time.monotonic() with a min-delay filter.
+
+    offset = min(rx - device) tracks the smallest transit seen; it may grow by
+    `drift` s/s so clock drift is followed, and resets if the device clock jumps
+    back (a reboot). Mapped times are never later than the receive time.
+    """
+
+    def __init__(self, drift: float = 1e-3) -> None:
+        self._drift = drift
+        self._offset: float | None = None
+        self._last_rx = 0.0
+        self._last_dev = 0.0
+
+    def map(self, device_t: float, rx: float) -> float:
+        """Return the monotonic time of a device timestamp received at `rx`."""
+        sample = rx - device_t
+        if self._offset is None or device_t < self._last_dev - 1.0:
+            self._offset = sample
+        else:
+            self._offset = min(sample, self._offset + self._drift * (rx - self._last_rx))
+        self._last_rx, self._last_dev = rx, device_t
+        return device_t + self._offset
+
+
+class MavlinkRobot:
+    """A MAVLink vehicle (ArduPilot or PX4) as a pointd Robot."""
+
+    def __init__(
+        self, options: MavlinkOptions, *, clock: Callable[[], float] = time.monotonic
+    ) -> None:
+        self.name = options.name
+        self.options = options
+        self._clock = clock
+        self._writer = _Writer()
+        self._mav = mav2.MAVLink(self._writer, options.source_system, options.source_component)
+        self._mav.robust_parsing = True
+        if options.signing_key_file:
+            key = load_signing_key(options.signing_key_file)
+            sig = self._mav.signing
+            sig.secret_key = key
+            sig.sign_outgoing = True
+            sig.link_id = options.signing_link_id
+            sig.allow_unsigned_callback = lambda _mav, msg_id: (
+                msg_id == mav2.MAVLINK_MSG_ID_RADIO_STATUS
+            )
+        self._stats: dict[str, int] = {
+            "rx_messages": 0,
+            "malformed_frames": 0,
+            "bad_signature": 0,
+            "setpoints_sent": 0,
+            "setpoints_ignored": 0,
+            "seq_lost": 0,
+            "reconnects": 0,
+        }
+        self._sink: RobotSink | None = None
+        self._connected = asyncio.Event()
+        self._link_state = LinkState.DISCONNECTED
+        self._reset_vehicle_state()
+        self._target: Vec3 | None = None
+        self._target_yaw: float | None = None
+        self._cmd_pos: Vec3 | None = None
+        self._jump_dz = 0.0
+        self._streaming = False
+        self._emergency = False
+        self._pending: dict[int, asyncio.Future[int]] = {}
+        self._cmd_lock = asyncio.Lock()
+        self._led_logged = False
+        self._pose_event = asyncio.Event()
+
+    # ----------------------------------------------------------------- state
+    def _reset_vehicle_state(self) -> None:
+        self._sysid = self.options.target_system
+        self._compid = 0
+        self._autopilot = self.options.autopilot if self.options.autopilot != "auto" else None
+        self._armed = False
+        self._custom_mode = -1
+        self._landed_state: int | None = None
+        self._last_hb = -math.inf
+        self._last_pose_rx = -math.inf
+        self._pose: Pose | None = None
+        self._yaw = 0.0
+        self._flight: FlightState | None = None
+        self._clockmap = ClockMap()
+        self._last_seq: int | None = None
+        self._win_rx = 0
+        self._win_lost = 0
+        self._latency_ms: float | None = None
+        self._radio_quality: float | None = None
+
+    @property
+    def stats(self) -> dict[str, int]:
+        """Counters: received, malformed and badly signed frames, setpoints sent, ..."""
+        return dict(self._stats)
+
+    @property
+    def autopilot(self) -> str | None:
+        """'ardupilot' or 'px4' once known (configured or read from the heartbeat)."""
+        return self._autopilot
+
+    @property
+    def mode(self) -> str:
+        """The vehicle's current flight mode name, as pymavlink spells it."""
+        if self._custom_mode < 0:
+            return "UNKNOWN"
+        if self._autopilot == "px4":
+            return mavutil.interpret_px4_mode(
+                mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, self._custom_mode
+            )
+        return mavutil.mode_mapping_acm.get(self._custom_mode, f"Mode({self._custom_mode})")
+
+    @property
+    def pose(self) -> Pose | None:
+        """The latest pose in {R}."""
+        return self._pose
+
+    @property
+    def flight_state(self) -> FlightState:
+        """The latest flight state."""
+        return self._flight or FlightState.UNKNOWN
+
+    @property
+    def link_state(self) -> LinkState:
+        """The latest link state."""
+        return self._link_state
+
+    def _emit_link(self, state: LinkState, detail: str = "") -> None:
+        self._link_state = state
+        if self._sink is not None:
+            quality = self._quality() if state in (LinkState.CONNECTED, LinkState.STALE) else None
+            latency = self._latency_ms if state in (LinkState.CONNECTED, LinkState.STALE) else None
+            self._sink.on_link(LinkStatus(state, quality, latency, detail))
+
+    def _quality(self) -> float | None:
+        if self._radio_quality is not None:
+            return self._radio_quality
+        total = self._win_rx + self._win_lost
+        return self._win_rx / total if total else None
+
+    def _update_flight(self) -> None:
+        if self._emergency:
+            state = FlightState.EMERGENCY
+        elif self._landed_state in _LANDED_STATES:
+            state = _LANDED_STATES[self._landed_state]
+        else:
+            state = FlightState.FLYING if self._armed else FlightState.LANDED
+        if state == FlightState.FLYING and self.mode in ("LAND", "AUTO.LAND"):
+            state = FlightState.LANDING
+        if state != self._flight:
+            self._flight = state
+            if self._sink is not None:
+                self._sink.on_flight_state(state)
+
+    # -------------------------------------------------------------- receiving
+    def _on_bytes(self, data: bytes) -> None:
+        """Parse bytes from the vehicle; bad frames are dropped and counted, never raised."""
+        try:
+            msgs = self._mav.parse_buffer(data) or []
+        except Exception as exc:  # noqa: BLE001 - robust_parsing should prevent this; never raise into the loop
+            log.debug("parser error: %s", exc)
+            msgs = []
+            self._stats["malformed_frames"] += 1
+            self._reset_parser()
+        if self._transport_is_datagram and self._mav.buf_len() > 0:
+            self._stats["malformed_frames"] += 1  # a truncated frame at the end of a datagram
+            self._reset_parser()
+        now = self._clock()
+        for msg in msgs:
+            try:
+                self._handle(msg, now)
+            except Exception:  # noqa: BLE001 - one odd message must not stop the stream
+                log.exception("error handling %s", msg.get_type())
+
+    _transport_is_datagram = True
+
+    def _reset_parser(self) -> None:
+        self._mav.buf = bytearray()
+        self._mav.buf_index = 0
+        self._mav.expected_length = mav2.HEADER_LEN_V1 + 2
+
+    def _handle(self, msg: Any, now: float) -> None:
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            if "signature" in str(getattr(msg, "reason", "")):
+                self._stats["bad_signature"] += 1
+            else:
+                self._stats["malformed_frames"] += 1
+            return
+        if self._sysid and msg.get_srcSystem() != self._sysid:
+            return
+        if mtype == "HEARTBEAT":
+            self._on_heartbeat(msg, now)
+            return
+        if not self._sysid:
+            return
+        self._stats["rx_messages"] += 1
+        if msg.get_srcComponent() == self._compid:
+            self._count_seq(msg.get_seq())
+        handler = self._handlers.get(mtype)
+        if handler is not None:
+            handler(self, msg, now)
+
+    def _count_seq(self, seq: int) -> None:
+        if self._last_seq is not None:
+            gap = (seq - self._last_seq - 1) % 256
+            if gap < 128:
+                self._win_lost += gap
+                self._stats["seq_lost"] += gap
+        self._last_seq = seq
+        self._win_rx += 1
+
+    def _on_heartbeat(self, msg: Any, now: float) -> None:
+        if msg.type == mav2.MAV_TYPE_GCS or msg.autopilot == mav2.MAV_AUTOPILOT_INVALID:
+            return
+        if not self._sysid:
+            self._sysid = msg.get_srcSystem()
+        if not self._compid:
+            self._compid = msg.get_srcComponent()
+        if msg.get_srcComponent() != self._compid:
+            return
+        self._stats["rx_messages"] += 1
+        self._count_seq(msg.get_seq())
+        if self._autopilot is None:
+            self._autopilot = "px4" if msg.autopilot == mav2.MAV_AUTOPILOT_PX4 else "ardupilot"
+            log.info("%s: autopilot detected: %s", self.name, self._autopilot)
+        elif msg.autopilot == mav2.MAV_AUTOPILOT_PX4 and self._autopilot != "px4":
+            log.warning("%s: configured ardupilot but the heartbeat says PX4", self.name)
+        self._armed = bool(msg.base_mode & mav2.MAV_MODE_FLAG_SAFETY_ARMED)
+        if msg.custom_mode != self._custom_mode:
+            self._custom_mode = msg.custom_mode
+            log.info("%s: mode %s", self.name, self.mode)
+        self._last_hb = now
+        self._connected.set()
+        self._update_flight()
+
+    def _on_local_position(self, msg: Any, now: float) -> None:
+        t = self._clockmap.map(msg.time_boot_ms / 1000.0, now)
+        pose = Pose(t, ned_to_enu((msg.x, msg.y, msg.z)), self._yaw)
+        self._pose = pose
+        self._last_pose_rx = now
+        self._pose_event.set()
+        if self._link_state == LinkState.STALE:
+            self._emit_link(LinkState.CONNECTED, "pose stream resumed")
+        if self._sink is not None:
+            self._sink.on_pose(pose)
+
+    def _on_attitude(self, msg: Any, now: float) -> None:
+        self._yaw = yaw_ned_to_enu(msg.yaw)
+
+    def _on_sys_status(self, msg: Any, now: float) -> None:
+        volts = msg.voltage_battery / 1000.0 if msg.voltage_battery != 0xFFFF else None
+        frac = msg.battery_remaining / 100.0 if msg.battery_remaining >= 0 else None
+        if self._sink is not None and (volts is not None or frac is not None):
+            self._sink.on_battery(Battery(frac, volts))
+
+    def _on_battery_status(self, msg: Any, now: float) -> None:
+        cells = [v for v in msg.voltages if v != 0xFFFF]
+        volts = sum(cells) / 1000.0 if cells else None
+        frac = msg.battery_remaining / 100.0 if msg.battery_remaining >= 0 else None
+        if self._sink is not None and (volts is not None or frac is not None):
+            self._sink.on_battery(Battery(frac, volts))
+
+    def _on_extended_sys_state(self, msg: Any, now: float) -> None:
+        self._landed_state = msg.landed_state if msg.landed_state in _LANDED_STATES else None
+        self._update_flight()
+
+    def _on_command_ack(self, msg: Any, now: float) -> None:
+        if msg.result == mav2.MAV_RESULT_IN_PROGRESS:
+            return
+        fut = self._pending.get(msg.command)
+        if fut is not None and not fut.done():
+            fut.set_result(msg.result)
+
+    def _on_timesync(self, msg: Any, now: float) -> None:
+        if msg.tc1 != 0 and msg.ts1 > 0:
+            rtt_ns = time.monotonic_ns() - msg.ts1
+            if 0 <= rtt_ns < 10_000_000_000:
+                self._latency_ms = rtt_ns / 2e6
+
+    def _on_radio_status(self, msg: Any, now: float) -> None:
+        self._radio_quality = min(msg.rssi, msg.remrssi) / 254.0
+
+    def _on_statustext(self, msg: Any, now: float) -> None:
+        log.info("%s: vehicle says: %s", self.name, msg.text)
+
+    _handlers: dict[str, Callable[[MavlinkRobot, Any, float], None]] = {
+        "LOCAL_POSITION_NED": _on_local_position,
+        "ATTITUDE": _on_attitude,
+        "SYS_STATUS": _on_sys_status,
+        "BATTERY_STATUS": _on_battery_status,
+        "EXTENDED_SYS_STATE": _on_extended_sys_state,
+        "COMMAND_ACK": _on_command_ack,
+        "TIMESYNC": _on_timesync,
+        "RADIO_STATUS": _on_radio_status,
+        "STATUSTEXT": _on_statustext,
+    }
+
+    # ------------------------------------------------------------- connection
+    async def _open(self) -> _Transport:
+        scheme, host, port = _parse_uri(self.options.uri)
+        loop = asyncio.get_running_loop()
+        if scheme == "udpout":
+            _, proto = await loop.create_datagram_endpoint(
+                lambda: _UdpTransport(self._on_bytes, (host, port)),
+                remote_addr=None,
+                local_addr=("127.0.0.1" if host.startswith("127.") else "0.0.0.0", 0),
+            )
+            return proto
+        if scheme in ("udpin", "udp"):
+            _, proto = await loop.create_datagram_endpoint(
+                lambda: _UdpTransport(self._on_bytes, None), local_addr=(host, port)
+            )
+            proto._listening = True
+            return proto
+        if scheme == "tcp":
+            _, proto = await loop.create_connection(
+                lambda: _TcpTransport(self._on_bytes), host, port
+            )
+            return proto
+        return _SerialTransport(self._on_bytes, host, port)
+
+    async def run(self, sink: RobotSink) -> None:
+        """Connect, stream telemetry, reconnect with backoff; returns only when cancelled."""
+        self._sink = sink
+        backoff = 0.25
+        while True:
+            self._emit_link(LinkState.CONNECTING, self.options.uri)
+            detail = "closed"
+            try:
+                await self._session()
+                backoff = 0.25
+                detail = "heartbeat timeout"
+            except (OSError, DeviceError, ValueError) as exc:
+                detail = str(exc) or type(exc).__name__
+                log.warning("%s: link failed: %s", self.name, detail)
+            self._emit_link(LinkState.DISCONNECTED, detail)
+            self._stats["reconnects"] += 1
+            await asyncio.sleep(backoff)
+            backoff = min(backoff * 2, self.options.reconnect_max_s)
+
+    async def _session(self) -> None:
+        """One connection: returns when the heartbeat times out."""
+        self._reset_vehicle_state()
+        self._connected.clear()
+        transport = await self._open()
+        self._transport_is_datagram = transport.datagrams
+        self._writer.transport = transport
+        self._update_signing_time()
+        tasks: list[asyncio.Task[None]] = []
+        try:
+            tasks.append(asyncio.create_task(self._heartbeat_loop()))
+            try:
+                await asyncio.wait_for(self._connected.wait(), self.options.connect_timeout)
+            except TimeoutError:
+                bad = self._stats["bad_signature"]
+                hint = f" ({bad} frames with a bad or missing signature)" if bad else ""
+                raise DeviceTimeout(f"no heartbeat from {self.options.uri}{hint}") from None
+            log.info("%s: connected to system %d (%s)", self.name, self._sysid, self._autopilot)
+            self._emit_link(LinkState.CONNECTED, f"system {self._sysid} {self._autopilot}")
+            tasks.append(asyncio.create_task(self._request_streams()))
+            await self._stream_loop()
+        finally:
+            for task in tasks:
+                task.cancel()
+            for task in tasks:
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await task
+            self._connected.clear()
+            self._streaming = False
+            self._target = None
+            self._cmd_pos = None
+            for fut in self._pending.values():
+                if not fut.done():
+                    fut.set_exception(DeviceError("link lost"))
+            self._writer.transport = None
+            transport.close()
+
+    def _update_signing_time(self) -> None:
+        sig = self._mav.signing
+        if sig.secret_key is not None:
+            now = int((max(time.time(), SIGNING_EPOCH) - SIGNING_EPOCH) * 100_000)
+            sig.timestamp = max(sig.timestamp, now)
+
+    async def _heartbeat_loop(self) -> None:
+        """GCS heartbeat and TIMESYNC at 1 Hz; link quality window per second."""
+        while True:
+            self._mav.heartbeat_send(
+                mav2.MAV_TYPE_GCS, mav2.MAV_AUTOPILOT_INVALID, 0, 0, mav2.MAV_STATE_ACTIVE
+            )
+            self._mav.timesync_send(0, time.monotonic_ns())
+            if self._link_state == LinkState.CONNECTED:
+                self._emit_link(LinkState.CONNECTED)
+            self._win_rx = self._win_lost = 0
+            await asyncio.sleep(1.0)
+
+    async def _request_streams(self) -> None:
+        rate = self.options.loop_rate_hz
+        slow = self.options.battery_rate_hz
+        wanted = [
+            (mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate),
+            (mav2.MAVLINK_MSG_ID_ATTITUDE, rate),
+            (mav2.MAVLINK_MSG_ID_SYS_STATUS, slow),
+            (mav2.MAVLINK_MSG_ID_BATTERY_STATUS, slow),
+            (mav2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, max(slow, 5.0)),
+        ]
+        for msg_id, hz in wanted:
+            try:
+                await self._command(mav2.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+            except DeviceError as exc:
+                log.warning("%s: stream request for message %d: %s", self.name, msg_id, exc)
+
+    async def _stream_loop(self) -> None:
+        """Stream setpoints at the loop rate and watch link health until the heartbeat stops."""
+        dt = 1.0 / self.options.loop_rate_hz
+        next_t = self._clock()
+        while True:
+            now = self._clock()
+            if now - self._last_hb > self.options.heartbeat_timeout:
+                log.warning("%s: no heartbeat for %.1f s", self.name, now - self._last_hb)
+                return
+            if (
+                self._link_state == LinkState.CONNECTED
+                and self._pose is not None
+                and now - self._last_pose_rx > self.options.stale_timeout
+            ):
+                self._emit_link(LinkState.STALE, "pose stream stopped")
+            if self._streaming:
+                self._send_target(dt)
+            next_t += dt
+            delay = next_t - self._clock()
+            if delay < -dt:  # fell behind: do not burst
+                next_t = self._clock()
+                delay = 0.0
+            await asyncio.sleep(max(delay, 0.0))
+
+    def _send_target(self, dt: float) -> None:
+        if self._target is None:
+            return
+        if self._cmd_pos is None:
+            self._cmd_pos = self._pose.position if self._pose is not None else self._target
+        step = self.options.max_speed * dt
+        delta = [t - c for t, c in zip(self._target, self._cmd_pos, strict=True)]
+        dist = math.sqrt(sum(d * d for d in delta))
+        if dist > step:
+            self._cmd_pos = tuple(
+                c + d * step / dist for c, d in zip(self._cmd_pos, delta, strict=True)
+            )  # type: ignore[assignment]
+        else:
+            self._cmd_pos = self._target
+        x, y, z = self._cmd_pos
+        n, e, d = enu_to_ned((x, y, z + self._jump_dz))
+        if self._target_yaw is None:
+            mask, yaw = MASK_POSITION_ONLY, 0.0
+        else:
+            mask, yaw = MASK_POSITION_YAW, yaw_enu_to_ned(self._target_yaw)
+        self._mav.set_position_target_local_ned_send(
+            int(self._clock() * 1000) & 0xFFFFFFFF,
+            self._sysid,
+            self._compid,
+            mav2.MAV_FRAME_LOCAL_NED,
+            mask,
+            n,
+            e,
+            d,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            yaw,
+            0,
+        )
+        self._stats["setpoints_sent"] += 1
+
+    # --------------------------------------------------------------- commands
+    def _require_link(self) -> None:
+        if not self._connected.is_set() or self._writer.transport is None:
+            raise DeviceError(f"{self.name}: not connected")
+
+    async def _command(self, cmd: int, *params: float) -> None:
+        """Send COMMAND_LONG, retransmitting until acknowledged; a refusal raises DeviceError."""
+        self._require_link()
+        p = list(params) + [0.0] * (7 - len(params))
+        async with self._cmd_lock:
+            fut: asyncio.Future[int] = asyncio.get_running_loop().create_future()
+            self._pending[cmd] = fut
+            try:
+                for attempt in range(self.options.command_retries + 1):
+                    self._require_link()
+                    self._mav.command_long_send(self._sysid, self._compid, cmd, attempt, *p)
+                    try:
+                        result = await asyncio.wait_for(
+                            asyncio.shield(fut), self.options.ack_timeout
+                        )
+                        break
+                    except TimeoutError:
+                        log.debug(
+                            "%s: no ack for %s (attempt %d)", self.name, command_name(cmd), attempt
+                        )
+                else:
+                    raise DeviceTimeout(f"{self.name}: no COMMAND_ACK for {command_name(cmd)}")
+            finally:
+                self._pending.pop(cmd, None)
+        if result != mav2.MAV_RESULT_ACCEPTED:
+            raise DeviceError(f"{self.name}: {command_name(cmd)} refused: {result_name(result)}")
+
+    async def set_mode(self, mode: str) -> None:
+        """Switch flight mode with MAV_CMD_DO_SET_MODE, by pymavlink's mode name.
+
+        ArduPilot names as in mavutil.mode_mapping_acm ("GUIDED", "LAND", ...),
+        PX4 names as in mavutil.px4_map ("OFFBOARD", "LAND", "LOITER", ...).
+        """
+        table = mavutil.px4_map if self._autopilot == "px4" else ARDUPILOT_MODES
+        if mode not in table:
+            raise DeviceError(f"{self.name}: unknown {self._autopilot} mode {mode!r}")
+        if self._autopilot == "px4":
+            base, main, sub = mavutil.px4_map[mode]
+            await self._command(mav2.MAV_CMD_DO_SET_MODE, base, main, sub)
+        else:
+            await self._command(
+                mav2.MAV_CMD_DO_SET_MODE,
+                mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                ARDUPILOT_MODES[mode],
+            )
+
+    async def _arm(self) -> None:
+        await self._command(mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+
+    async def _wait_pose(self, timeout: float = 2.0) -> Pose:
+        if self._pose is None:
+            self._pose_event.clear()
+            try:
+                await asyncio.wait_for(self._pose_event.wait(), timeout)
+            except TimeoutError:
+                raise DeviceTimeout(f"{self.name}: no LOCAL_POSITION_NED") from None
+        assert self._pose is not None
+        return self._pose
+
+    async def _wait_until(self, cond: Callable[[], bool], timeout: float, what: str) -> None:
+        deadline = self._clock() + timeout
+        while not cond():
+            self._require_link()
+            if self._clock() > deadline:
+                raise DeviceTimeout(f"{self.name}: {what} not reached in {timeout:.0f} s")
+            await asyncio.sleep(0.02)
+
+    async def takeoff_default(self) -> None:
+        """Take off to the configured `takeoff_height`."""
+        await self.takeoff(self.options.takeoff_height)
+
+    async def takeoff(self, height: float) -> None:
+        """Take off to `height` m above the local origin and hold there under setpoint control.
+
+        Also the way to take control back of a vehicle already flying (after a link loss the
+        driver stops streaming and the autopilot holds or runs its failsafe).
+        """
+        self._require_link()
+        pose = await self._wait_pose()
+        x, y, _ = pose.position
+        self._jump_dz = 0.0
+        try:
+            if self._autopilot == "px4":
+                self._target, self._target_yaw, self._cmd_pos = (x, y, height), None, None
+                self._streaming = True
+                await asyncio.sleep(self.options.offboard_prestream_s)
+                await self.set_mode("OFFBOARD")
+                await self._arm()
+            else:
+                await self.set_mode("GUIDED")
+                if self._landed_state == mav2.MAV_LANDED_STATE_IN_AIR:  # already up: take control
+                    self._target, self._target_yaw, self._cmd_pos = (x, y, height), None, None
+                    self._streaming = True
+                else:
+                    await self._arm()
+                    await self._command(mav2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, 0, 0, height)
+            self._emergency = False
+            await self._wait_until(
+                lambda: self._pose is not None and self._pose.position[2] >= 0.9 * height,
+                self.options.takeoff_timeout,
+                "takeoff height",
+            )
+        except BaseException:
+            self._streaming = False
+            raise
+        self._target, self._target_yaw, self._cmd_pos = (x, y, height), None, None
+        self._streaming = True
+
+    async def land(self) -> None:
+        """Stop streaming, switch to the autopilot's land mode and wait until landed."""
+        self._require_link()
+        self._streaming = False
+        await self.set_mode("LAND")
+        await self._wait_until(
+            lambda: not self._armed or self._landed_state == mav2.MAV_LANDED_STATE_ON_GROUND,
+            self.options.land_timeout,
+            "landing",
+        )
+
+    def send_setpoint(self, setpoint: Setpoint) -> None:
+        """Latest target wins; the stream loop sends it at the loop rate while flying."""
+        if not self._streaming:
+            self._stats["setpoints_ignored"] += 1
+            return
+        self._target = tuple(float(v) for v in setpoint.position)  # type: ignore[assignment]
+        self._target_yaw = setpoint.yaw
+
+    async def hover(self) -> None:
+        """Hold the current position (a new send_setpoint moves on again)."""
+        if not self._streaming or self._pose is None:
+            raise DeviceError(f"{self.name}: cannot hover, not flying under driver control")
+        self._target = self._pose.position
+        self._cmd_pos = self._target
+
+    async def jump(self) -> None:
+        """Hop `jump_height` up for `jump_up_s`, then back down over `jump_down_s`."""
+        if not self._streaming:
+            raise DeviceError(f"{self.name}: cannot jump, not flying under driver control")
+        self._jump_dz = self.options.jump_height
+        try:
+            await asyncio.sleep(self.options.jump_up_s)
+        finally:
+            self._jump_dz = 0.0
+        await asyncio.sleep(self.options.jump_down_s)
+
+    async def set_led(self, led: Led) -> None:
+        """MAVLink vehicles here have no LED: a no-op, logged once."""
+        if not self._led_logged:
+            log.info("%s: MAVLink vehicle has no LED; set_led is a no-op", self.name)
+            self._led_logged = True
+
+    async def emergency_stop(self) -> None:
+        """Force-disarm (motors off, even in the air); if refused, land now."""
+        self._require_link()
+        self._streaming = False
+        try:
+            await self._command(mav2.MAV_CMD_COMPONENT_ARM_DISARM, 0, FORCE_DISARM_MAGIC)
+        except DeviceError as exc:
+            log.error("%s: force disarm failed (%s); landing", self.name, exc)
+            await self.set_mode("LAND")
+            return
+        self._emergency = True
+        self._update_flight()
+
+
+def create_robot(cfg: dict, **kw: Any) -> MavlinkRobot:
+    """Build a MAVLink robot from its ``[[robots]]`` table (see the module docstring)."""
+    return MavlinkRobot(MavlinkOptions.from_config(cfg), **kw)
+
+
+__all__ = [
+    "MavlinkOptions",
+    "MavlinkRobot",
+    "ClockMap",
+    "create_robot",
+    "enu_to_ned",
+    "ned_to_enu",
+    "yaw_enu_to_ned",
+    "yaw_ned_to_enu",
+    "load_signing_key",
+]

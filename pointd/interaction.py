@@ -1,0 +1,896 @@
+"""Per user x robot interaction state machines (thesis 3.4, 4.4, 5, 6).
+
+Pure and deterministic: every method takes the time as an argument and
+returns its effects (device actions and events) through an `Effects`
+collector; nothing here reads a clock or does I/O. The `Engine` facade in
+`pointd.engine` owns one `Interaction` and feeds it device inputs.
+
+Flows
+-----
+* Take off / start: the first button press takes off every landed robot the
+  user may use; the next press starts the interaction.
+* Point to engage (robot frame known, ch. 5.1): pointing at a robot and holding
+  still `engage_hold_s` engages it: vibration, jump, primary workspace.
+* Localization from motion (frame unknown, ch. 4.4 / 5.2): every available
+  robot flies its own pattern around its current pose; the user follows one;
+  the robot whose online localizer fits with the smallest residual is
+  identified, gets T_hr and is engaged; the others return and hover.
+* Following: the robot tracks the pointed location on the active workspace
+  surface (cylinder; the trigger held = horizontal plane, refused near eye
+  height), or in "ground" mode hovers over the pointed floor spot (ch. 6).
+  With `clutch` it follows only while the clutch button is held.
+* Landing by pointing (ch. 6.4): hold still `land_hold_s`, a countdown of
+  `countdown_ticks` vibrations one second apart, movement cancels; the robot
+  moves above the ground spot under the pointed location, then lands.
+* Stale IMU data: the robot holds position and the user must re-engage.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from pointd import feedback
+from pointd.actions import (
+    Action,
+    EmergencyStop,
+    Hover,
+    Jump,
+    Land,
+    RobotLed,
+    SendSetpoint,
+    Takeoff,
+    UserLed,
+    Vibrate,
+)
+from pointd.geometry import angle_between, rot_z
+from pointd.gestures import Countdown, StillnessDetector
+from pointd.localization import MultiLocalizer
+from pointd.pointing import PointingModel, Ray
+from pointd.safety import SafetyFilter, SafetyLimits, project_safe
+from pointd.surfaces import SwitchResult, WorkspaceSwitcher
+from pointd.types import Battery, FlightState, LinkState, LinkStatus, Pose, Sample, Setpoint
+
+if TYPE_CHECKING:
+    from pointd.engine import EngineConfig, InteractionConfig, RobotSpec, UserSpec
+
+log = logging.getLogger(__name__)
+
+Frame = tuple[float, float, float, float]  # T_hr as (x, y, z, yaw): p_H = Rz(yaw) p_R + t
+
+#: Pattern shapes flown for localization, one per robot in this order, and each one's
+#: period relative to `pattern_period_s` (different rates make the shapes distinct in
+#: time as well as in space, which is what the residual test sees).
+PATTERNS = ("circle", "triangle", "eight", "arc")
+PATTERN_RATES = {"circle": 1.0, "triangle": 0.7, "eight": 1.3, "arc": 0.85}
+
+
+class UserPhase(enum.StrEnum):
+    """Where a user is in the interaction."""
+
+    IDLE = "idle"
+    READY = "ready"
+    SELECTING = "selecting"
+    LOCALIZING = "localizing"
+    FOLLOWING = "following"
+    PAUSED = "paused"
+    COUNTDOWN = "countdown"
+    LANDING = "landing"
+
+
+class RobotMode(enum.StrEnum):
+    """What the engine is doing with a robot (also its LED state)."""
+
+    LANDED = "landed"
+    TAKING_OFF = "taking_off"
+    AUTONOMOUS = "autonomous"
+    LOCALIZING = "localizing"
+    FOLLOWING = "following"
+    PAUSED = "paused"
+    COUNTDOWN = "countdown"
+    APPROACH = "approach"
+    LANDING = "landing"
+    HOLD = "hold"
+    EMERGENCY = "emergency"
+    LOST = "lost"
+
+
+AIRBORNE = {
+    RobotMode.AUTONOMOUS,
+    RobotMode.LOCALIZING,
+    RobotMode.FOLLOWING,
+    RobotMode.PAUSED,
+    RobotMode.COUNTDOWN,
+    RobotMode.APPROACH,
+    RobotMode.HOLD,
+}
+
+#: Robots hovering on their own that a user may select, localize or engage.
+SELECTABLE = {RobotMode.AUTONOMOUS, RobotMode.HOLD}
+
+
+# --------------------------------------------------------------------------- frames
+
+
+def to_h(frame: Frame, p_r: np.ndarray) -> np.ndarray:
+    """Robot-frame point -> user frame: p_H = Rz(yaw) p_R + t."""
+    x, y, z, yaw = frame
+    return rot_z(yaw) @ np.asarray(p_r, dtype=float) + np.array([x, y, z])
+
+
+def to_r(frame: Frame, p_h: np.ndarray) -> np.ndarray:
+    """User-frame point -> robot frame: p_R = Rz(-yaw) (p_H - t)."""
+    x, y, z, yaw = frame
+    return rot_z(-yaw) @ (np.asarray(p_h, dtype=float) - np.array([x, y, z]))
+
+
+# --------------------------------------------------------------------------- patterns
+
+
+def _polygon(vertices: np.ndarray, s: float) -> np.ndarray:
+    n = len(vertices)
+    u = (s % 1.0) * n
+    i = int(u) % n
+    f = u - int(u)
+    return vertices[i] * (1.0 - f) + vertices[(i + 1) % n] * f
+
+
+def pattern_offset(shape: str, s: float, radius: float) -> np.ndarray:
+    """Offset (m) of a closed localization pattern at phase `s` (cycles), zero at s=0.
+
+    Shapes are distinct so the localizer can tell robots apart by residual
+    (ch. 5.2): a circle, a triangle and a figure eight in the horizontal plane
+    with a gentle vertical wave for elevation diversity, and an arc: a small
+    circle in the vertical plane.
+    """
+    a = 2.0 * math.pi * s
+    if shape == "arc":
+        return np.array([0.0, math.sin(a), 1.0 - math.cos(a)]) * 0.6 * radius
+    if shape == "circle":
+        p = np.array([math.cos(a) - 1.0, math.sin(a), 0.0]) * radius
+    elif shape == "eight":
+        p = np.array([math.sin(a), math.sin(a) * math.cos(a), 0.0]) * radius
+    elif shape == "triangle":
+        angles = [2.0 * math.pi * k / 3 for k in range(3)]
+        verts = np.array([[math.cos(b) - 1.0, math.sin(b), 0.0] for b in angles]) * radius
+        p = _polygon(verts, s)
+    else:
+        raise ValueError(f"unknown pattern shape {shape!r} (known: {', '.join(PATTERNS)})")
+    p[2] = 0.1 * radius * math.sin(2.0 * a)
+    return p
+
+
+# --------------------------------------------------------------------------- records
+
+
+@dataclass
+class Effects:
+    """Collects the actions and events a step produces."""
+
+    actions: list[Action] = field(default_factory=list)
+    events: list[tuple[float, str, dict]] = field(default_factory=list)
+
+    def act(self, action: Action) -> None:
+        """Queue a device action."""
+        self.actions.append(action)
+
+    def event(self, t: float, kind: str, **data: object) -> None:
+        """Record an event (and nothing else)."""
+        self.events.append((t, kind, dict(data)))
+
+
+@dataclass
+class RobotTrack:
+    """Everything the engine knows about one robot."""
+
+    spec: RobotSpec
+    limits: SafetyLimits
+    pose: Pose | None = None
+    flight: FlightState = FlightState.UNKNOWN
+    link: LinkStatus | None = None
+    battery: Battery | None = None
+    mode: RobotMode = RobotMode.LANDED
+    owner: str | None = None
+    frames: dict[str, Frame] = field(default_factory=dict)
+    pattern: str | None = None
+    pattern_start: np.ndarray | None = None
+    pattern_t0: float = 0.0
+    landing_spot_h: np.ndarray | None = None
+    approach_t0: float = 0.0
+    mode_t0: float = 0.0
+    last_user: str | None = None
+    led: object = None
+    filter: SafetyFilter = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.filter = SafetyFilter(self.limits)
+
+    @property
+    def name(self) -> str:
+        """The robot's configured name."""
+        return self.spec.name
+
+    def position_r(self) -> np.ndarray | None:
+        """Latest position in its own frame, or None before the first pose."""
+        return None if self.pose is None else np.asarray(self.pose.position, dtype=float)
+
+    def position_h(self, user: str) -> np.ndarray | None:
+        """Latest position in `user`'s frame, or None if unknown."""
+        frame = self.frames.get(user)
+        p = self.position_r()
+        if frame is None or p is None:
+            return None
+        return to_h(frame, p)
+
+    def link_ok(self) -> bool:
+        """False when the link is known to be down."""
+        return self.link is None or self.link.state in (LinkState.CONNECTED, LinkState.CONNECTING)
+
+
+@dataclass
+class UserTrack:
+    """Everything the engine knows about one user."""
+
+    spec: UserSpec
+    model: PointingModel
+    sample: Sample | None = None
+    ray: Ray | None = None
+    link: LinkStatus | None = None
+    battery: Battery | None = None
+    phase: UserPhase = UserPhase.IDLE
+    robot: str | None = None
+    buttons: set[int] = field(default_factory=set)
+    switcher: WorkspaceSwitcher | None = None
+    target_h: np.ndarray | None = None
+    still: StillnessDetector | None = None
+    land_still: StillnessDetector | None = None
+    countdown: Countdown | None = None
+    localizer: MultiLocalizer | None = None
+    loc_t0: float = 0.0
+    loc_checked: float = 0.0
+    loc_report: dict[str, dict] = field(default_factory=dict)
+    loc_poses: dict[str, deque] = field(default_factory=dict)
+    follow_height: float = 1.0
+    engaged_t: float = 0.0
+    stale: bool = True
+    led: object = None
+    pending_presses: list[tuple[float, int]] = field(default_factory=list)
+    pending_releases: list[tuple[float, int]] = field(default_factory=list)
+
+    @property
+    def name(self) -> str:
+        """The user's configured name."""
+        return self.spec.name
+
+    def detach(self) -> None:
+        """Forget the engaged robot and everything tied to it."""
+        self.robot = None
+        self.switcher = None
+        self.countdown = None
+        self.target_h = None
+
+
+# --------------------------------------------------------------------------- the machine
+
+
+class Interaction:
+    """All users and robots of one engine, and the flows between them."""
+
+    def __init__(self, config: EngineConfig) -> None:
+        self.config = config
+        self.ic: InteractionConfig = config.interaction
+        s = config.safety
+        limits = SafetyLimits(s.geofence_min, s.geofence_max, s.keep_out_radius, s.max_speed)
+        self.robots: dict[str, RobotTrack] = {}
+        for i, spec in enumerate(config.robots):
+            track = RobotTrack(spec, limits)
+            track.pattern = PATTERNS[i % len(PATTERNS)]
+            if spec.frame is not None:
+                for u in config.users:
+                    track.frames[u.name] = tuple(float(v) for v in spec.frame)
+            self.robots[spec.name] = track
+        self.users: dict[str, UserTrack] = {}
+        for spec in config.users:
+            model = PointingModel(spec.body, spec.mount, spec.model)
+            self.users[spec.name] = UserTrack(spec, model)
+
+    # ------------------------------------------------------------------ inputs
+
+    def on_sample(self, user: str, sample: Sample) -> None:
+        """Store the latest orientation and its ray."""
+        u = self.users[user]
+        try:
+            u.ray = u.model.ray(sample.q)
+        except ValueError as exc:
+            log.warning("user %s: dropping bad sample: %s", user, exc)
+            return
+        u.sample = sample
+
+    def on_button(self, user: str, pressed: bool, button: int, t: float) -> None:
+        """Queue a press or release; handled in order at the next step."""
+        u = self.users[user]
+        if pressed:
+            u.pending_presses.append((t, button))
+        else:
+            u.pending_releases.append((t, button))
+
+    # ------------------------------------------------------------------ helpers
+
+    def available(self, user: str) -> list[RobotTrack]:
+        """Robots `user` may take: not owned by someone else, link not down."""
+        return [r for r in self.robots.values() if r.owner in (None, user) and r.link_ok()]
+
+    def set_mode(self, fx: Effects, r: RobotTrack, mode: RobotMode, t: float) -> None:
+        """Change a robot's mode and show it on its LED."""
+        if r.mode != mode:
+            log.info("robot %s: %s -> %s", r.name, r.mode, mode)
+            fx.event(t, "robot_state", robot=r.name, state=str(mode), previous=str(r.mode))
+            r.mode = mode
+            r.mode_t0 = t
+        led = feedback.robot_led(str(mode))
+        if led != r.led:
+            r.led = led
+            fx.act(RobotLed(r.name, led))
+
+    def set_phase(self, fx: Effects, u: UserTrack, phase: UserPhase, t: float) -> None:
+        """Change a user's phase and show it on the wearable's LED."""
+        if u.phase != phase:
+            log.info("user %s: %s -> %s", u.name, u.phase, phase)
+            fx.event(t, "user_state", user=u.name, state=str(phase), previous=str(u.phase))
+            u.phase = phase
+        led = feedback.user_led(str(phase))
+        if led != u.led:
+            u.led = led
+            fx.act(UserLed(u.name, led))
+
+    def buzz(self, fx: Effects, u: UserTrack, kind: str, t: float, **data: object) -> None:
+        """Record event `kind` and play its haptic pattern, if it has one."""
+        fx.event(t, kind, user=u.name, **data)
+        haptic = feedback.haptic_for(kind)
+        if haptic is not None:
+            fx.act(Vibrate(u.name, haptic))
+
+    def hover(
+        self, fx: Effects, r: RobotTrack, t: float, mode: RobotMode = RobotMode.AUTONOMOUS
+    ) -> None:
+        """Stop whatever the robot does and hold position."""
+        if r.mode in AIRBORNE or r.mode == RobotMode.TAKING_OFF:
+            fx.act(Hover(r.name))
+        r.filter.reset()
+        self.set_mode(fx, r, mode, t)
+
+    # ------------------------------------------------------------------ flows
+
+    def takeoff(self, fx: Effects, r: RobotTrack, t: float) -> None:
+        """Ask a landed robot to take off."""
+        fx.act(Takeoff(r.name, r.spec.takeoff_height))
+        self.set_mode(fx, r, RobotMode.TAKING_OFF, t)
+
+    def start_interaction(self, fx: Effects, u: UserTrack, t: float) -> None:
+        """Begin selecting (frames known) or localization from motion (frames unknown)."""
+        flying = [r for r in self.available(u.name) if r.mode in SELECTABLE]
+        if not flying:
+            self.buzz(fx, u, "refused", t, reason="no robot is hovering and available")
+            return
+        if all(u.name in r.frames for r in flying):
+            u.still = StillnessDetector(self.ic.engage_hold_s, self.ic.still_threshold_deg)
+            self.set_phase(fx, u, UserPhase.SELECTING, t)
+            fx.event(t, "selecting", user=u.name, robots=[r.name for r in flying])
+            return
+        self.start_localization(fx, u, flying, t)
+
+    def start_localization(
+        self, fx: Effects, u: UserTrack, robots: list[RobotTrack], t: float
+    ) -> None:
+        """Every robot in `robots` flies its own pattern; collect rays and poses."""
+        ic = self.ic
+        u.localizer = MultiLocalizer(
+            separation=ic.loc_separation,
+            window=ic.loc_window_s,
+            residual_threshold=math.radians(ic.loc_residual_deg),
+            uncertainty_bound=ic.loc_uncertainty_m,
+            min_duration=ic.loc_min_duration_s,
+        )
+        u.loc_report = {}
+        u.loc_poses = {}
+        u.loc_t0 = t
+        u.loc_checked = t
+        for r in robots:
+            p = r.position_r()
+            if p is None:
+                continue
+            r.pattern_start = p.copy()
+            r.pattern_t0 = t
+            r.owner = u.name
+            u.localizer.add_robot(r.name)
+            self.set_mode(fx, r, RobotMode.LOCALIZING, t)
+        if not u.localizer.names:
+            u.localizer = None
+            self.buzz(fx, u, "refused", t, reason="no robot pose yet")
+            return
+        self.set_phase(fx, u, UserPhase.LOCALIZING, t)
+        self.buzz(fx, u, "localizing", t, robots=sorted(u.localizer.names))
+
+    def end_localization(
+        self, fx: Effects, u: UserTrack, t: float, keep: str | None = None
+    ) -> None:
+        """Send every pattern robot except `keep` back to its start pose and hover."""
+        names = [] if u.localizer is None else u.localizer.names
+        for name in names:
+            r = self.robots[name]
+            if name == keep:
+                continue
+            if r.pattern_start is not None and r.mode == RobotMode.LOCALIZING:
+                fx.act(SendSetpoint(name, Setpoint(t, tuple(float(v) for v in r.pattern_start))))
+            r.owner = None
+            self.set_mode(fx, r, RobotMode.AUTONOMOUS, t)
+        u.localizer = None
+
+    def engage(self, fx: Effects, u: UserTrack, r: RobotTrack, t: float, how: str) -> bool:
+        """Attach `r` to `u`: vibrate, jump, primary workspace anchored at the robot.
+
+        Returns False (after a refusal buzz) if no workspace can pass through the robot.
+        """
+        p_h = r.position_h(u.name)
+        if p_h is None:
+            raise ValueError(f"robot {r.name} has no known frame for user {u.name}")
+        switcher = WorkspaceSwitcher(
+            u.model.body.eyes,
+            primary=self.ic.primary_surface,
+            secondary=self.ic.secondary_surface,
+            unsafe_band_deg=self.ic.unsafe_band_deg,
+        )
+        try:
+            switcher.anchor(p_h)
+        except ValueError as exc:  # e.g. a robot straight above the user: no cylinder
+            self.buzz(fx, u, "refused", t, robot=r.name, reason=str(exc))
+            return False
+        u.robot = r.name
+        r.owner = u.name
+        u.switcher = switcher
+        u.target_h = p_h.copy()
+        u.engaged_t = t
+        u.follow_height = self.ic.ground_follow_height or float(p_h[2])
+        u.land_still = StillnessDetector(self.ic.land_hold_s, self.ic.land_still_threshold_deg)
+        u.countdown = None
+        r.filter.reset(p_h, t)
+        fx.act(Jump(r.name))
+        self.buzz(fx, u, "engaged", t, robot=r.name, how=how, position=p_h.tolist())
+        fx.event(t, "jumped", robot=r.name)
+        following = not self.ic.clutch or self.ic.clutch_button in u.buttons
+        self.set_mode(fx, r, RobotMode.FOLLOWING if following else RobotMode.PAUSED, t)
+        self.set_phase(fx, u, UserPhase.FOLLOWING if following else UserPhase.PAUSED, t)
+        return True
+
+    def release(self, fx: Effects, u: UserTrack, t: float, reason: str = "released") -> None:
+        """Detach the user's robot; it hovers in place on its own again."""
+        if u.phase == UserPhase.LOCALIZING:
+            self.end_localization(fx, u, t)
+        if u.robot is not None:
+            r = self.robots[u.robot]
+            r.owner = None
+            if r.mode in AIRBORNE and r.mode not in (RobotMode.APPROACH,):
+                self.hover(fx, r, t)
+            self.buzz(fx, u, "released", t, robot=r.name, reason=reason)
+        u.detach()
+        self.set_phase(fx, u, UserPhase.READY if self._any_airborne(u.name) else UserPhase.IDLE, t)
+
+    def _any_airborne(self, user: str) -> bool:
+        return any(
+            r.mode in AIRBORNE or r.mode == RobotMode.TAKING_OFF for r in self.available(user)
+        )
+
+    def _disown(
+        self, fx: Effects, r: RobotTrack, t: float, reason: str, notify: bool = True
+    ) -> None:
+        """Take `r` from its user: detach if engaged, drop it from a running localization.
+
+        The user feels a "released" buzz unless `notify` is False (they asked for it).
+        """
+        if r.owner is None:
+            return
+        u = self.users[r.owner]
+        r.owner = None
+        r.last_user = u.name
+        if u.robot == r.name:
+            u.detach()
+            if notify:
+                self.buzz(fx, u, "released", t, robot=r.name, reason=reason)
+            else:
+                fx.event(t, "released", user=u.name, robot=r.name, reason=reason)
+            self.set_phase(
+                fx, u, UserPhase.READY if self._any_airborne(u.name) else UserPhase.IDLE, t
+            )
+        elif u.phase == UserPhase.LOCALIZING and u.localizer is not None:
+            u.localizer.remove_robot(r.name)
+
+    def land_robot(self, fx: Effects, r: RobotTrack, t: float) -> None:
+        """Land a robot where it is now, detaching its user."""
+        by_pointing = r.mode == RobotMode.APPROACH
+        self._disown(fx, r, t, "landing", notify=not by_pointing)
+        fx.act(Land(r.name))
+        self.set_mode(fx, r, RobotMode.LANDING, t)
+
+    def estop(self, fx: Effects, r: RobotTrack, t: float) -> None:
+        """Emergency stop: motors off where supported; detach the user."""
+        self._disown(fx, r, t, "emergency stop")
+        fx.act(EmergencyStop(r.name))
+        fx.event(t, "emergency_stop", robot=r.name)
+        self.set_mode(fx, r, RobotMode.EMERGENCY, t)
+
+    # ------------------------------------------------------------------ buttons
+
+    def _handle_buttons(self, fx: Effects, u: UserTrack, t: float) -> None:
+        presses, u.pending_presses = u.pending_presses, []
+        releases, u.pending_releases = u.pending_releases, []
+        for tb, b in sorted(presses + [(tr, -1 - br) for tr, br in releases]):
+            if b >= 0:
+                u.buttons.add(b)
+                self._press(fx, u, b, tb)
+            else:
+                u.buttons.discard(-1 - b)
+                self._release_button(fx, u, -1 - b, tb)
+
+    def _press(self, fx: Effects, u: UserTrack, button: int, t: float) -> None:
+        ic = self.ic
+        if u.phase in (UserPhase.IDLE, UserPhase.READY) and button == ic.trigger_button:
+            landed = [r for r in self.available(u.name) if r.mode == RobotMode.LANDED]
+            if not self._any_airborne(u.name) and landed:
+                for r in landed:
+                    self.takeoff(fx, r, t)
+                self.set_phase(fx, u, UserPhase.READY, t)
+                return
+            self.start_interaction(fx, u, t)
+            return
+        if u.phase in (UserPhase.SELECTING, UserPhase.LOCALIZING) and button == ic.trigger_button:
+            fx.event(t, "cancelled", user=u.name, phase=str(u.phase))
+            if u.phase == UserPhase.LOCALIZING:
+                self.end_localization(fx, u, t)
+            self.set_phase(fx, u, UserPhase.READY, t)
+            return
+        if u.robot is None:
+            return
+        r = self.robots[u.robot]
+        if ic.clutch and button == ic.clutch_button and u.phase == UserPhase.PAUSED:
+            p_h = r.position_h(u.name)
+            if p_h is not None and u.switcher is not None:
+                u.switcher.anchor(p_h)
+                r.filter.reset(p_h, t)
+            self.set_mode(fx, r, RobotMode.FOLLOWING, t)
+            self.set_phase(fx, u, UserPhase.FOLLOWING, t)
+            fx.event(t, "clutch", user=u.name, robot=r.name, engaged=True)
+        if button == ic.trigger_button and not (
+            ic.clutch and ic.clutch_button == ic.trigger_button
+        ):
+            self._set_trigger(fx, u, r, True, t)
+
+    def _release_button(self, fx: Effects, u: UserTrack, button: int, t: float) -> None:
+        ic = self.ic
+        if u.robot is None:
+            return
+        r = self.robots[u.robot]
+        if button == ic.trigger_button and not (
+            ic.clutch and ic.clutch_button == ic.trigger_button
+        ):
+            self._set_trigger(fx, u, r, False, t)
+        if (
+            ic.clutch
+            and button == ic.clutch_button
+            and u.phase in (UserPhase.FOLLOWING, UserPhase.COUNTDOWN)
+        ):
+            u.countdown = None
+            self.hover(fx, r, t, RobotMode.PAUSED)
+            self.set_phase(fx, u, UserPhase.PAUSED, t)
+            fx.event(t, "clutch", user=u.name, robot=r.name, engaged=False)
+
+    def _set_trigger(
+        self, fx: Effects, u: UserTrack, r: RobotTrack, pressed: bool, t: float
+    ) -> SwitchResult | None:
+        """The dead-man trigger: held = secondary surface, released = primary."""
+        p_h = r.position_h(u.name)
+        if u.switcher is None or p_h is None:
+            return None
+        res = u.switcher.set_trigger(pressed, p_h)
+        if res.accepted:
+            fx.event(t, "workspace", user=u.name, robot=r.name, surface=str(res.kind))
+        else:
+            self.buzz(fx, u, "refused", t, robot=r.name, reason=res.reason, surface=str(res.kind))
+        return res
+
+    def set_workspace(self, fx: Effects, u: UserTrack, surface: str, t: float) -> dict:
+        """Operator request to use `surface` (primary or secondary name)."""
+        if u.robot is None or u.switcher is None:
+            raise ValueError(f"user {u.name} is not engaged with a robot")
+        if surface not in (self.ic.primary_surface, self.ic.secondary_surface):
+            raise ValueError(
+                f"surface must be {self.ic.primary_surface!r} or {self.ic.secondary_surface!r}"
+            )
+        r = self.robots[u.robot]
+        res = self._set_trigger(fx, u, r, surface == self.ic.secondary_surface, t)
+        if res is None:
+            raise ValueError(f"robot {r.name} has no pose yet")
+        return {"accepted": bool(res.accepted), "surface": str(res.kind), "reason": res.reason}
+
+    # ------------------------------------------------------------------ step
+
+    def step(self, t: float) -> Effects:
+        """One tick: robots' flight bookkeeping, then every user's flow."""
+        fx = Effects()
+        for r in self.robots.values():
+            self._robot_bookkeeping(fx, r, t)
+        for u in self.users.values():
+            self._user_step(fx, u, t)
+        for r in self.robots.values():
+            self._robot_motion(fx, r, t)
+        return fx
+
+    def _robot_bookkeeping(self, fx: Effects, r: RobotTrack, t: float) -> None:
+        if not r.link_ok() and r.mode not in (
+            RobotMode.LOST,
+            RobotMode.LANDED,
+            RobotMode.EMERGENCY,
+        ):
+            self._disown(fx, r, t, "robot link lost")
+            self.set_mode(fx, r, RobotMode.LOST, t)
+            return
+        if r.mode == RobotMode.LOST and r.link_ok():
+            flying = r.flight == FlightState.FLYING
+            self.set_mode(fx, r, RobotMode.AUTONOMOUS if flying else RobotMode.LANDED, t)
+        if r.mode == RobotMode.TAKING_OFF:
+            z = None if r.pose is None else r.pose.position[2]
+            high = z is not None and z >= 0.9 * r.spec.takeoff_height
+            if r.flight == FlightState.FLYING or (r.flight == FlightState.UNKNOWN and high):
+                self.set_mode(fx, r, RobotMode.AUTONOMOUS, t)
+                fx.event(t, "airborne", robot=r.name)
+        elif r.mode == RobotMode.LANDING and r.flight in (FlightState.LANDED, FlightState.UNKNOWN):
+            z = None if r.pose is None else r.pose.position[2]
+            if r.flight == FlightState.LANDED or (z is not None and z < 0.05):
+                position = None if z is None else [float(v) for v in r.pose.position]
+                user = self.users.get(r.last_user) if r.last_user else None
+                if user is not None:  # the one who landed it feels it
+                    self.buzz(fx, user, "landed", t, robot=r.name, position=position)
+                else:
+                    fx.event(t, "landed", robot=r.name, position=position)
+                r.last_user = None
+                self.set_mode(fx, r, RobotMode.LANDED, t)
+        elif r.mode in AIRBORNE and r.flight == FlightState.LANDED and t - r.mode_t0 > 1.0:
+            fx.event(t, "landed", robot=r.name, unexpected=True)
+            if r.owner is not None and self.users[r.owner].robot == r.name:
+                self.release(fx, self.users[r.owner], t, reason="robot landed")
+            self.set_mode(fx, r, RobotMode.LANDED, t)
+
+    def is_stale(self, u: UserTrack, t: float) -> bool:
+        """No sample within the stale timeout, or the wearable's link is down."""
+        if u.sample is None or (t - u.sample.t) > self.config.safety.stale_timeout_s:
+            return True
+        return u.link is not None and u.link.state in (LinkState.DISCONNECTED, LinkState.STALE)
+
+    def _user_step(self, fx: Effects, u: UserTrack, t: float) -> None:
+        stale = self.is_stale(u, t)
+        if stale and not u.stale:
+            fx.event(t, "imu_stale", user=u.name)
+        if not stale and u.stale:
+            fx.event(t, "imu_fresh", user=u.name)
+        u.stale = stale
+        self._handle_buttons(fx, u, t)
+        if stale:
+            if u.phase in (UserPhase.FOLLOWING, UserPhase.PAUSED, UserPhase.COUNTDOWN):
+                r = self.robots[u.robot] if u.robot else None
+                if r is not None:
+                    self.hover(fx, r, t, RobotMode.HOLD)
+                    r.owner = None
+                self.buzz(fx, u, "hold", t, robot=None if r is None else r.name)
+                u.detach()
+                self.set_phase(fx, u, UserPhase.READY, t)
+            elif u.phase in (UserPhase.SELECTING, UserPhase.LOCALIZING):
+                if u.phase == UserPhase.LOCALIZING:
+                    self.end_localization(fx, u, t)
+                fx.event(t, "cancelled", user=u.name, reason="imu stale")
+                self.set_phase(fx, u, UserPhase.READY, t)
+            return
+        if u.phase == UserPhase.SELECTING:
+            self._selecting(fx, u, t)
+        elif u.phase == UserPhase.LOCALIZING:
+            self._localizing(fx, u, t)
+        elif u.phase in (UserPhase.FOLLOWING, UserPhase.COUNTDOWN):
+            self._following(fx, u, t)
+        elif u.phase == UserPhase.READY and not self._any_airborne(u.name):
+            self.set_phase(fx, u, UserPhase.IDLE, t)
+        elif u.phase == UserPhase.LANDING:
+            r = self.robots.get(u.robot) if u.robot else None
+            if r is None or r.mode == RobotMode.LANDED:
+                u.robot = None
+                self.set_phase(
+                    fx, u, UserPhase.IDLE if not self._any_airborne(u.name) else UserPhase.READY, t
+                )
+
+    def _selecting(self, fx: Effects, u: UserTrack, t: float) -> None:
+        assert u.ray is not None and u.still is not None
+        u.still.update(t, u.ray.direction)
+        still = u.still.is_still
+        best, best_angle = None, math.inf
+        for r in self.available(u.name):
+            if r.mode not in SELECTABLE:
+                continue
+            p_h = r.position_h(u.name)
+            if p_h is None:
+                continue
+            ang = math.degrees(angle_between(u.ray.direction, p_h - u.ray.origin))
+            if ang < best_angle:
+                best, best_angle = r, ang
+        if best is not None and still and best_angle <= self.ic.engage_cone_deg:
+            self.engage(fx, u, best, t, how="point")
+
+    def _localizing(self, fx: Effects, u: UserTrack, t: float) -> None:
+        assert u.ray is not None
+        if u.localizer is None or not u.localizer.names:
+            self.set_phase(fx, u, UserPhase.READY, t)
+            return
+        u.localizer.add_ray(t, u.ray.origin, u.ray.direction)
+        # Poses are released `loc_ray_delay_s` late and stamped so, which pairs each
+        # ray with the robot position the (lagging) arm actually shows.
+        delay = self.ic.loc_ray_delay_s
+        for name, buf in u.loc_poses.items():
+            while buf and buf[0][0] + delay <= t + 1e-9:
+                tp, pos = buf.popleft()
+                if name in u.localizer.names:
+                    u.localizer.add_pose(name, tp + delay, pos)
+        elapsed = t - u.loc_t0
+        if elapsed >= self.ic.loc_max_duration_s:
+            self.end_localization(fx, u, t)
+            self.buzz(fx, u, "refused", t, reason="localization did not converge")
+            self.set_phase(fx, u, UserPhase.READY, t)
+            return
+        if elapsed < self.ic.loc_min_duration_s or t - u.loc_checked < self.ic.loc_check_period_s:
+            return
+        u.loc_checked = t
+        ident = u.localizer.estimate(t)
+        u.loc_report = {
+            name: {
+                "residual_deg": math.degrees(est.residual),
+                "estimate": [float(v) for v in est.params],
+                "uncertainty": float(est.uncertainty) if math.isfinite(est.uncertainty) else None,
+                "good_enough": u.localizer.localizer(name).is_good_enough(est),
+            }
+            for name, est in ident.ranking
+        }
+        if ident.chosen is None:
+            return
+        best = dict(ident.ranking)[ident.chosen]
+        r = self.robots[ident.chosen]
+        frame = tuple(float(v) for v in best.params)
+        r.frames[u.name] = frame
+        others = {n: math.degrees(e.residual) for n, e in ident.ranking if n != ident.chosen}
+        self.end_localization(fx, u, t, keep=ident.chosen)
+        fx.event(
+            t,
+            "identified",
+            user=u.name,
+            robot=r.name,
+            frame=list(frame),
+            residual_deg=math.degrees(best.residual),
+            others=others,
+            duration_s=elapsed,
+        )
+        self.set_mode(fx, r, RobotMode.AUTONOMOUS, t)
+        self.engage(fx, u, r, t, how="localized")
+
+    def _following(self, fx: Effects, u: UserTrack, t: float) -> None:
+        assert u.ray is not None and u.robot is not None
+        r = self.robots[u.robot]
+        tgt = self._pointed_target(u, r)
+        if tgt is not None:
+            u.target_h = tgt
+        ic = self.ic
+        if u.phase == UserPhase.FOLLOWING:
+            assert u.land_still is not None
+            if t - u.engaged_t < ic.land_after_engage_s:
+                u.land_still.reset()
+                return
+            low = ic.land_max_height is None or (
+                u.target_h is not None and u.target_h[2] <= ic.land_max_height
+            )
+            p_h = r.position_h(u.name)
+            goal = None if u.target_h is None else project_safe(u.target_h, r.limits)
+            settled = (
+                p_h is not None
+                and goal is not None
+                and math.hypot(p_h[0] - goal[0], p_h[1] - goal[1]) <= ic.land_settle_m
+            )
+            if not (low and settled):
+                u.land_still.reset()
+                return
+            if ic.land_by_pointing and u.land_still.update(t, u.ray.direction):
+                u.countdown = Countdown(
+                    ic.countdown_ticks, ic.countdown_period_s, ic.countdown_cancel_deg
+                )
+                u.countdown.start(t, u.ray.direction)
+                self.set_phase(fx, u, UserPhase.COUNTDOWN, t)
+                self.set_mode(fx, r, RobotMode.COUNTDOWN, t)
+                fx.event(t, "landing_countdown", user=u.name, robot=r.name)
+            return
+        assert u.countdown is not None
+        for ev in u.countdown.update(t, u.ray.direction):
+            kind = ev.kind
+            if kind == "tick":
+                self.buzz(fx, u, "landing_tick", t, robot=r.name, tick=int(ev.n))
+            elif kind == "cancelled":
+                self.buzz(fx, u, "landing_cancelled", t, robot=r.name)
+                u.countdown = None
+                u.land_still.reset()
+                self.set_phase(fx, u, UserPhase.FOLLOWING, t)
+                self.set_mode(fx, r, RobotMode.FOLLOWING, t)
+                return
+            elif kind == "done":
+                # Never a spot the robot may not fly above (keep-out, geofence).
+                above = project_safe(u.target_h, r.limits)
+                spot = np.array([above[0], above[1], 0.0])
+                r.landing_spot_h = spot
+                r.approach_t0 = t
+                fx.event(t, "landing", user=u.name, robot=r.name, spot=spot.tolist())
+                u.countdown = None
+                self.set_phase(fx, u, UserPhase.LANDING, t)
+                self.set_mode(fx, r, RobotMode.APPROACH, t)
+                return
+
+    def _pointed_target(self, u: UserTrack, r: RobotTrack) -> np.ndarray | None:
+        """The pointed location in {H}: on the workspace surface, or above the floor spot."""
+        assert u.ray is not None
+        if self.ic.follow_mode == "ground":
+            d = u.ray.direction
+            if d[2] >= -1e-3:
+                return None
+            s = -u.ray.origin[2] / d[2]
+            spot = u.ray.origin + s * d
+            return np.array([spot[0], spot[1], u.follow_height])
+        assert u.switcher is not None
+        tgt = u.switcher.target(u.ray)
+        return None if tgt is None else np.asarray(tgt, dtype=float)
+
+    # ------------------------------------------------------------------ robot motion
+
+    def _send(self, fx: Effects, r: RobotTrack, user: str, target_h: np.ndarray, t: float) -> None:
+        frame = r.frames[user]
+        safe_h = r.filter.apply(t, target_h, r.position_h(user))
+        p_r = to_r(frame, safe_h)
+        yaw = None
+        fx.act(
+            SendSetpoint(
+                r.name,
+                Setpoint(
+                    t, (float(p_r[0]), float(p_r[1]), float(p_r[2])), yaw, extra={"user": user}
+                ),
+            )
+        )
+
+    def _robot_motion(self, fx: Effects, r: RobotTrack, t: float) -> None:
+        if r.mode == RobotMode.LOCALIZING and r.pattern_start is not None and r.pattern:
+            s = (t - r.pattern_t0) / (self.ic.pattern_period_s * PATTERN_RATES[r.pattern])
+            p = r.pattern_start + pattern_offset(r.pattern, s, self.ic.pattern_radius)
+            fx.act(SendSetpoint(r.name, Setpoint(t, (float(p[0]), float(p[1]), float(p[2])))))
+        elif r.mode in (RobotMode.FOLLOWING, RobotMode.COUNTDOWN) and r.owner is not None:
+            u = self.users[r.owner]
+            if u.target_h is not None:
+                self._send(fx, r, u.name, u.target_h, t)
+        elif r.mode == RobotMode.APPROACH and r.landing_spot_h is not None:
+            user = r.owner
+            p_h = r.position_h(user) if user else None
+            if user is None or p_h is None:
+                self.land_robot(fx, r, t)
+                return
+            above = np.array([r.landing_spot_h[0], r.landing_spot_h[1], p_h[2]])
+            self._send(fx, r, user, above, t)
+            prev = r.filter.previous
+            horiz = math.hypot(p_h[0] - above[0], p_h[1] - above[1])
+            settled = prev is not None and math.hypot(prev[0] - above[0], prev[1] - above[1]) < 1e-3
+            if (
+                settled and horiz <= self.ic.land_approach_tol
+            ) or t - r.approach_t0 > self.ic.land_approach_timeout_s:
+                fx.event(t, "land_above", robot=r.name, error=float(horiz))
+                self.land_robot(fx, r, t)

@@ -1,0 +1,402 @@
+"""`pointd sim`: run a scenario in simulated time and report the thesis's metrics.
+
+By default a plain loop steps the simulated person, robots and engine at 50 Hz
+as fast as the machine allows (no asyncio); `realtime` paces the same loop at
+wall-clock rate for demos. `--config FILE` instead runs the configured devices
+(emulated or real robots) under the runtime's async Supervisor, with the
+simulated person as the only input, through the same scenario script.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import sys
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from pointd.engine import Engine, EngineConfig, Event
+from pointd.interaction import to_h
+from pointd.sim import scenarios
+from pointd.sim.person import SimPerson
+from pointd.sim.scenarios import PARTICIPANTS, Scenario, World, WorldBase
+
+log = logging.getLogger(__name__)
+
+
+def _finalize(
+    scenario: Scenario, world: World, participant: scenarios.Participant, wall: float
+) -> dict:
+    result = participant.result()
+    return {
+        "scenario": scenario.name,
+        "description": scenario.description,
+        "completed": participant.done and participant.failed is None,
+        "failure": participant.failed,
+        "sim_time_s": round(world.elapsed(), 3),
+        "wall_time_s": round(wall, 3),
+        "ticks": world.k,
+        "events": len(world.events),
+        **result,
+    }
+
+
+def run_scenario(
+    name: str,
+    seed: int = 0,
+    progress: Callable[[str], None] | None = None,
+    *,
+    realtime: bool = False,
+    scenario: Scenario | None = None,
+    on_step: Callable[[World], None] | None = None,
+    record: str | None = None,
+) -> dict:
+    """Run scenario `name` (or the given `scenario` object) and return its metrics dict.
+
+    `on_step(world)` is called after every tick (tests use it to inject faults).
+    `record` writes the session to that MCAP file (pointd.recorder.SimRecorder).
+    Ends when the participant is done or the scenario's time limit passes.
+    """
+    sc = scenario if scenario is not None else scenarios.get(name)
+    rec = None
+    if record is not None:  # recording (h10): tap the world's engine, add ground truth
+        from pointd.recorder import SimRecorder
+
+        rec = SimRecorder(record, sc, seed)
+        progress = rec.tap_progress(progress)
+    world = World(sc, seed=seed, progress=progress)
+    if rec is not None:
+        rec.attach(world)
+    participant = PARTICIPANTS[sc.name](world)
+    wall0 = time.perf_counter()
+    world.say(f"scenario {sc.name}: {sc.description} (seed {seed})")
+    while not participant.done and world.t < sc.time_limit_s:
+        world.step()
+        if rec is not None:
+            rec.after_step()
+        participant.update()
+        if on_step is not None:
+            on_step(world)
+        if realtime:
+            ahead = world.t - (time.perf_counter() - wall0)
+            if ahead > 0:
+                time.sleep(ahead)
+    if not participant.done:
+        world.say(f"time limit of {sc.time_limit_s:.0f} s reached")
+    res = _finalize(sc, world, participant, time.perf_counter() - wall0)
+    if rec is not None:
+        rec.finish(res)
+    return res
+
+
+def _fmt(v: object, unit: str = "") -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.2f}{unit}"
+    return f"{v}{unit}"
+
+
+def format_report(res: dict) -> str:
+    """Human-readable summary of a metrics dict."""
+    lines = [f"scenario {res['scenario']}: {'completed' if res['completed'] else 'NOT completed'}"]
+    if res.get("failure"):
+        lines.append(f"  failure: {res['failure']}")
+    lines.append(
+        f"  simulated {res['sim_time_s']:.1f} s in {res['wall_time_s']:.2f} s wall "
+        f"({res['ticks']} ticks)"
+    )
+    if "targets_cleared" in res:
+        lines.append(f"  targets cleared: {res['targets_cleared']}/{res['targets_total']}")
+    if "landings" in res:
+        lines.append(f"  landings: {res['landings']}/{res['landings_total']}")
+    segs = res.get("segments") or []
+    if segs:
+        lines.append("  segment  from->to  time to target  length  straight  relative")
+        for s in segs:
+            lines.append(
+                f"  {s['index']:>7}  {s['start']:>4}->{s['end']:<4} {_fmt(s['time_to_target'], ' s'):>14}"
+                f"  {_fmt(s['path_length'], ' m'):>6}  {_fmt(s['straight'], ' m'):>8}"
+                f"  {_fmt(s['relative_length']):>8}"
+            )
+            if s.get("landing"):
+                le = s["landing"]
+                lines.append(
+                    f"           landing error {le['error']:.2f} m: radial {le['radial']:+.2f} m, "
+                    f"tangential {le['tangential']:+.2f} m"
+                )
+    summ = res.get("summary") or {}
+    for key, label in (
+        ("time_to_target_s", "time to target [s]"),
+        ("relative_length", "relative length"),
+        ("landing_error_m", "landing error [m]"),
+        ("landing_radial_abs_m", "  radial |.| [m]"),
+        ("landing_tangential_abs_m", "  tangential |.| [m]"),
+    ):
+        if key in summ and summ[key]["n"]:
+            s = summ[key]
+            lines.append(f"  {label:<22} median {s['median']:.2f}  mean {s['mean']:.2f}")
+    if res.get("landing"):
+        le = res["landing"]
+        lines.append(
+            f"  final landing error {le['error']:.2f} m "
+            f"(radial {le['radial']:+.2f}, tangential {le['tangential']:+.2f})"
+        )
+    if "identified" in res:
+        lines.append(
+            f"  followed {res['followed']}, identified {res['identified']} "
+            f"({'correct' if res['correct'] else 'WRONG'})"
+        )
+        for key, label in (
+            ("time_to_identify_s", "time to identify [s]"),
+            ("residual_deg", "residual [deg]"),
+            ("head_error_m", "head position error [m]"),
+            ("steering_error_m", "steering error [m]"),
+        ):
+            if key in res:
+                lines.append(f"  {label:<26} {_fmt(res[key])}")
+    return "\n".join(lines)
+
+
+def _passed(res: dict) -> bool:
+    if not res["completed"]:
+        return False
+    if "targets_cleared" in res:
+        return res["targets_cleared"] == res["targets_total"]
+    if "landings" in res:
+        return res["landings"] == res["landings_total"]
+    if "identified" in res:
+        return bool(res["correct"])
+    return True
+
+
+def run_cli(
+    scenario: str = "study3d",
+    json_out: bool = False,
+    realtime: bool = False,
+    config_path: str | None = None,
+    seed: int = 0,
+    record: str | None = None,
+) -> int:
+    """Entry point of `pointd sim`; returns the exit code (0 = scenario passed).
+
+    Progress lines go to stderr when printing JSON (stdout stays machine-readable),
+    to stdout otherwise. Exit 2 for a bad scenario name or config, 1 if the
+    scenario did not complete.
+    """
+    out = sys.stderr if json_out else sys.stdout
+
+    def progress(line: str) -> None:
+        print(line, file=out, flush=True)
+
+    if scenario not in scenarios.SCENARIOS:
+        print(
+            f"pointd sim: unknown scenario {scenario!r} (known: {', '.join(scenarios.SCENARIOS)})",
+            file=sys.stderr,
+        )
+        return 2
+    if record is not None and Path(record).exists():
+        print(f"pointd sim: {record} exists; not overwriting it", file=sys.stderr)
+        return 2
+    if config_path is not None:
+        try:
+            res = run_with_config(
+                scenario, config_path, seed, progress, realtime=realtime, record=record
+            )
+        except (ValueError, OSError) as exc:
+            print(f"pointd sim: {exc}", file=sys.stderr)
+            return 2
+    else:
+        res = run_scenario(scenario, seed=seed, progress=progress, realtime=realtime, record=record)
+    if json_out:
+        print(json.dumps(res, indent=2, default=str))
+    else:
+        print(format_report(res))
+    return 0 if _passed(res) else 1
+
+
+class _Seen:
+    """A robot as the simulated person perceives it: position history and velocity."""
+
+    def __init__(self) -> None:
+        self.history: deque[tuple[float, np.ndarray]] = deque(maxlen=6)
+
+    def add(self, t: float, p: np.ndarray | None) -> None:
+        if p is not None:
+            self.history.append((t, np.asarray(p, dtype=float)))
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """Finite-difference velocity over the short history (zero if unknown)."""
+        if len(self.history) < 2 or self.history[-1][0] <= self.history[0][0]:
+            return np.zeros(3)
+        (t0, p0), (t1, p1) = self.history[0], self.history[-1]
+        return (p1 - p0) / (t1 - t0)
+
+
+class LiveWorld(WorldBase):
+    """The participant's view of a Supervisor run on configured devices.
+
+    The person sees a robot at its true position when the device is simulated
+    (it knows it), else at the reported pose mapped with the configured T_hr;
+    with neither the robot is invisible to them.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        user: str,
+        engine: Engine,
+        person: SimPerson,
+        devices: dict[str, object],
+        clock: Callable[[], float],
+        progress: Callable[[str], None] | None,
+    ) -> None:
+        super().__init__(scenario, user, progress)
+        self.engine = engine
+        self.person = person
+        self.devices = devices
+        self.clock = clock
+        self.robots = {name: _Seen() for name in devices}
+        self.t0 = clock()
+
+    @property
+    def t(self) -> float:
+        """The runtime's clock (time.monotonic): the person and engine share it."""
+        return self.clock()
+
+    def robot_h(self, name: str) -> np.ndarray | None:
+        """Where the person sees robot `name` (see class docstring)."""
+        model = getattr(self.devices.get(name), "robot", None)
+        if model is not None and hasattr(model, "true_position_h"):
+            return np.asarray(model.true_position_h, dtype=float)
+        track = self.engine.core.robots[name]
+        spec_frame = track.spec.frame
+        p = track.position_r()
+        if spec_frame is None or p is None:
+            return None
+        return to_h(tuple(spec_frame), p)
+
+    def on_tick(self, events: list[Event]) -> None:
+        """Called once per runtime tick with that tick's events."""
+        for name, seen in self.robots.items():
+            seen.add(self.t, self.robot_h(name))
+        self.record(events)
+
+
+class _EventTap:
+    """A Supervisor observer that hands each tick's events to the live world."""
+
+    def __init__(self) -> None:
+        self.pending: list[Event] = []
+
+    def on_input(self, t: float, kind: str, name: str, obj: object) -> None:
+        """Raw inputs are not needed here."""
+
+    def on_tick(self, t: float, snapshot: Callable[[], dict], actions: list) -> None:
+        """Nothing to do per tick; events arrive in `on_events`."""
+
+    def on_events(self, events: list[Event]) -> None:
+        """Collect this tick's events."""
+        self.pending.extend(events)
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+def _map_scenario(sc: Scenario, robot_names: tuple[str, ...]) -> Scenario:
+    """The scenario with its robots renamed, in order, to the configured ones."""
+    if len(robot_names) < len(sc.robots):
+        raise ValueError(
+            f"scenario {sc.name} needs {len(sc.robots)} robot(s); the config has {len(robot_names)}"
+        )
+    names = dict(zip((r.name for r in sc.robots), robot_names, strict=False))
+    robots = tuple(replace(r, name=names[r.name]) for r in sc.robots)
+    follow = names.get(sc.follow) if sc.follow else None
+    return scenarios.with_overrides(sc, robots=robots, follow=follow)
+
+
+def run_with_config(
+    scenario: str,
+    config_path: str,
+    seed: int,
+    progress: Callable[[str], None],
+    *,
+    realtime: bool = True,
+    time_limit_s: float | None = None,
+    record: str | None = None,
+) -> dict:
+    """Run the scenario's participant against the configured robots, under the Supervisor.
+
+    The configured devices replace the simulated robots; the first configured user
+    becomes the simulated participant (its IMU is the `SimPerson`, whatever the
+    config says). The engine uses the config's users, robots, safety and tick rate
+    with the scenario's interaction settings. Always wall-clock paced;
+    `time_limit_s` overrides the scenario's limit.
+    """
+    from pointd.config import load_config
+    from pointd.daemon import Supervisor
+    from pointd.sim.devices import SimImu
+
+    config = load_config(config_path)
+    if not config.user_names or not config.robot_names:
+        raise ValueError(f"{config_path}: needs at least one [[users]] and one [[robots]] table")
+    sc = _map_scenario(scenarios.get(scenario), config.robot_names)
+    if time_limit_s is not None:
+        sc = scenarios.with_overrides(sc, time_limit_s=time_limit_s)
+    user = config.user_names[0]
+    ec = config.engine
+    engine = Engine(
+        EngineConfig(
+            ec.users, ec.robots, ec.safety, sc.interaction, tick_hz=ec.tick_hz, on_stop=ec.on_stop
+        )
+    )
+    person = SimPerson(sc.true_body, seed=np.random.default_rng(seed), **sc.person)
+    tap = _EventTap()
+    holder: dict[str, LiveWorld] = {}
+
+    def seen() -> np.ndarray | None:
+        w = holder.get("world")
+        return None if w is None or w.watch is None else w.robot_h(w.watch)
+
+    imu = SimImu(user, person, ec.tick_hz, robot_position=seen)
+    observers: list = [tap]
+    rec = None
+    if record is not None:  # recording (h10)
+        from pointd.recorder import Recorder
+
+        meta = {"kind": "sim-config", "scenario": sc.name, "seed": seed, "source": config_path}
+        rec = Recorder(record, engine_config=engine.config, metadata=meta, hold_open=True)
+        rec.scene.set_markers({t.name: t.position for t in sc.targets})
+        observers.append(rec)
+    sup = Supervisor(config, imus={user: imu}, engine=engine, observers=observers)
+    world = LiveWorld(sc, user, engine, person, sup.robots, sup.clock, progress)
+    holder["world"] = world
+    participant = PARTICIPANTS[sc.name](world)
+    stop = asyncio.Event()
+    wall0 = time.perf_counter()
+
+    def on_tick(t: float, _engine: Engine) -> None:
+        events, tap.pending = tap.pending, []
+        world.on_tick(events)
+        if not participant.done:
+            participant.update()
+        if participant.done or world.elapsed() >= sc.time_limit_s:
+            stop.set()
+
+    sup.on_tick = on_tick
+    world.say(f"scenario {sc.name} on the devices of {config_path} (seed {seed})")
+    asyncio.run(sup.run(stop))
+    if not participant.done:
+        world.say(f"time limit of {sc.time_limit_s:.0f} s reached")
+    res = _finalize(sc, world, participant, time.perf_counter() - wall0)
+    if rec is not None:  # held open past the Supervisor's close for the metrics
+        rec.finish(res)
+    return res

@@ -1,0 +1,563 @@
+"""A MAVLink 2 vehicle on UDP loopback, with ArduPilot and PX4 behaviour where they differ.
+
+It listens on 127.0.0.1 (a free port unless given) and answers whoever talks
+to it, like an autopilot's UDP telemetry port (or, with ``transport="tcp"``,
+accepts one TCP client like SITL's port 5760). pymavlink is the codec; the
+vehicle is a point mass flying toward its position target at `max_speed`.
+
+Behaviour:
+- Heartbeat at 1 Hz with the flavour's autopilot id and custom_mode encoding
+  (ArduPilot copter mode numbers; PX4 main/sub mode in bytes 2 and 3).
+- SET_MESSAGE_INTERVAL streams LOCAL_POSITION_NED, ATTITUDE, SYS_STATUS,
+  BATTERY_STATUS and EXTENDED_SYS_STATE at the requested interval.
+- Commands are acknowledged: DO_SET_MODE, ARM/DISARM (refused while the
+  simulated pre-arm check fails; in-air disarm needs the force magic),
+  NAV_TAKEOFF (ArduPilot: GUIDED and armed; above the fence altitude refused),
+  NAV_LAND; unknown commands get MAV_RESULT_UNSUPPORTED.
+- ArduPilot takes position targets only in GUIDED and rejects targets outside
+  the fence; PX4 refuses OFFBOARD unless setpoints have streamed (> 2 Hz) and
+  falls back to hold (AUTO.LOITER) when they stop for 0.5 s.
+- GCS-loss failsafe: no GCS heartbeat for `gcs_timeout` s while flying -> LAND
+  (ArduPilot) or RTL (PX4: back over home, then land).
+- Signing: with a key, outgoing frames are signed and unsigned incoming ones
+  are dropped (so unsigned commands are never acted on or acknowledged).
+- Faults: `go_silent()` cuts the link both ways; `send_malformed(n)` sends junk.
+
+Run alone: ``python -m tests.peers.mavlink_vehicle --autopilot px4`` prints its port.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import signal
+import socket
+import threading
+import time
+from collections import deque
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+log = logging.getLogger(__name__)
+
+ACM = {name: num for num, name in mavutil.mode_mapping_acm.items()}
+STREAMABLE = {
+    mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    mav2.MAVLINK_MSG_ID_ATTITUDE,
+    mav2.MAVLINK_MSG_ID_SYS_STATUS,
+    mav2.MAVLINK_MSG_ID_BATTERY_STATUS,
+    mav2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+}
+
+
+def px4_custom_mode(name: str) -> int:
+    """PX4's custom_mode for a pymavlink mode name: main mode in byte 2, sub mode in byte 3."""
+    _, main, sub = mavutil.px4_map[name]
+    return (main << 16) | (sub << 24)
+
+
+class _Out:
+    def __init__(self, vehicle: MavlinkVehicle) -> None:
+        self.vehicle = vehicle
+
+    def write(self, buf: bytes) -> None:
+        self.vehicle._tx(bytes(buf))
+
+
+class MavlinkVehicle:
+    """An emulated ArduPilot or PX4 multicopter speaking MAVLink 2 over UDP."""
+
+    def __init__(
+        self,
+        autopilot: str = "ardupilot",
+        *,
+        port: int = 0,
+        signing_key: bytes | None = None,
+        gcs_timeout: float = 5.0,
+        max_speed: float = 3.0,
+        climb_rate: float = 2.0,
+        land_speed: float = 2.0,
+        fence_alt: float = 20.0,
+        fence_radius: float = 50.0,
+        system_id: int = 1,
+        rate: float = 200.0,
+        send_to: tuple[str, int] | None = None,
+        transport: str = "udp",
+    ) -> None:
+        if autopilot not in ("ardupilot", "px4"):
+            raise ValueError(f"autopilot: {autopilot!r}")
+        self.autopilot = autopilot
+        self.gcs_timeout = gcs_timeout
+        self.max_speed = max_speed
+        self.climb_rate = climb_rate
+        self.land_speed = land_speed
+        self.fence_alt = fence_alt
+        self.fence_radius = fence_radius
+        self.prearm_ok = True
+        self.rate = rate
+        if transport not in ("udp", "tcp"):
+            raise ValueError(f"transport: {transport!r}")
+        self.transport = transport
+        kind = socket.SOCK_DGRAM if transport == "udp" else socket.SOCK_STREAM
+        self._sock = socket.socket(socket.AF_INET, kind)
+        self._sock.bind(("127.0.0.1", port))
+        if transport == "tcp":
+            self._sock.listen(1)
+        self._sock.settimeout(1.0 / rate)
+        self.port = self._sock.getsockname()[1]
+        self._client: socket.socket | None = None  # the TCP connection, if any
+        self.tcp_chunk = 0  # > 0: write TCP data in pieces this big
+        self._mav = mav2.MAVLink(_Out(self), system_id, mav2.MAV_COMP_ID_AUTOPILOT1)
+        self._mav.robust_parsing = True
+        if signing_key is not None:
+            sig = self._mav.signing
+            sig.secret_key = signing_key
+            sig.sign_outgoing = True
+            sig.link_id = 1
+            sig.timestamp = int((time.time() - 1420070400) * 100_000)
+            sig.allow_unsigned_callback = lambda _m, msg_id: (
+                msg_id == mav2.MAVLINK_MSG_ID_RADIO_STATUS
+            )
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._send_to = send_to  # fixed GCS address (like SITL's --out), else the last sender
+        self._gcs: tuple[str, int] | None = send_to
+        self.silent = False
+        self._t0 = time.monotonic()
+        # vehicle state (NED, metres)
+        self.position = [0.0, 0.0, 0.0]
+        self.yaw = 0.0
+        self.target: list[float] | None = None
+        self.armed = False
+        self.mode = "STABILIZE" if autopilot == "ardupilot" else "POSCTL"
+        self.landed_state = mav2.MAV_LANDED_STATE_ON_GROUND
+        self.battery_v = 16.8
+        self.intervals: dict[int, float] = {}
+        self._next_due: dict[int, float] = {}
+        self._last_gcs_hb = -math.inf
+        self._setpoint_times: deque[float] = deque(maxlen=100_000)
+        self.commands: list[tuple[int, int]] = []  # (command, result)
+        self.rejected_unsigned = 0
+        self.bad_frames = 0
+        self.setpoints_received = 0
+        self.failsafe = ""
+
+    # ------------------------------------------------------------ lifecycle
+    @property
+    def uri(self) -> str:
+        """The driver's connection string for this vehicle."""
+        if self.transport == "tcp":
+            return f"tcp:127.0.0.1:{self.port}"
+        return f"udpout:127.0.0.1:{self.port}"
+
+    def start(self) -> MavlinkVehicle:
+        """Start the vehicle thread."""
+        self._thread = threading.Thread(
+            target=self._loop, name=f"mavlink-vehicle-{self.port}", daemon=True
+        )
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the vehicle thread and close the socket."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        if self._client is not None:
+            self._client.close()
+        self._sock.close()
+
+    def __enter__(self) -> MavlinkVehicle:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------- faults
+    def go_silent(self, silent: bool = True) -> None:
+        """Cut (or restore) the radio link in both directions."""
+        self.silent = silent
+
+    def send_malformed(self, count: int = 3) -> None:
+        """Send `count` each of: junk bytes, a frame with a bad CRC, a truncated frame."""
+        with self._lock:
+            good = self._pack(self._mav.heartbeat_encode(2, 3, 0, 0, 3))
+            for i in range(count):
+                self._tx(bytes([0x55, 0xAA, i & 0xFF]) * 7)
+                bad = bytearray(good)
+                bad[-1] ^= 0xFF
+                self._tx(bytes(bad))
+                self._tx(good[: len(good) // 2])
+
+    def _pack(self, msg: mav2.MAVLink_message) -> bytes:
+        return bytes(msg.pack(self._mav))
+
+    # ----------------------------------------------------------- telemetry
+    def setpoint_rate(self, window: float = 1.0) -> float:
+        """Setpoints received per second over the last `window` seconds."""
+        now = time.monotonic()
+        with self._lock:
+            n = sum(1 for t in self._setpoint_times if now - t <= window)
+        return n / window
+
+    def setpoint_summary(self) -> dict[str, float]:
+        """Setpoints received in total, with the mean rate between the first and the last."""
+        with self._lock:
+            times = list(self._setpoint_times)
+        span = times[-1] - times[0] if len(times) > 1 else 0.0
+        return {
+            "setpoints": self.setpoints_received,
+            "span_s": span,
+            "rate_hz": (len(times) - 1) / span if span > 0 else 0.0,
+        }
+
+    @property
+    def custom_mode(self) -> int:
+        """The heartbeat's custom_mode for the current mode."""
+        if self.autopilot == "ardupilot":
+            return ACM[self.mode]
+        return px4_custom_mode(self.mode)
+
+    def _tx(self, data: bytes) -> None:
+        if self.silent:
+            return
+        try:
+            if self._client is not None:
+                step = self.tcp_chunk or len(data)
+                for i in range(0, len(data), step):  # small writes split frames across reads
+                    self._client.sendall(data[i : i + step])
+            elif self._gcs is not None and self.transport == "udp":
+                self._sock.sendto(data, self._gcs)
+        except OSError as exc:
+            log.debug("vehicle send failed: %s", exc)
+
+    def _time_ms(self) -> int:
+        return int((time.monotonic() - self._t0) * 1000)
+
+    # ------------------------------------------------------------- main loop
+    def _loop(self) -> None:
+        last = time.monotonic()
+        next_hb = last
+        while not self._stop.is_set():
+            try:
+                data, addr = self._recv()
+            except (TimeoutError, BlockingIOError):
+                data, addr = b"", None
+            except OSError:
+                return
+            now = time.monotonic()
+            with self._lock:
+                if data and not self.silent:
+                    self._gcs = self._send_to or addr
+                    self._receive(data, now)
+                self._physics(now - last, now)
+                last = now
+                if now >= next_hb:
+                    next_hb = now + 1.0
+                    self._send_heartbeat()
+                self._send_streams(now)
+
+    def _recv(self) -> tuple[bytes, tuple[str, int] | None]:
+        if self.transport == "udp":
+            return self._sock.recvfrom(4096)
+        if self._client is None:
+            client, addr = self._sock.accept()
+            client.settimeout(1.0 / self.rate)
+            client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            with self._lock:
+                self._client = client
+            return b"", addr
+        data = self._client.recv(4096)
+        if not data:  # the GCS closed the connection: wait for the next one
+            with self._lock:
+                self._client.close()
+                self._client = None
+        return data, None
+
+    def _receive(self, data: bytes, now: float) -> None:
+        msgs = self._mav.parse_buffer(data) or []
+        if self.transport == "udp" and self._mav.buf_len():
+            self._mav.buf = bytearray()
+            self._mav.buf_index = 0
+            self.bad_frames += 1
+        for msg in msgs:
+            mtype = msg.get_type()
+            if mtype == "BAD_DATA":
+                if "signature" in str(getattr(msg, "reason", "")):
+                    self.rejected_unsigned += 1
+                else:
+                    self.bad_frames += 1
+            elif mtype == "HEARTBEAT":
+                if msg.type == mav2.MAV_TYPE_GCS:
+                    self._last_gcs_hb = now
+            elif mtype == "COMMAND_LONG":
+                self._command(msg, now)
+            elif mtype == "SET_POSITION_TARGET_LOCAL_NED":
+                self._position_target(msg, now)
+            elif mtype == "TIMESYNC" and msg.tc1 == 0:
+                self._mav.timesync_send(time.monotonic_ns(), msg.ts1)
+
+    # -------------------------------------------------------------- commands
+    def _ack(self, msg: mav2.MAVLink_command_long_message, result: int) -> None:
+        self.commands.append((msg.command, result))
+        self._mav.command_ack_send(
+            msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+        )
+
+    def _flying(self) -> bool:
+        return self.landed_state != mav2.MAV_LANDED_STATE_ON_GROUND
+
+    def _command(self, msg: mav2.MAVLink_command_long_message, now: float) -> None:
+        r = mav2
+        cmd = msg.command
+        if cmd == r.MAV_CMD_SET_MESSAGE_INTERVAL:
+            msg_id, interval_us = int(msg.param1), msg.param2
+            if msg_id not in STREAMABLE:
+                self._ack(msg, r.MAV_RESULT_DENIED)
+                return
+            if interval_us < 0:
+                self.intervals.pop(msg_id, None)
+            else:
+                self.intervals[msg_id] = interval_us / 1e6 if interval_us > 0 else 1.0
+                self._next_due[msg_id] = now
+            self._ack(msg, r.MAV_RESULT_ACCEPTED)
+        elif cmd == r.MAV_CMD_DO_SET_MODE:
+            self._ack(msg, self._set_mode_cmd(msg, now))
+        elif cmd == r.MAV_CMD_COMPONENT_ARM_DISARM:
+            self._ack(msg, self._arm_cmd(msg))
+        elif cmd == r.MAV_CMD_NAV_TAKEOFF and self.autopilot == "ardupilot":
+            self._ack(msg, self._takeoff_cmd(msg.param7))
+        elif cmd == r.MAV_CMD_NAV_LAND:
+            self._enter_mode("LAND")
+            self._ack(msg, r.MAV_RESULT_ACCEPTED)
+        else:
+            self._ack(msg, r.MAV_RESULT_UNSUPPORTED)
+
+    def _set_mode_cmd(self, msg: mav2.MAVLink_command_long_message, now: float) -> int:
+        if self.autopilot == "ardupilot":
+            names = [n for n, num in ACM.items() if num == int(msg.param2)]
+            if not names:
+                return mav2.MAV_RESULT_DENIED
+            name = names[0]
+        else:
+            main, sub = int(msg.param2), int(msg.param3)
+            names = [n for n, (_, m, s) in mavutil.px4_map.items() if m == main and s == sub]
+            if not names:
+                return mav2.MAV_RESULT_DENIED
+            name = names[0]
+            if name == "OFFBOARD" and self._recent_setpoints(now) < 2:
+                log.info("PX4: OFFBOARD refused, no setpoint stream")
+                return mav2.MAV_RESULT_TEMPORARILY_REJECTED
+        self._enter_mode(name)
+        return mav2.MAV_RESULT_ACCEPTED
+
+    def _recent_setpoints(self, now: float) -> int:
+        return sum(1 for t in self._setpoint_times if now - t <= 1.0)
+
+    def _enter_mode(self, name: str) -> None:
+        if name != self.mode:
+            log.info("%s: mode %s -> %s", self.autopilot, self.mode, name)
+        self.mode = name
+        if name in ("LAND", "RTL"):
+            if self._flying():
+                self.landed_state = (
+                    mav2.MAV_LANDED_STATE_LANDING if name == "LAND" else self.landed_state
+                )
+        if name == "LOITER" or (name == "GUIDED" and self.target is None):
+            self.target = list(self.position)
+
+    def _arm_cmd(self, msg: mav2.MAVLink_command_long_message) -> int:
+        if msg.param1 >= 0.5:
+            if self.armed:
+                return mav2.MAV_RESULT_ACCEPTED
+            if not self.prearm_ok:
+                self._mav.statustext_send(
+                    mav2.MAV_SEVERITY_CRITICAL, b"PreArm: simulated check failed"
+                )
+                return (
+                    mav2.MAV_RESULT_FAILED
+                    if self.autopilot == "ardupilot"
+                    else mav2.MAV_RESULT_DENIED
+                )
+            if self.autopilot == "ardupilot" and self.mode not in ("GUIDED", "STABILIZE", "LOITER"):
+                return mav2.MAV_RESULT_FAILED
+            self.armed = True
+            self.target = list(self.position) if self.autopilot == "ardupilot" else self.target
+            return mav2.MAV_RESULT_ACCEPTED
+        if self._flying() and int(msg.param2) != 21196:
+            return mav2.MAV_RESULT_FAILED
+        self.armed = False
+        self.target = None
+        return mav2.MAV_RESULT_ACCEPTED
+
+    def _takeoff_cmd(self, alt: float) -> int:
+        if self.mode != "GUIDED" or not self.armed or self._flying():
+            return mav2.MAV_RESULT_FAILED
+        if alt > self.fence_alt:
+            return mav2.MAV_RESULT_DENIED
+        self.target = [self.position[0], self.position[1], -alt]
+        self.landed_state = mav2.MAV_LANDED_STATE_TAKEOFF
+        return mav2.MAV_RESULT_ACCEPTED
+
+    def _position_target(
+        self, msg: mav2.MAVLink_set_position_target_local_ned_message, now: float
+    ) -> None:
+        self.setpoints_received += 1
+        self._setpoint_times.append(now)
+        if msg.type_mask & 0b111:  # position ignored: not a position target
+            return
+        if msg.coordinate_frame != mav2.MAV_FRAME_LOCAL_NED:
+            return
+        target = [msg.x, msg.y, msg.z]
+        if self.autopilot == "ardupilot":
+            if (
+                self.mode != "GUIDED"
+                or not self.armed
+                or self.landed_state == mav2.MAV_LANDED_STATE_TAKEOFF
+            ):
+                return
+            if -msg.z > self.fence_alt or math.hypot(msg.x, msg.y) > self.fence_radius:
+                return  # ArduPilot refuses guided destinations outside the fence
+        elif self.mode != "OFFBOARD":
+            self._px4_pending = target  # streamed before the switch; used on entering OFFBOARD
+            return
+        self.target = target
+        if not msg.type_mask & 0x400:  # yaw not ignored
+            self.yaw = msg.yaw
+
+    _px4_pending: list[float] | None = None
+
+    # ------------------------------------------------------------- simulation
+    def _physics(self, dt: float, now: float) -> None:
+        if self.autopilot == "px4" and self.mode == "OFFBOARD":
+            if self.target is None and self._px4_pending is not None:
+                self.target = self._px4_pending
+            if self._setpoint_times and now - self._setpoint_times[-1] > 0.5 and self.armed:
+                self.failsafe = "offboard loss"
+                self._enter_mode("LOITER")
+        if self.armed and self._flying() and now - self._last_gcs_hb > self.gcs_timeout:
+            self.failsafe = "gcs loss"
+            self._enter_mode("LAND" if self.autopilot == "ardupilot" else "RTL")
+        if not self.armed:
+            if self.position[2] < 0:  # disarmed in the air: falls
+                self.position[2] = min(0.0, self.position[2] + 5.0 * dt)
+            if self.position[2] >= 0:
+                self.landed_state = mav2.MAV_LANDED_STATE_ON_GROUND
+            return
+        if self.mode == "RTL":
+            self.target = [0.0, 0.0, self.position[2]]
+            if math.hypot(self.position[0], self.position[1]) < 0.1:
+                self._enter_mode("LAND")
+        if self.mode == "LAND":
+            self.target = [self.position[0], self.position[1], 0.0]
+            if self._flying():
+                self.landed_state = mav2.MAV_LANDED_STATE_LANDING
+        if self.target is None:
+            return
+        self._move(dt)
+        alt = -self.position[2]
+        if self.landed_state == mav2.MAV_LANDED_STATE_TAKEOFF and alt >= -self.target[2] - 0.05:
+            self.landed_state = mav2.MAV_LANDED_STATE_IN_AIR
+        elif self.landed_state == mav2.MAV_LANDED_STATE_ON_GROUND and self.target[2] < -0.05:
+            self.landed_state = mav2.MAV_LANDED_STATE_TAKEOFF
+        elif self.landed_state == mav2.MAV_LANDED_STATE_LANDING and alt <= 0.01:
+            self.position[2] = 0.0
+            self.landed_state = mav2.MAV_LANDED_STATE_ON_GROUND
+            self.armed = False  # both autopilots disarm after landing
+            self.target = None
+        self.battery_v = max(13.2, self.battery_v - 0.002 * dt)
+
+    def _move(self, dt: float) -> None:
+        assert self.target is not None
+        delta = [t - p for t, p in zip(self.target, self.position, strict=True)]
+        horiz = math.hypot(delta[0], delta[1])
+        h_step = self.max_speed * dt
+        if horiz > h_step:
+            delta[0] *= h_step / horiz
+            delta[1] *= h_step / horiz
+        v_rate = self.land_speed if delta[2] > 0 else self.climb_rate
+        delta[2] = max(-v_rate * dt, min(v_rate * dt, delta[2]))
+        for i in range(3):
+            self.position[i] += delta[i]
+        self.position[2] = min(self.position[2], 0.0)
+
+    def _send_heartbeat(self) -> None:
+        base = mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav2.MAV_MODE_FLAG_GUIDED_ENABLED
+        if self.armed:
+            base |= mav2.MAV_MODE_FLAG_SAFETY_ARMED
+        ap = (
+            mav2.MAV_AUTOPILOT_ARDUPILOTMEGA
+            if self.autopilot == "ardupilot"
+            else mav2.MAV_AUTOPILOT_PX4
+        )
+        status = mav2.MAV_STATE_ACTIVE if self.armed else mav2.MAV_STATE_STANDBY
+        if self.failsafe:
+            status = mav2.MAV_STATE_CRITICAL
+        self._mav.heartbeat_send(mav2.MAV_TYPE_QUADROTOR, ap, base, self.custom_mode, status)
+
+    def _send_streams(self, now: float) -> None:
+        for msg_id, interval in self.intervals.items():
+            if now < self._next_due.get(msg_id, 0.0):
+                continue
+            due = self._next_due.get(msg_id, now) + interval
+            self._next_due[msg_id] = due if due > now else now + interval
+            self._send_one(msg_id)
+
+    def _send_one(self, msg_id: int) -> None:
+        t = self._time_ms()
+        x, y, z = self.position
+        if msg_id == mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            self._mav.local_position_ned_send(t, x, y, z, 0, 0, 0)
+        elif msg_id == mav2.MAVLINK_MSG_ID_ATTITUDE:
+            self._mav.attitude_send(t, 0, 0, self.yaw, 0, 0, 0)
+        elif msg_id == mav2.MAVLINK_MSG_ID_SYS_STATUS:
+            pct = int(max(0.0, min(100.0, (self.battery_v - 13.2) / 3.6 * 100)))
+            self._mav.sys_status_send(
+                0, 0, 0, 100, int(self.battery_v * 1000), 500, pct, 0, 0, 0, 0, 0, 0
+            )
+        elif msg_id == mav2.MAVLINK_MSG_ID_BATTERY_STATUS:
+            pct = int(max(0.0, min(100.0, (self.battery_v - 13.2) / 3.6 * 100)))
+            cell = int(self.battery_v * 250)
+            volts = [cell] * 4 + [0xFFFF] * 6
+            self._mav.battery_status_send(0, 0, 0, 2500, volts, 500, 100, 10, pct)
+        elif msg_id == mav2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            self._mav.extended_sys_state_send(0, self.landed_state)
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def main() -> None:
+    """Run a vehicle until interrupted (SIGINT/SIGTERM).
+
+    Prints ``{"port": ...}`` once listening and, at exit, a JSON line with the setpoints it
+    received (count, first/last arrival, mean rate) for benchmarks.
+    """
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot")
+    ap.add_argument("--port", type=int, default=0)
+    ap.add_argument("--signing-key-hex", default=None)
+    ap.add_argument("--gcs-timeout", type=float, default=5.0)
+    args = ap.parse_args()
+    key = bytes.fromhex(args.signing_key_hex) if args.signing_key_hex else None
+    vehicle = MavlinkVehicle(
+        args.autopilot, port=args.port, signing_key=key, gcs_timeout=args.gcs_timeout
+    )
+    signal.signal(signal.SIGTERM, _interrupt)
+    print(json.dumps({"port": vehicle.port}), flush=True)
+    with vehicle:
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
+    print(json.dumps(vehicle.setpoint_summary()), flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,410 @@
+"""Bebop 2 driver: pure controller/odometry/config, then the driver against the fake Bebop on loopback."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import time
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from drivers import bebop
+from drivers.bebop import BebopConfig, ControlParams, Odometry, position_control
+from pointd.devices import DeviceError, DeviceTimeout, Robot
+from pointd.types import FlightState, Led, LinkState, Pose, Setpoint
+from tests.peers.bebop_peer import FakeBebop, VehicleModel
+
+P = ControlParams()
+finite = st.floats(-20, 20, allow_nan=False)
+angle = st.floats(-math.pi, math.pi, allow_nan=False)
+vec = st.tuples(finite, finite, st.floats(0, 5))
+
+# --- pure parts -----------------------------------------------------------------------------------
+
+
+@given(vec, st.tuples(finite, finite, finite), angle, vec, st.one_of(st.none(), angle))
+def test_pcmd_always_within_limits(pos, vel, yaw, target, tyaw):
+    cmd = position_control(pos, vel, yaw, target, P, tyaw)
+    assert cmd.flag == 1
+    assert all(-100 <= v <= 100 for v in (cmd.roll, cmd.pitch, cmd.yaw, cmd.gaz))
+
+
+@given(vec, angle, st.floats(-10, 10), st.floats(-10, 10), angle)
+def test_controller_is_rotation_invariant(pos, yaw, dx, dy, rot):
+    """Turning the world and the drone together leaves the body-frame command unchanged."""
+    target = (pos[0] + dx, pos[1] + dy, pos[2])
+    a = position_control(pos, (0.0, 0.0, 0.0), yaw, target, P)
+    c, s = math.cos(rot), math.sin(rot)
+    rpos = (c * pos[0] - s * pos[1], s * pos[0] + c * pos[1], pos[2])
+    rtgt = (c * target[0] - s * target[1], s * target[0] + c * target[1], target[2])
+    b = position_control(rpos, (0.0, 0.0, 0.0), yaw + rot, rtgt, P)
+    assert abs(a.roll - b.roll) <= 1 and abs(a.pitch - b.pitch) <= 1
+
+
+@given(angle, st.floats(0.2, 5.0))
+def test_controller_pushes_towards_target_in_body_frame(yaw, dist):
+    pos = (0.0, 0.0, 1.0)
+    ahead = (dist * math.cos(yaw), dist * math.sin(yaw), 1.0)
+    cmd = position_control(pos, (0.0, 0.0, 0.0), yaw, ahead, P)
+    assert cmd.pitch > 0 and abs(cmd.roll) <= 1  # straight ahead: pitch forward only
+    right = (dist * math.sin(yaw), -dist * math.cos(yaw), 1.0)
+    cmd = position_control(pos, (0.0, 0.0, 0.0), yaw, right, P)
+    assert cmd.roll > 0 and abs(cmd.pitch) <= 1
+    up = position_control(pos, (0.0, 0.0, 0.0), yaw, (0.0, 0.0, 1.0 + dist), P)
+    assert up.gaz > 0 and up.roll == up.pitch == 0
+
+
+def test_controller_details():
+    at_rest = position_control((1, 2, 1), (0, 0, 0), 0.3, (1, 2, 1), P, 0.3)
+    assert (at_rest.roll, at_rest.pitch, at_rest.yaw, at_rest.gaz) == (0, 0, 0, 0)
+    ccw = position_control((0, 0, 1), (0, 0, 0), 0.0, (0, 0, 1), P, 0.5)
+    assert ccw.yaw < 0  # PCMD yaw is clockwise-positive; a CCW (ENU) turn is negative
+    moving = position_control((0, 0, 1), (1.0, 0, 0), 0.0, (0, 0, 1), P)
+    assert moving.pitch < 0  # damping: moving forward at the target -> pitch back
+    far = position_control((0, 0, 1), (0, 0, 0), 0.0, (100, 0, 1), P)
+    assert far.pitch < 100  # speed limit: the drone is not asked for full tilt from rest
+    assert bebop.pcmd_stamp(1.5, 3) == (3 << 24) | 1500
+
+
+def test_closed_loop_converges_with_5hz_feedback():
+    """The controller on the peer's vehicle model, fed by 5 Hz odometry, reaches the target."""
+    m = VehicleModel(state="hovering", position=[0.0, 0.0, 1.0], yaw=0.4)
+    odo = Odometry()
+    target = (2.0, -1.0, 1.5)
+    t = 0.0
+    for k in range(20 * 12):  # 12 s at 20 Hz
+        if k % 4 == 0:
+            ned = (m.velocity[1], m.velocity[0], -m.velocity[2])
+            odo.on_speed(t, ned)
+            odo.on_altitude(m.position[2])
+            odo.on_attitude(math.pi / 2 - m.yaw)
+        cmd = position_control(odo.predict(t), odo.velocity, odo.yaw, target, P, 1.0)
+        pcmd = {"flag": 1, "roll": cmd.roll, "pitch": cmd.pitch, "yaw": cmd.yaw, "gaz": cmd.gaz}
+        for _ in range(5):
+            m.step(t, 0.01, pcmd)
+            t += 0.01
+    assert math.dist(m.position, target) < 0.1
+    assert math.dist(odo.predict(t), m.position) < 0.1
+    assert abs(bebop.wrap_angle(m.yaw - 1.0)) < 0.05
+
+
+def test_odometry_integrates_ned_speed_into_enu():
+    odo = Odometry()
+    for i in range(11):
+        odo.on_speed(i * 0.1, (1.0, 2.0, -0.5))  # north 1, east 2, climbing 0.5 m/s
+    x, y, _ = odo.pose().position
+    assert x == pytest.approx(2.0) and y == pytest.approx(1.0)
+    assert odo.velocity == (2.0, 1.0, 0.5)
+    assert odo.predict(1.2)[0] == pytest.approx(2.4)
+    odo.on_attitude(0.0)  # facing north
+    assert odo.yaw == pytest.approx(math.pi / 2)
+    odo.on_attitude(math.pi / 2)  # facing east
+    assert odo.yaw == pytest.approx(0.0)
+
+
+def test_config_validation():
+    conf = BebopConfig.from_table(
+        {"name": "b", "kind": "bebop", "uri": "10.0.0.2:5555", "max_altitude": 4}
+    )
+    assert (conf.host, conf.discovery_port, conf.max_altitude) == ("10.0.0.2", 5555, 4.0)
+    assert BebopConfig.from_table({"name": "b", "uri": "192.168.42.1"}).discovery_port == 44444
+    with pytest.raises(ValueError, match="max_altitud"):
+        BebopConfig.from_table({"name": "b", "uri": "x", "max_altitud": 3})
+    with pytest.raises(ValueError, match="kp"):
+        BebopConfig.from_table({"name": "b", "uri": "x", "kp": "fast"})
+    with pytest.raises(ValueError, match="no_fly_over_max_distance"):
+        BebopConfig.from_table({"name": "b", "uri": "x", "no_fly_over_max_distance": 1})
+    with pytest.raises(ValueError, match="name"):
+        BebopConfig.from_table({"uri": "x"})
+    with pytest.raises(ValueError, match="link_lost_s"):
+        BebopConfig.from_table({"name": "b", "uri": "x", "link_lost_s": 0.1})
+    assert isinstance(bebop.create_robot({"name": "b", "kind": "bebop", "uri": "127.0.0.1"}), Robot)
+
+
+# --- against the fake Bebop -----------------------------------------------------------------------
+
+
+class Sink:
+    def __init__(self):
+        self.poses, self.links, self.states, self.batteries = [], [], [], []
+
+    def on_pose(self, pose):
+        self.poses.append((time.monotonic(), pose))
+
+    def on_flight_state(self, state):
+        self.states.append(state)
+
+    def on_link(self, status):
+        self.links.append(status)
+
+    def on_battery(self, battery):
+        self.batteries.append(battery)
+
+
+async def _until(cond, timeout=5.0, what="condition"):
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.02)
+
+
+@contextlib.asynccontextmanager
+async def flying_rig(pose_source=None, **peer_kw):
+    peer = FakeBebop(**peer_kw)
+    await peer.start()
+    robot = bebop.create_robot(
+        pose_source=pose_source,
+        cfg={
+            "name": "bebop1",
+            "kind": "bebop",
+            "uri": f"127.0.0.1:{peer.discovery_port}",
+            "max_altitude": 2.5,
+            "max_distance": 12,
+            "return_home_delay": 30,
+            "link_stale_s": 0.4,
+            "link_lost_s": 1.2,
+            "ack_timeout_s": 0.1,
+            "ack_retries": 4,
+            "command_timeout_s": 6.0,
+            "reconnect_max_s": 0.5,
+        },
+    )
+    sink = Sink()
+    task = asyncio.create_task(robot.run(sink))
+    try:
+        await _until(
+            lambda: sink.links and sink.links[-1].state == LinkState.CONNECTED, what="connect"
+        )
+        yield peer, robot, sink
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        await peer.stop()
+
+
+async def test_connect_handshake_settings_and_states():
+    async with flying_rig() as (peer, robot, sink):
+        hs = peer.handshakes[0]
+        assert hs["controller_type"] and hs["d2c_port"] > 0
+        assert peer.settings["MaxAltitude"] == pytest.approx(2.5)
+        assert peer.settings["MaxDistance"] == pytest.approx(12.0)
+        assert peer.settings["NoFlyOverMaxDistance"] == 1
+        assert peer.settings["ReturnHomeDelay"] == 30
+        assert peer.received["Common.AllStates"] == 1 and peer.received["Settings.AllSettings"] == 1
+        await _until(
+            lambda: "ReturnHomeDelay" in robot.settings and sink.batteries and sink.states,
+            what="echoed states",
+        )
+        assert robot.settings["MaxAltitude"] == pytest.approx(2.5)
+        assert sink.batteries[-1].fraction == pytest.approx(0.8)
+        assert sink.states[-1] == FlightState.LANDED == robot.flight_state
+        assert robot.link_state == LinkState.CONNECTED and robot.pose is not None
+        # 2 s of streaming: the Bebop's ~5 Hz odometry, our 20 Hz PCMD, ping latency
+        n_pose, n_pcmd = len(sink.poses), len(peer.pcmd_log)
+        await asyncio.sleep(2.0)
+        assert 8 <= len(sink.poses) - n_pose <= 12
+        assert 36 <= len(peer.pcmd_log) - n_pcmd <= 42
+        assert all(a["flag"] == 0 for _, a in peer.pcmd_log)  # landed: hover-neutral PCMD only
+        status = sink.links[-1]
+        assert (
+            status.state == LinkState.CONNECTED
+            and status.latency_ms is not None
+            and status.quality > 0.9
+        )
+        assert robot.stats["malformed"] == 0 and robot.stats["pongs_received"] >= 3
+
+
+async def test_takeoff_follow_jump_land():
+    async with flying_rig() as (peer, robot, sink):
+        await robot.takeoff(1.2)
+        assert peer.vehicle.state in ("hovering", "flying")
+        assert abs(peer.vehicle.position[2] - 1.2) < 0.2
+        assert FlightState.TAKING_OFF in sink.states and sink.states[-1] == FlightState.FLYING
+        # follow a target moving on a circle (r = 0.8 m, 0.35 rad/s) for 7 s
+        t0 = time.monotonic()
+        errors, odo_errors = [], []
+        while (t := time.monotonic() - t0) < 7.0:
+            target = (
+                0.8 * math.cos(0.35 * t) - 0.8,
+                0.8 * math.sin(0.35 * t),
+                1.2 + 0.2 * math.sin(0.5 * t),
+            )
+            robot.send_setpoint(Setpoint(time.monotonic(), target))
+            await asyncio.sleep(0.05)
+            if t > 2.5:
+                errors.append(math.dist(peer.vehicle.position, target))
+                odo_errors.append(math.dist(robot.current_pose().position, peer.vehicle.position))
+        rms = math.sqrt(sum(e * e for e in errors) / len(errors))
+        print(f"tracking rms {rms:.3f} m, odometry error max {max(odo_errors):.3f} m")
+        assert rms < 0.2, rms
+        assert max(odo_errors) < 0.3
+        moved = max(math.dist(p, (0, 0, p[2])) for _, p in peer.history)
+        assert moved > 1.0  # it really flew around the circle
+        # jump: a few cm up within ~0.15 s, and back
+        await robot.hover()
+        await asyncio.sleep(1.0)
+        z0 = peer.vehicle.position[2]
+        t_jump = time.monotonic()
+        await robot.jump()
+        await asyncio.sleep(0.6)
+        zs = [p[2] for t, p in peer.history if t >= t_jump]
+        assert 0.02 < max(zs) - z0 < 0.12
+        assert abs(peer.vehicle.position[2] - z0) < 0.04
+        await robot.set_led(Led((255, 0, 0)))  # no LED on a Bebop 2: accepted, nothing sent
+        assert set(peer.received) <= {
+            "Piloting.PCMD",
+            "Piloting.TakeOff",
+            "Common.AllStates",
+            "Settings.AllSettings",
+            *[k for k in peer.received if "Settings." in k],
+        }
+        await robot.land()
+        assert peer.vehicle.state == "landed" and peer.vehicle.position[2] == 0.0
+        assert sink.states[-2:] == [FlightState.LANDING, FlightState.LANDED]
+
+
+async def test_link_loss_reported_then_recovered():
+    async with flying_rig() as (peer, robot, sink):
+        await robot.takeoff(1.0)
+        peer.silent = True
+        await _until(lambda: sink.links[-1].state == LinkState.STALE, 1.5, "stale")
+        sent_when_stale = robot.stats["pcmd_sent"]
+        await asyncio.sleep(0.3)
+        assert robot.stats["pcmd_sent"] == sent_when_stale  # no streaming into a dead link
+        with pytest.raises(DeviceError, match="not connected"):
+            await robot.land()
+        await _until(lambda: sink.links[-1].state == LinkState.DISCONNECTED, 2.0, "disconnected")
+        assert "link lost" in sink.links[-1].detail
+        peer.silent = False
+        await _until(lambda: sink.links[-1].state == LinkState.CONNECTED, 4.0, "reconnect")
+        assert robot.stats["connects"] == 2 and len(peer.handshakes) == 2
+        await robot.land()
+        assert peer.vehicle.state == "landed"
+
+
+async def test_drone_power_off_is_reported_at_once():
+    async with flying_rig() as (peer, robot, sink):
+        t0 = time.monotonic()
+        peer.power_off()
+        await _until(lambda: sink.links[-1].state == LinkState.DISCONNECTED, 0.5, "disconnect")
+        assert "off_button" in sink.links[-1].detail and time.monotonic() - t0 < 0.4
+
+
+async def test_refused_and_unanswered_commands():
+    async with flying_rig(battery=5) as (peer, robot, sink):
+        with pytest.raises(DeviceError, match="critical_battery"):
+            await robot.takeoff(1.0)
+        assert peer.vehicle.state == "landed"
+        with pytest.raises(DeviceError, match="max_altitude"):
+            await robot.takeoff(10.0)
+        with pytest.raises(DeviceError, match="not flying"):
+            await robot.jump()
+        peer.deaf = True  # hears nothing, still talks: the link stays up but no ACK comes
+        t0 = time.monotonic()
+        with pytest.raises(DeviceTimeout):
+            await robot.emergency_stop()
+        assert 0.4 < time.monotonic() - t0 < 1.0  # 5 tries x 0.1 s
+        assert robot.stats["retries"] >= 4 and robot.stats["ack_timeouts"] == 1
+    robot = bebop.create_robot({"name": "x", "kind": "bebop", "uri": "127.0.0.1"})
+    with pytest.raises(DeviceError, match="not connected"):
+        await robot.takeoff(1.0)
+
+
+async def test_malformed_and_unknown_frames_dropped_and_counted():
+    async with flying_rig() as (peer, robot, sink):
+        n = peer.send_malformed()
+        peer.send_unknown(3)
+        poses = len(sink.poses)
+        await asyncio.sleep(0.5)
+        assert robot.stats["malformed"] == n
+        assert robot.stats["unknown_commands"] == 3
+        assert sink.links[-1].state == LinkState.CONNECTED and len(sink.poses) > poses
+
+
+async def test_lossy_link_emergency_and_move_by():
+    async with flying_rig() as (peer, robot, sink):
+        peer.drop_fraction = 0.25
+        await robot.takeoff(1.0)
+        assert (
+            robot.stats["retries"] > 0
+            or peer.link_stats.retries > 0
+            or robot.stats["duplicates"] > 0
+        )
+        peer.drop_fraction = 0.0
+        x0 = peer.vehicle.position[0]
+        await robot.move_by(0.5, 0.0, 0.0)  # forward; the drone faces east (+x) in the model
+        await _until(lambda: peer.vehicle.position[0] - x0 > 0.45, 3.0, "moveBy")
+        await robot.emergency_stop()
+        await _until(lambda: FlightState.EMERGENCY in sink.states, 1.0, "emergency state")
+        assert peer.vehicle.position[2] == 0.0 and peer.received["Piloting.Emergency"] == 1
+
+
+async def test_external_pose_source_drives_the_controller():
+    """With an external pose 1 m east of the truth, holding x = 0 puts the drone at x = -1."""
+    box = {}
+
+    def mocap(t):
+        p = box["peer"].vehicle.position
+        return Pose(t, (p[0] + 1.0, p[1], p[2]), box["peer"].vehicle.yaw)
+
+    async with flying_rig(pose_source=mocap) as (peer, robot, sink):
+        box["peer"] = peer
+        await robot.takeoff(1.0)
+        for _ in range(80):
+            robot.send_setpoint(Setpoint(time.monotonic(), (0.0, 0.0, 1.0)))
+            await asyncio.sleep(0.05)
+        assert peer.vehicle.position[0] == pytest.approx(-1.0, abs=0.12)
+        assert sink.poses[-1][1].position[0] == pytest.approx(
+            peer.vehicle.position[0] + 1.0, abs=0.2
+        )
+
+
+@settings(deadline=None)
+@given(st.floats(0.0, 1.0))
+def test_jump_percentages_are_sane(h):
+    conf = BebopConfig.from_table({"name": "b", "uri": "x", "jump_height": h * 0.1})
+    up = conf.jump_height / 0.15 / conf.max_vertical_speed * 100
+    assert 0 <= up <= 100
+
+
+async def test_daemon_supervisor_flies_the_bebop_from_the_example_config():
+    """config/bebop.toml under the runtime's Supervisor: takeoff by command, land on stop."""
+    import tomllib
+    from pathlib import Path
+
+    from pointd.config import parse_config
+    from pointd.daemon import Supervisor
+    from pointd.engine import CommandError
+    from pointd.sdnotify import Notifier
+
+    data = tomllib.loads(
+        (Path(__file__).resolve().parents[1] / "config" / "bebop.toml").read_text()
+    )
+    peer = FakeBebop()
+    await peer.start()
+    data["robots"][0]["uri"] = "127.0.0.1"
+    data["robots"][0]["discovery_port"] = peer.discovery_port
+    sup = Supervisor(parse_config(data), notifier=Notifier({}))
+    stop = asyncio.Event()
+    run = asyncio.create_task(sup.run(stop))
+    try:
+        deadline = time.monotonic() + 5.0
+        while True:
+            try:
+                sup.command("takeoff", {"robot": "bebop1"})
+                break
+            except CommandError:
+                assert time.monotonic() < deadline, "engine never saw the Bebop's link"
+                await asyncio.sleep(0.1)
+        await _until(lambda: abs(peer.vehicle.position[2] - 1.0) < 0.1, 8.0, "takeoff to 1 m")
+        assert peer.settings["MaxAltitude"] == pytest.approx(2.5)
+    finally:
+        stop.set()
+        await asyncio.wait_for(run, 15.0)
+        await peer.stop()
+    assert peer.vehicle.state == "landed" and peer.received.get("Piloting.Landing", 0) >= 1

@@ -1,0 +1,529 @@
+"""MAVLink driver against the emulated ArduPilot / PX4 vehicle over UDP loopback."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import socket
+import time
+import tomllib
+from pathlib import Path
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from drivers.mavlink import (
+    ClockMap,
+    MavlinkRobot,
+    create_robot,
+    enu_to_ned,
+    load_signing_key,
+    ned_to_enu,
+    yaw_enu_to_ned,
+    yaw_ned_to_enu,
+)
+from pointd.devices import DeviceError, DeviceTimeout, Robot
+from pointd.types import FlightState, Led, LedMode, LinkState, Setpoint
+from tests.peers.mavlink_vehicle import MavlinkVehicle
+
+FAST = {
+    "heartbeat_timeout": 1.6,
+    "stale_timeout": 0.3,
+    "connect_timeout": 2.0,
+    "ack_timeout": 0.2,
+    "command_retries": 2,
+    "takeoff_timeout": 5.0,
+    "land_timeout": 5.0,
+    "offboard_prestream_s": 0.3,
+    "reconnect_max_s": 0.5,
+    "max_speed": 2.0,
+}
+
+
+class Recorder:
+    """A RobotSink that keeps everything, with receive times."""
+
+    def __init__(self) -> None:
+        self.poses: list = []
+        self.pose_rx: list[float] = []
+        self.states: list[FlightState] = []
+        self.links: list = []
+        self.batteries: list = []
+
+    def on_pose(self, pose) -> None:
+        self.poses.append(pose)
+        self.pose_rx.append(time.monotonic())
+
+    def on_flight_state(self, state) -> None:
+        self.states.append(state)
+
+    def on_link(self, status) -> None:
+        self.links.append(status)
+
+    def on_battery(self, battery) -> None:
+        self.batteries.append(battery)
+
+    def link_states(self) -> list[LinkState]:
+        return [s.state for s in self.links]
+
+
+async def wait_for(cond, timeout: float = 3.0, what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.01)
+
+
+class Flight:
+    """A started vehicle, a driver running against it, and the recorder."""
+
+    def __init__(
+        self, vehicle: MavlinkVehicle, robot: MavlinkRobot, sink: Recorder, task: asyncio.Task
+    ) -> None:
+        self.vehicle, self.robot, self.sink, self.task = vehicle, robot, sink, task
+
+
+async def start(autopilot: str = "ardupilot", cfg_autopilot: str = "auto", **vehicle_kw) -> Flight:
+    vehicle = MavlinkVehicle(autopilot, **vehicle_kw).start()
+    cfg = {"name": "m1", "kind": "mavlink", "uri": vehicle.uri, "autopilot": cfg_autopilot, **FAST}
+    robot = create_robot(cfg)
+    sink = Recorder()
+    task = asyncio.create_task(robot.run(sink))
+    flight = Flight(vehicle, robot, sink, task)
+    await wait_for(
+        lambda: robot.link_state == LinkState.CONNECTED and robot.pose is not None, 3.0, "connect"
+    )
+    return flight
+
+
+@contextlib.asynccontextmanager
+async def running(uri: str, vehicle: MavlinkVehicle):
+    """A connected driver on `uri` for the block; stops it and the vehicle after."""
+    robot = create_robot({"name": "m", "kind": "mavlink", "uri": uri, **FAST})
+    task = asyncio.create_task(robot.run(Recorder()))
+    try:
+        await wait_for(lambda: robot.link_state == LinkState.CONNECTED, 3.0, "connect")
+        await wait_for(lambda: robot.pose is not None, 2.0, "first pose")
+        yield robot
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        vehicle.stop()
+
+
+async def stop(f: Flight) -> None:
+    f.task.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await f.task
+    f.vehicle.stop()
+
+
+def vehicle_enu(v: MavlinkVehicle) -> tuple[float, float, float]:
+    """The vehicle's true position written independently of the driver: NED -> ENU."""
+    n, e, d = v.position
+    return (e, n, -d)
+
+
+# ----------------------------------------------------------------- pure parts
+finite = st.floats(-1e4, 1e4, allow_nan=False)
+
+
+@given(finite, finite, finite)
+def test_ned_enu_round_trip_and_axes(x, y, z):
+    assert enu_to_ned(ned_to_enu((x, y, z))) == (x, y, z)
+    e, n, u = ned_to_enu((x, y, z))
+    assert (e, n, u) == (y, x, -z)
+
+
+@given(st.floats(-10, 10, allow_nan=False))
+def test_yaw_conversion_matches_the_vector_conversion(heading):
+    """A unit vector at NED heading h maps onto the ENU vector at the converted yaw."""
+    v_ned = (math.cos(heading), math.sin(heading), 0.0)
+    e, n, _ = ned_to_enu(v_ned)
+    yaw = yaw_ned_to_enu(heading)
+    assert math.isclose(math.cos(yaw), e, abs_tol=1e-9)
+    assert math.isclose(math.sin(yaw), n, abs_tol=1e-9)
+    assert -math.pi <= yaw <= math.pi
+    back = yaw_enu_to_ned(yaw)
+    assert math.isclose(math.cos(back), math.cos(heading), abs_tol=1e-9)
+    assert math.isclose(math.sin(back), math.sin(heading), abs_tol=1e-9)
+
+
+@given(st.lists(st.floats(0.0, 0.05), min_size=5, max_size=60), st.floats(-1e3, 1e3))
+def test_clock_map_never_later_than_receive_and_finds_min_delay(jitters, offset):
+    cm = ClockMap(drift=0.0)
+    base_delay = 0.002
+    for i, j in enumerate(jitters):
+        dev = i * 0.02
+        rx = dev + offset + base_delay + j
+        mapped = cm.map(dev, rx)
+        assert mapped <= rx + 1e-9
+    last_dev = (len(jitters) - 1) * 0.02
+    best = min(jitters)
+    assert math.isclose(mapped, last_dev + offset + base_delay + best, abs_tol=1e-6)
+
+
+def test_config_validation(tmp_path):
+    ok = {"name": "m", "kind": "mavlink", "uri": "udpout:127.0.0.1:14550"}
+    robot = create_robot(ok)
+    assert isinstance(robot, Robot)
+    assert robot.name == "m"
+    with pytest.raises(ValueError, match="speed_limit"):
+        create_robot({**ok, "speed_limit": 2})
+    with pytest.raises(ValueError, match="autopilot"):
+        create_robot({**ok, "autopilot": "inav"})
+    with pytest.raises(ValueError, match="uri"):
+        create_robot({**ok, "uri": "carrier-pigeon"})
+    with pytest.raises(ValueError, match="uri"):
+        create_robot({"name": "m", "kind": "mavlink"})
+    with pytest.raises(ValueError, match="loop_rate_hz"):
+        create_robot({**ok, "loop_rate_hz": "fast"})
+    with pytest.raises(ValueError, match="kind"):
+        create_robot({**ok, "kind": "bebop"})
+    key = tmp_path / "k.key"
+    key.write_bytes(b"\x01" * 31)
+    with pytest.raises(ValueError, match="signing_key_file"):
+        create_robot({**ok, "signing_key_file": str(key)})
+    key.write_text("ab" * 32 + "\n")
+    assert load_signing_key(str(key)) == b"\xab" * 32
+    assert create_robot({**ok, "uri": "/dev/ttyACM0:57600"}).options.uri.endswith("57600")
+
+
+# ------------------------------------------------------------ against the peer
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+async def test_connect_detects_autopilot_and_streams_pose_at_loop_rate(autopilot):
+    f = await start(autopilot)
+    try:
+        assert f.robot.autopilot == autopilot
+        await asyncio.sleep(1.0)
+        n0 = len(f.sink.poses)
+        t0 = time.monotonic()
+        await asyncio.sleep(1.0)
+        rate = (len(f.sink.poses) - n0) / (time.monotonic() - t0)
+        assert 40 <= rate <= 60, rate
+        ages = [rx - p.t for p, rx in zip(f.sink.poses[-40:], f.sink.pose_rx[-40:], strict=True)]
+        assert all(0 <= a < 0.05 for a in ages), ages
+        assert f.sink.batteries and f.sink.batteries[-1].volts == pytest.approx(16.8, abs=0.1)
+        assert f.robot.flight_state == FlightState.LANDED
+        connected = [s for s in f.sink.links if s.state == LinkState.CONNECTED]
+        assert connected[-1].quality == pytest.approx(1.0)
+        assert connected[-1].latency_ms is not None and connected[-1].latency_ms < 50
+        # ask for what this vehicle cannot do yet: a takeoff-less hover / jump is refused
+        with pytest.raises(DeviceError):
+            await f.robot.hover()
+        f.robot.send_setpoint(Setpoint(0.0, (5.0, 5.0, 1.0)))
+        assert f.robot.stats["setpoints_ignored"] == 1
+        assert f.vehicle.setpoints_received == 0
+    finally:
+        await stop(f)
+
+
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+async def test_takeoff_follow_jump_led_land(autopilot, caplog):
+    f = await start(autopilot, cfg_autopilot=autopilot)
+    r, v = f.robot, f.vehicle
+    try:
+        await r.takeoff(1.0)
+        assert vehicle_enu(v)[2] >= 0.9
+        assert v.mode == ("GUIDED" if autopilot == "ardupilot" else "OFFBOARD")
+        if autopilot == "px4":  # setpoints were streaming before the OFFBOARD switch
+            assert v.commands[-2][1] == 0 and v.commands[-1][1] == 0
+        # follow a target moving on a circle (0.5 m radius, 0.6 rad/s) for 3 s
+        errors = []
+        t0 = time.monotonic()
+        while (t := time.monotonic() - t0) < 3.0:
+            target = (
+                0.5 * math.cos(0.6 * t),
+                0.5 * math.sin(0.6 * t),
+                1.2 + 0.2 * math.sin(0.6 * t),
+            )
+            r.send_setpoint(Setpoint(t, target))
+            await asyncio.sleep(0.02)
+            if t > 1.0:
+                pos = vehicle_enu(v)
+                errors.append(math.dist(pos, target))
+        assert max(errors) < 0.15, max(errors)
+        assert v.setpoint_rate(2.0) >= 40
+        # the driver's pose agrees with the vehicle's own state
+        assert math.dist(r.pose.position, vehicle_enu(v)) < 0.1
+        # jump: a few centimetres up, then back
+        await r.hover()
+        z0 = vehicle_enu(v)[2]
+        zs = []
+        jump = asyncio.create_task(r.jump())
+        while not jump.done():
+            zs.append(vehicle_enu(v)[2])
+            await asyncio.sleep(0.01)
+        await jump
+        assert 0.04 <= max(zs) - z0 <= 0.12, max(zs) - z0
+        assert abs(vehicle_enu(v)[2] - z0) < 0.02
+        # LED: a documented no-op that logs once
+        with caplog.at_level("INFO", logger="drivers.mavlink"):
+            await r.set_led(Led((255, 0, 0), LedMode.SOLID))
+            await r.set_led(Led((0, 255, 0), LedMode.BLINK))
+        assert sum("no LED" in rec.message for rec in caplog.records) == 1
+        await r.land()
+        assert not v.armed and vehicle_enu(v)[2] == 0.0
+        await wait_for(lambda: r.flight_state == FlightState.LANDED, 1.0, "landed state")
+        assert FlightState.FLYING in f.sink.states and FlightState.LANDING in f.sink.states
+    finally:
+        await stop(f)
+
+
+@pytest.mark.parametrize(
+    "autopilot,result", [("ardupilot", "MAV_RESULT_FAILED"), ("px4", "MAV_RESULT_DENIED")]
+)
+async def test_arming_refused_by_prearm_check(autopilot, result):
+    f = await start(autopilot)
+    f.vehicle.prearm_ok = False
+    try:
+        with pytest.raises(DeviceError, match=result):
+            await f.robot.takeoff(1.0)
+        assert not f.vehicle.armed
+        await asyncio.sleep(0.1)
+        n = f.vehicle.setpoints_received
+        await asyncio.sleep(0.2)
+        assert f.vehicle.setpoints_received == n  # a failed takeoff stops the stream
+    finally:
+        await stop(f)
+
+
+async def test_px4_offboard_refused_without_setpoint_stream():
+    f = await start("px4")
+    try:
+        with pytest.raises(
+            DeviceError, match="MAV_CMD_DO_SET_MODE refused: MAV_RESULT_TEMPORARILY_REJECTED"
+        ):
+            await f.robot.set_mode("OFFBOARD")
+        assert f.vehicle.mode == "POSCTL"
+    finally:
+        await stop(f)
+
+
+async def test_ardupilot_takeoff_above_fence_refused():
+    f = await start("ardupilot", fence_alt=2.0)
+    try:
+        with pytest.raises(DeviceError, match="MAV_CMD_NAV_TAKEOFF refused: MAV_RESULT_DENIED"):
+            await f.robot.takeoff(3.0)
+        assert vehicle_enu(f.vehicle)[2] == 0.0
+    finally:
+        await stop(f)
+
+
+@pytest.mark.parametrize(
+    "autopilot,failsafe_modes", [("ardupilot", ("LAND",)), ("px4", ("RTL", "LAND"))]
+)
+async def test_link_loss_is_a_state_then_failsafe_and_reconnect(autopilot, failsafe_modes):
+    f = await start(autopilot, gcs_timeout=1.0)
+    r, v = f.robot, f.vehicle
+    try:
+        await r.takeoff(1.0)
+        r.send_setpoint(Setpoint(0.0, (0.5, 0.0, 1.0)))
+        await asyncio.sleep(0.3)
+        v.go_silent()
+        await wait_for(lambda: LinkState.STALE in f.sink.link_states(), 1.0, "stale")
+        await wait_for(lambda: r.link_state == LinkState.DISCONNECTED, 2.0, "disconnected")
+        sent = r.stats["setpoints_sent"]
+        await wait_for(lambda: v.failsafe == "gcs loss", 2.0, "vehicle GCS failsafe")
+        assert r.stats["setpoints_sent"] == sent  # nothing streamed to a dead link
+        assert v.mode in failsafe_modes
+        with pytest.raises(DeviceError, match="not connected"):
+            await r.land()
+        v.go_silent(False)
+        await wait_for(lambda: r.link_state == LinkState.CONNECTED, 3.0, "reconnected")
+        assert r.stats["reconnects"] >= 1
+        await wait_for(
+            lambda: r.flight_state in (FlightState.LANDING, FlightState.LANDED), 2.0, "landing seen"
+        )
+        assert r.mode in failsafe_modes
+        await wait_for(lambda: r.flight_state == FlightState.LANDED, 3.0, "landed by the failsafe")
+        r.send_setpoint(Setpoint(0.0, (3.0, 3.0, 2.0)))  # old control is gone after the loss
+        assert r.stats["setpoints_ignored"] >= 1
+    finally:
+        await stop(f)
+
+
+async def test_malformed_frames_dropped_and_counted():
+    f = await start("px4")
+    try:
+        n0 = len(f.sink.poses)
+        f.vehicle.send_malformed(5)
+        await asyncio.sleep(0.3)
+        assert f.robot.stats["malformed_frames"] == 15  # junk, bad CRC, truncated: 5 each
+        assert len(f.sink.poses) > n0 + 5  # the stream goes on
+        assert not f.task.done()
+        assert f.robot.link_state == LinkState.CONNECTED
+    finally:
+        await stop(f)
+
+
+async def test_emergency_stop_force_disarms_in_the_air():
+    f = await start("px4")
+    try:
+        await f.robot.takeoff(1.0)
+        await f.robot.emergency_stop()
+        assert not f.vehicle.armed
+        assert f.robot.flight_state == FlightState.EMERGENCY
+        assert FlightState.EMERGENCY in f.sink.states
+        await wait_for(lambda: vehicle_enu(f.vehicle)[2] == 0.0, 1.0, "vehicle down")
+    finally:
+        await stop(f)
+
+
+async def test_signing_vehicle_refuses_unsigned_and_accepts_signed(tmp_path):
+    key = bytes(range(32))
+    key_file = tmp_path / "mav.key"
+    key_file.write_bytes(key)
+    v = MavlinkVehicle("ardupilot", signing_key=key).start()
+    base = {"kind": "mavlink", "uri": v.uri, **FAST}
+    unsigned = create_robot({**base, "name": "unsigned"})
+    signed = create_robot({**base, "name": "signed", "signing_key_file": str(key_file)})
+    sinks = [Recorder(), Recorder()]
+    tasks = [asyncio.create_task(unsigned.run(sinks[0]))]
+    try:
+        await wait_for(lambda: unsigned.link_state == LinkState.CONNECTED, 3.0, "unsigned connect")
+        with pytest.raises(DeviceTimeout, match="MAV_CMD_DO_SET_MODE"):
+            await unsigned.set_mode("GUIDED")
+        assert v.rejected_unsigned >= 3 and v.mode == "STABILIZE"
+        tasks[0].cancel()
+        tasks.append(asyncio.create_task(signed.run(sinks[1])))
+        await wait_for(lambda: signed.link_state == LinkState.CONNECTED, 3.0, "signed connect")
+        rejected = v.rejected_unsigned
+        await signed.set_mode("GUIDED")
+        assert v.mode == "GUIDED"
+        await wait_for(lambda: signed.pose is not None, 2.0, "signed pose")
+        assert v.rejected_unsigned == rejected
+        assert signed.stats["bad_signature"] == 0
+    finally:
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        v.stop()
+
+
+async def test_no_vehicle_reports_disconnected_and_retries():
+    v = MavlinkVehicle("ardupilot")  # bound but never started: nobody answers
+    robot = create_robot(
+        {"name": "m", "kind": "mavlink", "uri": v.uri, **FAST, "connect_timeout": 0.3}
+    )
+    sink = Recorder()
+    task = asyncio.create_task(robot.run(sink))
+    try:
+        await wait_for(
+            lambda: sink.link_states().count(LinkState.DISCONNECTED) >= 2, 3.0, "retries"
+        )
+        lost = [s for s in sink.links if s.state == LinkState.DISCONNECTED]
+        assert all("no heartbeat" in s.detail for s in lost), lost
+        with pytest.raises(DeviceError, match="not connected"):
+            await robot.takeoff(1.0)
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        v.stop()
+
+
+async def test_udpin_listens_and_answers_a_vehicle_that_sends_first():
+    """SITL-style: the vehicle sends to the GCS port; the driver listens and replies to it."""
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    v = MavlinkVehicle("ardupilot", send_to=("127.0.0.1", port)).start()
+    async with running(f"udpin:127.0.0.1:{port}", v) as robot:
+        await robot.set_mode("GUIDED")
+        assert v.mode == "GUIDED"
+
+
+async def test_short_link_loss_vehicle_holds_and_takeoff_takes_control_back():
+    f = await start("ardupilot", gcs_timeout=10.0)
+    r, v = f.robot, f.vehicle
+    try:
+        await r.takeoff(1.0)
+        v.go_silent()
+        await wait_for(lambda: r.link_state == LinkState.DISCONNECTED, 2.5, "disconnected")
+        v.go_silent(False)
+        await wait_for(lambda: r.link_state == LinkState.CONNECTED, 3.0, "reconnected")
+        await wait_for(lambda: r.flight_state == FlightState.FLYING, 1.0, "flying seen")
+        assert v.mode == "GUIDED" and not v.failsafe  # the vehicle held its last target
+        r.send_setpoint(Setpoint(0.0, (1.0, 1.0, 1.0)))
+        assert r.stats["setpoints_ignored"] == 1  # not in control until asked
+        await r.takeoff(1.0)
+        r.send_setpoint(Setpoint(0.0, (1.0, 1.0, 1.0)))
+        await wait_for(
+            lambda: math.dist(vehicle_enu(v), (1.0, 1.0, 1.0)) < 0.05, 2.0, "moved to target"
+        )
+    finally:
+        await stop(f)
+
+
+class SetpointLog:
+    """A Supervisor observer keeping the setpoints the engine sent to each robot."""
+
+    def __init__(self) -> None:
+        self.setpoints: list = []
+
+    def on_input(self, t, kind, name, obj) -> None:
+        pass
+
+    def on_tick(self, t, snapshot, actions) -> None:
+        self.setpoints += [a.setpoint for a in actions if type(a).__name__ == "SendSetpoint"]
+
+    def on_events(self, events) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+async def test_daemon_flies_the_vehicle_from_the_example_config():
+    """The runtime (config -> Supervisor -> engine) drives this driver against the peer."""
+    from pointd.config import parse_config
+    from pointd.daemon import Supervisor
+
+    data = tomllib.loads((Path(__file__).parents[1] / "config" / "mavlink.toml").read_text())
+    with MavlinkVehicle("ardupilot") as v:
+        data["robots"][0]["uri"] = v.uri
+        data["bus"] = {"enabled": False}
+        log = SetpointLog()
+        sup = Supervisor(parse_config(data), observers=[log])
+        stop = asyncio.Event()
+        task = asyncio.create_task(sup.run(stop))
+
+        def robot_state() -> dict:
+            return sup.command("status", {})["snapshot"]["robots"]["copter"]
+
+        try:
+            await wait_for(
+                lambda: (robot_state()["link"] or {}).get("state") == "connected", 3.0, "link up"
+            )
+            sup.command("takeoff", {"robot": "copter"})
+            await wait_for(lambda: robot_state()["state"] == "autonomous", 8.0, "hovering")
+            assert -v.position[2] == pytest.approx(1.0, abs=0.1)
+            sup.command("engage", {"user": "alice", "robot": "copter"})
+            await asyncio.sleep(2.0)
+            assert len(log.setpoints) >= 80
+            assert v.setpoint_rate(1.0) >= 40
+            last = log.setpoints[-1].position
+            assert math.dist(vehicle_enu(v), last) < 0.15  # the vehicle went where the engine said
+            sup.command("land", {"robot": "copter"})
+            await wait_for(lambda: not v.armed, 5.0, "landed and disarmed")
+            await wait_for(lambda: robot_state()["flight_state"] == "landed", 2.0, "landed state")
+        finally:
+            stop.set()
+            assert await asyncio.wait_for(task, 10.0) == 0
+
+
+async def test_tcp_link_parses_the_byte_stream():
+    """tcp: (SITL's 5760 style): frames split across reads are reassembled, not dropped."""
+    v = MavlinkVehicle("px4", transport="tcp")
+    v.tcp_chunk = 7  # every frame crosses write boundaries
+    v.start()
+    async with running(v.uri, v) as robot:
+        await robot.set_mode("LOITER")
+        assert v.mode == "LOITER"
+        await asyncio.sleep(0.3)
+        assert robot.stats["malformed_frames"] == 0
+        assert robot.stats["rx_messages"] > 20
