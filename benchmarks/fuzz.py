@@ -16,14 +16,17 @@ under atheris' coverage-guided mutator for ``--atheris-runs`` inputs.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
 import logging
 import random
+import re
 import struct
+import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 log = logging.getLogger(__name__)
@@ -94,6 +97,20 @@ class Mutator:
         return self.mutate(self.rng.choice(self.seeds))
 
 
+@contextlib.contextmanager
+def quiet(*names: str) -> Iterator[None]:
+    """Silence the named loggers while fuzzing (garbage makes a lot of warnings and tracebacks)."""
+    loggers = [logging.getLogger(n) for n in names]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        for lg, level in zip(loggers, levels, strict=True):
+            lg.setLevel(level)
+
+
 # -- CLI ------------------------------------------------------------------------------------
 
 #: parser name -> (module, harness function); each harness is `fn(n, seed) -> dict`.
@@ -102,6 +119,7 @@ HARNESSES: dict[str, tuple[str, str]] = {
     "myo": ("tests.test_fuzz_ble", "fuzz_myo"),
     "crtp": ("tests.test_fuzz_radio", "fuzz_crtp"),
     "mavlink": ("tests.test_fuzz_radio", "fuzz_mavlink"),
+    "mavlink_signed": ("tests.test_fuzz_radio", "fuzz_mavlink_signed"),
     "arsdk": ("tests.test_fuzz_radio", "fuzz_arsdk"),
     "config_toml": ("tests.test_fuzz_config", "fuzz_config_toml"),
     "config_tables": ("tests.test_fuzz_config", "fuzz_config_tables"),
@@ -125,22 +143,39 @@ def _load(spec: tuple[str, str]) -> Callable:
     return getattr(importlib.import_module(module), name)
 
 
-def run_atheris(name: str, runs: int) -> dict:
-    """Run one parser under atheris for `runs` inputs; returns counts (or why it could not)."""
+def run_atheris(name: str, runs: int, artifacts: Path) -> dict:
+    """Run one parser under atheris for `runs` inputs in a child process (libFuzzer exits
+    the process when done); returns its counts and any crashing input (base64), or why it
+    could not run. Crashing inputs are written into `artifacts`."""
     try:
-        import atheris
+        import atheris  # noqa: F401
     except ImportError:
-        return {"skipped": "atheris is not installed"}
-    target = _load(ATHERIS_TARGETS[name])()
+        return {"skipped": "atheris is not installed (pip install atheris)"}
+    artifacts.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    # atheris exits the process when it is done; run it in a child-free way by
-    # bounding the run count and catching the SystemExit it raises at the end.
-    atheris.Setup([sys.argv[0], f"-runs={runs}", "-print_final_stats=1"], target)
-    try:
-        atheris.Fuzz()
-    except SystemExit:
-        pass
-    return {"runs": runs, "wall_s": round(time.perf_counter() - t0, 2)}
+    cmd = [sys.executable, "-m", "benchmarks.fuzz", "--atheris-child", name]
+    cmd += ["--atheris-runs", str(runs), "--out", str(artifacts / "unused.json")]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
+    out: dict = {k: int(v) for k, v in re.findall(r"stat::(\w+):\s*(\d+)", proc.stderr)}
+    out.update(returncode=proc.returncode, wall_s=round(time.perf_counter() - t0, 2))
+    if proc.returncode != 0:
+        text = proc.stdout + proc.stderr
+        crash = re.search(r"Base64: (\S+)", text)
+        error = re.search(r"Uncaught Python exception: ===\n(.*)", text)
+        out["crash_base64"] = crash.group(1) if crash else None
+        out["crash_error"] = error.group(1) if error else None
+    return out
+
+
+def _atheris_child(name: str, runs: int, artifacts: Path) -> None:
+    """The child side of `run_atheris`: instrument the project, fuzz one target."""
+    import atheris
+
+    with atheris.instrument_imports(include=["drivers", "pointd"]):
+        target = _load(ATHERIS_TARGETS[name])()
+    argv = [sys.argv[0], f"-runs={runs}", "-print_final_stats=1"]
+    atheris.Setup([*argv, f"-artifact_prefix={artifacts}/atheris-{name}-"], target)
+    atheris.Fuzz()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -152,8 +187,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--only", action="append", choices=sorted(HARNESSES), help="run just these")
     ap.add_argument("--atheris", action="append", choices=sorted(ATHERIS_TARGETS), default=[])
     ap.add_argument("--atheris-runs", type=int, default=100_000)
+    ap.add_argument("--atheris-child", choices=sorted(ATHERIS_TARGETS), help=argparse.SUPPRESS)
     ap.add_argument("--out", default="results/fuzz.json")
     args = ap.parse_args(argv)
+    if args.atheris_child:
+        _atheris_child(args.atheris_child, args.atheris_runs, Path(args.out).parent)
+        return 0
     logging.basicConfig(level=logging.WARNING)
     logging.getLogger("pointd").setLevel(logging.ERROR)
     logging.getLogger("drivers").setLevel(logging.ERROR)
@@ -165,18 +204,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             counts = _load(HARNESSES[name])(n, args.seed)
             counts["ok"] = True
-        except AssertionError as exc:
-            counts = {"ok": False, "failure": str(exc)[:2000]}
+        except Exception as exc:  # an invariant or a contract broke: record it, go on
+            counts = {"ok": False, "failure": f"{type(exc).__name__}: {exc}"[:2000]}
             failed = True
         counts["wall_s"] = round(time.perf_counter() - t0, 2)
         results[name] = counts
         print(f"{name:18s} {json.dumps(counts, sort_keys=True)}", flush=True)
     for name in args.atheris:
-        results[f"atheris_{name}"] = run_atheris(name, args.atheris_runs)
+        results[f"atheris_{name}"] = run_atheris(name, args.atheris_runs, Path(args.out).parent)
         print(f"atheris {name}: {results[f'atheris_{name}']}", flush=True)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"budget": args.budget, "seed": args.seed, "results": results}, indent=2))
+    out.write_text(
+        json.dumps({"budget": args.budget, "seed": args.seed, "results": results}, indent=2)
+    )
     print(f"wrote {out}")
     return 1 if failed else 0
 

@@ -159,6 +159,8 @@ class Robot:
     points: NDArray[np.float64]  # odometry positions at the ray times, (N,3)
     yaw: float
     translation: NDArray[np.float64]
+    vo_t: NDArray[np.float64]  # the raw 30 Hz odometry: times (M,) and positions (M,3)
+    vo: NDArray[np.float64]
 
     @property
     def head(self) -> NDArray[np.float64]:
@@ -184,12 +186,12 @@ def make_robot(
 ) -> Robot:
     """The drone's odometry for the segment: 30 Hz VO random walk, interpolated at ray times."""
     yaw, trans = random_frame(rng)
-    t_vo = np.arange(-1.0 / VO_HZ, ray_t[-1] + 2.0 / VO_HZ, 1.0 / VO_HZ)
+    t_vo = np.arange(-0.4, ray_t[-1] + 2.0 / VO_HZ, 1.0 / VO_HZ)  # from before the rays: lags
     gt_r = (trajectory(session, t_vo, phase0) - trans) @ _rz(yaw)
     steps = np.diff(gt_r, axis=0) + (rng.normal(0.0, sigma, (len(t_vo) - 1, 3)) if sigma else 0)
     vo = np.vstack([gt_r[:1], gt_r[:1] + np.cumsum(steps, axis=0)])
     points = np.column_stack([np.interp(ray_t, t_vo, vo[:, k]) for k in range(3)])
-    return Robot(points, yaw, trans)
+    return Robot(points, yaw, trans, t_vo, vo)
 
 
 def head_error(transform_head: NDArray[np.float64]) -> float:

@@ -34,21 +34,26 @@ from benchmarks.lfm_cases import (
     thesis_localize,
     timed,
 )
-from pointd.localization import localize
+from pointd.localization import localize, localize_lagged, warm_up
 
 log = logging.getLogger(__name__)
 
-METHODS = {"pointd": localize, "thesis": thesis_localize}
+#: Each method maps (rays, robot) to an estimate. "pointd" and "thesis" minimise the same
+#: objective on the same pairs (robot positions at the ray times); "pointd+lag" also estimates
+#: the arm's lag behind the robot (pointd.localization.localize_lagged) from the raw odometry.
+METHODS = {
+    "pointd": lambda rays, rob: localize(rays.origins, rays.directions, rob.points),
+    "thesis": lambda rays, rob: thesis_localize(rays.origins, rays.directions, rob.points),
+    "pointd+lag": lambda rays, rob: localize_lagged(
+        rays.t, rays.origins, rays.directions, rob.vo_t, rob.vo
+    )[0],
+}
 
 
 def run_cell(rng: np.random.Generator, duration: float, replicas: int, sigmas=SIGMAS) -> dict:
     """All replicas of one window length, for every sigma (rays shared across sigmas)."""
     rec = {
-        s: {
-            f"{m}_{k}": []
-            for m in METHODS
-            for k in ("err", "time", "id", "residual")
-        }
+        s: {f"{m}_{k}": [] for m in METHODS for k in ("err", "time", "id", "residual")}
         | {"pointd_uncertainty": []}
         for s in sigmas
     }
@@ -62,8 +67,8 @@ def run_cell(rng: np.random.Generator, duration: float, replicas: int, sigmas=SI
             decoy = make_robot(rng, decoy_session, rays.t, decoy_phase, sigma)
             r = rec[sigma]
             for name, fn in METHODS.items():
-                est, dt = timed(fn, rays.origins, rays.directions, robot.points)
-                est_decoy = fn(rays.origins, rays.directions, decoy.points)
+                est, dt = timed(fn, rays, robot)
+                est_decoy = fn(rays, decoy)
                 r[f"{name}_err"].append(head_error(est.transform(robot.head)))
                 r[f"{name}_time"].append(dt)
                 r[f"{name}_id"].append(bool(est.residual < est_decoy.residual))
@@ -84,30 +89,34 @@ def summarize(rec: dict) -> dict:
         out[f"{m}_time_ms"] = float(np.median(rec[f"{m}_time"]) * 1e3)
     ratio = np.asarray(rec["thesis_time"]) / np.asarray(rec["pointd_time"])
     out["speedup_median"] = float(np.median(ratio))
+    out["speedup_of_medians"] = out["thesis_time_ms"] / out["pointd_time_ms"]
+    res_p, res_t = np.asarray(rec["pointd_residual"]), np.asarray(rec["thesis_residual"])
+    out["pointd_residual_not_worse"] = float(np.mean(res_p <= res_t * (1 + 1e-6) + 1e-12))
     unc = np.asarray(rec["pointd_uncertainty"])
     err = np.asarray(rec["pointd_err"])
     finite = np.isfinite(unc)
     out["pointd_uncertainty_median_m"] = float(np.median(unc[finite])) if finite.any() else None
     # Calibration: share of cases whose error is within twice the reported 1-sigma.
-    out["pointd_within_2sigma"] = float(np.mean(err[finite] <= 2 * unc[finite])) if finite.any() else None
+    out["pointd_within_2sigma"] = (
+        float(np.mean(err[finite] <= 2 * unc[finite])) if finite.any() else None
+    )
     return out
 
 
 def markdown_table(results: dict) -> str:
-    """One row per (sigma, duration): errors, identification and times, both methods."""
+    """One row per (sigma, duration): errors, identification and times of each method."""
     lines = [
-        "| sigma | T [s] | pointd med / p90 [m] | thesis med / p90 [m] | id pointd | id thesis "
-        "| pointd [ms] | thesis [ms] | speedup |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| sigma | T [s] | head err med / p90 [m]: pointd | thesis | pointd+lag "
+        "| id: pointd | thesis | +lag | solve [ms]: pointd | thesis | speedup |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key, row in results["cells"].items():
         sigma, dur = key.split("@")
+        errs = " | ".join(f"{row[f'{m}_median_m']:.3f} / {row[f'{m}_p90_m']:.3f}" for m in METHODS)
+        ids = " | ".join(f"{100 * row[f'{m}_id_rate']:.0f}%" for m in METHODS)
         lines.append(
-            f"| {sigma} | {dur} | {row['pointd_median_m']:.3f} / {row['pointd_p90_m']:.3f} "
-            f"| {row['thesis_median_m']:.3f} / {row['thesis_p90_m']:.3f} "
-            f"| {100 * row['pointd_id_rate']:.0f}% | {100 * row['thesis_id_rate']:.0f}% "
-            f"| {row['pointd_time_ms']:.2f} | {row['thesis_time_ms']:.1f} "
-            f"| {row['speedup_median']:.0f}x |"
+            f"| {sigma} | {dur} | {errs} | {ids} | {row['pointd_time_ms']:.2f} "
+            f"| {row['thesis_time_ms']:.1f} | {row['speedup_median']:.0f}x |"
         )
     return "\n".join(lines)
 
@@ -116,20 +125,29 @@ def verdicts(results: dict) -> list[str]:
     """Checks of the issue's targets, as sentences."""
     cells = results["cells"]
     out = []
-    worse = [
-        k
-        for k, r in cells.items()
-        if 1.0 <= float(k.split("@")[1]) <= 10.0
-        and (
-            r["pointd_median_m"] > r["thesis_median_m"] + 1e-3
-            or r["pointd_p90_m"] > r["thesis_p90_m"] + 1e-3
+    for m in ("pointd", "pointd+lag"):
+        worse = [
+            k
+            for k, r in cells.items()
+            if 1.0 <= float(k.split("@")[1]) <= 10.0
+            and (
+                r[f"{m}_median_m"] > r["thesis_median_m"] + 1e-3
+                or r[f"{m}_p90_m"] > r["thesis_p90_m"] + 1e-3
+            )
+        ]
+        ratios = [
+            r[f"{m}_median_m"] / r["thesis_median_m"]
+            for k, r in cells.items()
+            if 1.0 <= float(k.split("@")[1]) <= 10.0 and r["thesis_median_m"] > 0
+        ]
+        gain = f"median error {100 * (1 - float(np.mean(ratios))):.0f}% lower on average"
+        out.append(
+            f"accuracy {m} vs thesis (1-10 s): "
+            + ("median and p90 <= thesis in every cell" if not worse else f"worse in {worse}")
+            + f"; {gain}"
         )
-    ]
-    out.append(
-        "accuracy (1-10 s): pointd median and p90 <= thesis in every cell"
-        if not worse
-        else f"accuracy (1-10 s): pointd worse than thesis in {worse}"
-    )
+    not_worse = float(np.mean([r["pointd_residual_not_worse"] for r in cells.values()]))
+    out.append(f"pointd residual <= thesis residual in {100 * not_worse:.1f}% of all solves")
     three = [r for k, r in cells.items() if float(k.split("@")[1]) == 3.0]
     if three:
         sp = float(np.median([r["speedup_median"] for r in three]))
@@ -137,11 +155,11 @@ def verdicts(results: dict) -> list[str]:
     for dur, target in ((2.0, 0.9), (5.0, 1.0)):
         key = f"0.005@{dur:g}"
         if key in cells:
-            rate = cells[key]["pointd_id_rate"]
-            ok = "ok" if rate >= target else "MISSED"
+            rates = ", ".join(f"{m} {100 * cells[key][f'{m}_id_rate']:.0f}%" for m in METHODS)
+            best = max(cells[key][f"{m}_id_rate"] for m in METHODS)
+            ok = "ok" if best >= target else "MISSED"
             out.append(
-                f"identification sigma=0.005, {dur:g} s: {100 * rate:.0f}% "
-                f"(target {100 * target:.0f}%) {ok}"
+                f"identification sigma=0.005, {dur:g} s: {rates} (target {100 * target:.0f}%) {ok}"
             )
     return out
 
@@ -160,6 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     replicas = args.replicas or (10 if args.quick else 100)
     rng = np.random.default_rng(args.seed)
+    warm_up()  # compile the solver's numba kernels before anything is timed
     cells: dict[str, dict] = {}
     raw: dict[str, dict] = {}
     t_start = time.monotonic()
@@ -177,8 +196,9 @@ def main(argv: list[str] | None = None) -> int:
             c = cells[key]
             print(
                 f"  T={dur:>4g}s sigma={sigma:<5g} err med pointd {c['pointd_median_m']:.3f} "
-                f"thesis {c['thesis_median_m']:.3f} m | id {100 * c['pointd_id_rate']:.0f}% / "
-                f"{100 * c['thesis_id_rate']:.0f}% | {c['pointd_time_ms']:.2f} / "
+                f"thesis {c['thesis_median_m']:.3f} +lag {c['pointd+lag_median_m']:.3f} m | "
+                f"id {100 * c['pointd_id_rate']:.0f}/{100 * c['thesis_id_rate']:.0f}/"
+                f"{100 * c['pointd+lag_id_rate']:.0f}% | {c['pointd_time_ms']:.2f} / "
                 f"{c['thesis_time_ms']:.1f} ms  [{time.monotonic() - t_start:.0f} s]",
                 flush=True,
             )
@@ -205,8 +225,10 @@ def main(argv: list[str] | None = None) -> int:
         print(v)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     results["raw"] = {
-        k: {kk: [None if isinstance(x, float) and not math.isfinite(x) else x for x in vv]
-            for kk, vv in v.items()}
+        k: {
+            kk: [None if isinstance(x, float) and not math.isfinite(x) else x for x in vv]
+            for kk, vv in v.items()
+        }
         for k, v in raw.items()
     }
     args.out.write_text(json.dumps(results, indent=1))

@@ -5,15 +5,17 @@ the other robots hovering) it measures
   - tick period jitter: |period - 1/tick_hz| between consecutive ticks (p50/p99, ms), and the
     lateness of each tick against its absolute deadline;
   - sample-to-setpoint latency: from the arrival of the IMU sample a setpoint was computed from
-    (the newest sample of the engaged user at tick time) to the hand-over of that setpoint to the
-    robot driver (p50/p99, ms). IMU streams and the tick are not phase-locked, so this includes
-    the wait for the next tick (up to one period); the processing part alone (tick start to
-    hand-over) is reported as `tick_to_setpoint`;
-  - CPU: process CPU time over wall time (cores, including the simulated devices themselves)
-    and engine CPU per tick (thread time inside Engine.tick, ms).
+    (the engaged user's newest sample, stamped as the wearable hands it to the daemon) to the
+    hand-over of that setpoint to the robot driver (p50/p99, ms). With the Supervisor's fast
+    path (default) each sample's setpoint goes out on arrival (Engine.step_user); with
+    --no-fast-path setpoints wait for the tick, whose phase only follows the first user. The
+    processing part alone (arrival or tick start to hand-over) is `processing`, and setpoints
+    per robot per second are compared with samples per user per second;
+  - CPU: process CPU time over wall time (cores, including the simulated devices themselves),
+    engine CPU per tick (thread time inside Engine.tick, ms) and per fast-path call.
 Targets: jitter p99 < 2 ms, sample-to-setpoint p99 < 5 ms, 10x30 within half a core.
 
-Usage: python benchmarks/loop.py [--seconds 10] [--quick] [--out results/loop.json]
+Usage: python benchmarks/loop.py [--seconds 10] [--quick] [--no-fast-path] [--out results/loop.json]
 """
 
 from __future__ import annotations
@@ -38,18 +40,29 @@ from pointd.sdnotify import Notifier
 
 
 class TimedEngine(Engine):
-    """The real engine, timing each tick (thread CPU) and recording when it started."""
+    """The real engine, timing each tick and fast-path call (thread CPU)."""
 
     def __init__(self, config) -> None:
         super().__init__(config)
         self.cpu: list[float] = []
+        self.fast_cpu: list[float] = []
         self.tick_started = 0.0
+        self.in_tick = False
 
     def tick(self, t):
         self.tick_started = time.monotonic()
+        self.in_tick = True
         c0 = time.thread_time()
-        out = super().tick(t)
-        self.cpu.append(time.thread_time() - c0)
+        try:
+            return super().tick(t)
+        finally:
+            self.cpu.append(time.thread_time() - c0)
+            self.in_tick = False
+
+    def step_user(self, user, t):
+        c0 = time.thread_time()
+        out = super().step_user(user, t)
+        self.fast_cpu.append(time.thread_time() - c0)
         return out
 
 
@@ -72,6 +85,33 @@ class Staggered:
     async def run(self, sink) -> None:
         await asyncio.sleep(self._delay)
         await self._dev.run(sink)
+
+
+class _StampingSink:
+    """An IMU sink that stamps each sample's arrival before the daemon sees it."""
+
+    def __init__(self, sink, probe: Probe, user: str) -> None:
+        self._sink = sink
+        self._probe = probe
+        self._user = user
+
+    def __getattr__(self, name):
+        return getattr(self._sink, name)
+
+    def on_sample(self, sample) -> None:
+        self._probe.arrived(self._user, time.monotonic())
+        self._sink.on_sample(sample)
+
+
+class TimedImu(Staggered):
+    """A staggered wearable whose sample arrivals the probe sees first."""
+
+    def __init__(self, dev, probe: Probe, start_delay: float = 0.0) -> None:
+        super().__init__(dev, start_delay)
+        self._probe = probe
+
+    async def run(self, sink) -> None:
+        await super().run(_StampingSink(sink, self._probe, self.name))
 
 
 class TimedRobot(Staggered):
@@ -97,11 +137,18 @@ class Probe:
         self.latency: list[float] = []
         self.lead_latency: list[float] = []
         self.processing: list[float] = []
+        self.samples: dict[str, int] = {}
+        self.setpoints: dict[str, int] = {}
+        self.from_tick = 0
         self.measuring = False
 
+    def arrived(self, user: str, now: float) -> None:
+        self.last_sample[user] = now
+        if self.measuring:
+            self.samples[user] = self.samples.get(user, 0) + 1
+
     def on_input(self, t, kind, name, obj) -> None:
-        if kind == "sample":
-            self.last_sample[name] = time.monotonic()
+        pass
 
     def on_tick(self, t, snapshot, actions) -> None:
         if self.measuring:
@@ -118,9 +165,14 @@ class Probe:
         if not self.measuring or user is None or user not in self.last_sample:
             return
         self.latency.append(now - self.last_sample[user])
+        self.setpoints[robot] = self.setpoints.get(robot, 0) + 1
         if user == "u0":  # the user whose IMU the tick phase locks to
             self.lead_latency.append(now - self.last_sample[user])
-        self.processing.append(now - self.engine.tick_started)
+        if self.engine.in_tick:
+            self.from_tick += 1
+            self.processing.append(now - self.engine.tick_started)
+        else:
+            self.processing.append(now - self.last_sample[user])
 
 
 def _free_port() -> int:
@@ -155,29 +207,40 @@ def make_config(users: int, robots: int, tick_phase: str = "input") -> dict:
         "tick_phase": tick_phase,
         "bus": {"listen": [f"tcp/127.0.0.1:{_free_port()}"], "state_hz": 20},
         "recording": {"enabled": False},
+        # Users hold still on their target: without this they would land their robots by
+        # pointing half-way through the measurement, and stop the setpoint streams.
+        "interaction": {"land_by_pointing": False},
         "users": people,
         "robots": fleet,
     }
+
+
+def _round(values: list[float], f) -> float:
+    return round(f(values), 2) if values else float("nan")
 
 
 def pct(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values) * 1000.0, q)) if values else float("nan")
 
 
-async def run_case(users: int, robots: int, seconds: float, tick_phase: str = "input") -> dict:
+async def run_case(
+    users: int, robots: int, seconds: float, tick_phase: str = "input", fast_path: bool = True
+) -> dict:
     config = parse_config(make_config(users, robots, tick_phase))
     engine = TimedEngine(config.engine)
     owner_of = {f"r{i}": f"u{i}" for i in range(users)}
     probe = Probe(owner_of, engine)
     bus = Bus.from_config(config)  # state published at 20 Hz, as in the daemon
     sup = Supervisor(config, engine=engine, observers=[probe, bus], notifier=Notifier({}))
+    sup.fast_path = fast_path
     period = 1.0 / config.tick_hz
     sup.robots = {
         n: TimedRobot(d, probe, start_delay=j * period / robots)
         for j, (n, d) in enumerate(sup.robots.items())
     }
     sup.imus = {
-        n: Staggered(d, start_delay=i * period / users) for i, (n, d) in enumerate(sup.imus.items())
+        n: TimedImu(d, probe, start_delay=i * period / users)
+        for i, (n, d) in enumerate(sup.imus.items())
     }
     stop = asyncio.Event()
     task = asyncio.create_task(sup.run(stop))
@@ -204,6 +267,7 @@ async def run_case(users: int, robots: int, seconds: float, tick_phase: str = "i
     await asyncio.sleep(1.0)  # settle
     probe.measuring = True
     engine.cpu.clear()
+    engine.fast_cpu.clear()
     cpu0, wall0 = time.process_time(), time.monotonic()
     await asyncio.sleep(seconds)
     cpu1, wall1 = time.process_time(), time.monotonic()
@@ -216,10 +280,16 @@ async def run_case(users: int, robots: int, seconds: float, tick_phase: str = "i
     lateness = [((t - t0) % period) for t in probe.ticks]
     lateness = [min(x, period - x) for x in lateness]
     cores = (cpu1 - cpu0) / (wall1 - wall0)
+    wall = wall1 - wall0
+    sample_hz = [n / wall for n in probe.samples.values()]
+    setpoint_hz = [n / wall for n in probe.setpoints.values()]
+    # Setpoints a robot got per sample of its user (<= 1: never two setpoints for one sample).
+    per_sample = [n / max(1, probe.samples.get(owner_of[r], 0)) for r, n in probe.setpoints.items()]
     return {
         "users": users,
         "robots": robots,
         "tick_phase": tick_phase,
+        "fast_path": fast_path,
         "engaged": engaged,
         "seconds": round(wall1 - wall0, 2),
         "ticks": len(probe.ticks),
@@ -235,10 +305,18 @@ async def run_case(users: int, robots: int, seconds: float, tick_phase: str = "i
             "p50": pct(probe.lead_latency, 50),
             "p99": pct(probe.lead_latency, 99),
         },
-        "tick_to_setpoint_ms": {"p50": pct(probe.processing, 50), "p99": pct(probe.processing, 99)},
+        "processing_ms": {"p50": pct(probe.processing, 50), "p99": pct(probe.processing, 99)},
+        "setpoints_from_tick": probe.from_tick,
+        "sample_hz_per_user": {"min": _round(sample_hz, min), "max": _round(sample_hz, max)},
+        "setpoint_hz_per_robot": {"min": _round(setpoint_hz, min), "max": _round(setpoint_hz, max)},
+        "setpoints_per_sample_max": _round(per_sample, max),
         "engine_cpu_per_tick_ms": {
             "mean": float(np.mean(engine.cpu) * 1000) if engine.cpu else float("nan"),
             "p99": pct(engine.cpu, 99),
+        },
+        "engine_cpu_per_fast_call_ms": {
+            "mean": float(np.mean(engine.fast_cpu) * 1000) if engine.fast_cpu else float("nan"),
+            "calls_per_s": round(len(engine.fast_cpu) / wall, 1),
         },
         "process_cpu_cores": round(cores, 3),
         "process_cpu_per_tick_ms": round((cpu1 - cpu0) / max(1, len(probe.ticks)) * 1000, 3),
@@ -257,6 +335,9 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="3 s per case")
     ap.add_argument("--out", default=str(Path("results") / "loop.json"))
     ap.add_argument("--tick-phase", default="input", choices=("input", "free"))
+    ap.add_argument(
+        "--no-fast-path", action="store_true", help="setpoints only at the tick (the old way)"
+    )
     args = ap.parse_args()
     seconds = 3.0 if args.quick else args.seconds
     results = {
@@ -264,7 +345,7 @@ def main() -> None:
         "cases": [],
     }
     for users, robots in ((1, 1), (10, 30)):
-        r = asyncio.run(run_case(users, robots, seconds, args.tick_phase))
+        r = asyncio.run(run_case(users, robots, seconds, args.tick_phase, not args.no_fast_path))
         results["cases"].append(r)
         print(
             f"{users:>2} users x {robots:>2} robots ({r['engaged']} engaged, {r['ticks']} ticks): "
@@ -272,8 +353,11 @@ def main() -> None:
             f"sample->setpoint p50 {r['sample_to_setpoint_ms']['p50']:.2f} / "
             f"p99 {r['sample_to_setpoint_ms']['p99']:.2f} ms "
             f"(lead user p99 {r['lead_user_sample_to_setpoint_ms']['p99']:.2f} ms) "
-            f"(tick->setpoint p99 {r['tick_to_setpoint_ms']['p99']:.3f} ms), "
-            f"engine {r['engine_cpu_per_tick_ms']['mean']:.3f} ms/tick, "
+            f"(processing p99 {r['processing_ms']['p99']:.3f} ms), "
+            f"setpoints {r['setpoint_hz_per_robot']['max']:.1f} Hz/robot "
+            f"(<= {r['setpoints_per_sample_max']:.2f} per sample), "
+            f"engine {r['engine_cpu_per_tick_ms']['mean']:.3f} ms/tick "
+            f"+ {r['engine_cpu_per_fast_call_ms']['mean']:.3f} ms/sample, "
             f"process {r['process_cpu_cores']:.2f} cores, overruns {r['overruns']}"
         )
     out = Path(args.out)

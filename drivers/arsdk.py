@@ -504,6 +504,10 @@ class ArsdkLink(asyncio.DatagramProtocol):
                 self.rtt = now - sent
             return
         if frame.type == FRAME_DATA_WITH_ACK:
+            if frame.buffer >= ACK_OFFSET:  # its ACK would need buffer + 128 > 255: not ARSDK
+                self.stats.malformed += 1
+                log.debug("dropped DATA_WITH_ACK frame on ack-range buffer %d", frame.buffer)
+                return
             self.send_frame(FRAME_ACK, frame.buffer + ACK_OFFSET, bytes([frame.seq]))
             if self._last_acked_rx.get(frame.buffer) == frame.seq:
                 self.stats.duplicates += 1

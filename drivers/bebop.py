@@ -304,7 +304,7 @@ class BebopConfig:
             raise ValueError(f"robots.kind: expected 'bebop', got {cfg.get('kind')!r}")
         if not isinstance(values.get("name"), str) or not values["name"]:
             raise ValueError("robots.name: required")
-        uri = cfg.get("uri", cls.host)
+        uri = cfg.get("uri", known["host"].default)  # cls.host is a slot descriptor
         if not isinstance(uri, str) or not uri:
             raise ValueError(f"robots.uri: expected a host, got {uri!r}")
         host, _, port = uri.removeprefix("bebop://").partition(":")
@@ -374,7 +374,7 @@ class BebopDriver:
         self._jump_phase: tuple[float, float, int, int] | None = None
         self._pcmd_seq = 0
         self._stats_base: dict[str, int] = {}
-        self._counters = {"pcmd_sent": 0, "connects": 0, "pose_updates": 0}
+        self._counters = {"pcmd_sent": 0, "connects": 0, "pose_updates": 0, "nonfinite": 0}
         self._settings: dict[str, Any] = {}
         self._led_warned = False
 
@@ -737,6 +737,10 @@ class BebopDriver:
         sink = self._sink
         a = cmd.args
         name = cmd.name
+        if not all(math.isfinite(v) for v in a.values() if isinstance(v, float)):
+            self._counters["nonfinite"] += 1  # a NaN speed would poison the odometry for good
+            log.debug("%s: dropped %s with a non-finite argument: %s", self.name, name, a)
+            return
         if name == "PilotingState.SpeedChanged":
             self.odometry.on_speed(t, (a["speedX"], a["speedY"], a["speedZ"]))
             self._counters["pose_updates"] += 1

@@ -4,8 +4,12 @@ The driver speaks MAVLink 2 as a ground station: it sends a GCS heartbeat at
 1 Hz, asks the vehicle for LOCAL_POSITION_NED and ATTITUDE at the loop rate and
 for battery (SYS_STATUS, BATTERY_STATUS) and EXTENDED_SYS_STATE more slowly with
 SET_MESSAGE_INTERVAL (MAV_CMD 511), checks every COMMAND_ACK, and streams
-SET_POSITION_TARGET_LOCAL_NED (position-only mask) while it controls the
-vehicle.
+SET_POSITION_TARGET_LOCAL_NED (position-only mask; the jump adds a velocity
+feed-forward) while it controls the vehicle. A command the vehicle refuses
+raises DeviceError naming the MAV_CMD and MAV_RESULT; one it never acknowledges
+(after retransmissions) raises DeviceTimeout. Link loss (no heartbeat) is a
+link state, and the stream stops; after a reconnect `takeoff()` takes control
+back (the autopilot holds or runs its own failsafe meanwhile).
 
 Flavours:
 - ArduPilot: GUIDED mode, arm, MAV_CMD_NAV_TAKEOFF, position targets, LAND mode.
@@ -58,6 +62,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import hashlib
+import hmac
 import logging
 import math
 import threading
@@ -87,6 +93,7 @@ log = logging.getLogger(__name__)
 # yaw rate; 3576 also ignores yaw, 2552 keeps it.
 MASK_POSITION_ONLY = 3576
 MASK_POSITION_YAW = 2552
+MASK_VELOCITY_BITS = 0b111000  # cleared during the jump: velocity feed-forward
 FORCE_DISARM_MAGIC = 21196
 SIGNING_EPOCH = 1420070400  # MAVLink 2 signing timestamps count from 2015-01-01
 RUNTIME_KEYS = frozenset({"frame"})  # read by pointd.config, not by the driver
@@ -364,6 +371,31 @@ class ClockMap:
         return device_t + self._offset
 
 
+class _MAVLink(mav2.MAVLink):
+    """pymavlink's codec with a signature check that authenticates a frame before its timestamp
+    counts. pymavlink records the stream timestamp first, so one forged frame with a future
+    timestamp would make every later genuine frame look replayed."""
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:  # noqa: N803
+        """Accept a signed frame: valid HMAC first, then a timestamp newer than the stream's."""
+        sig = self.signing
+        if sig.secret_key is None:
+            return False
+        digest = hashlib.sha256(bytes(sig.secret_key) + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+            return False
+        stamp = int.from_bytes(msgbuf[-12:-6], "little")
+        stream = (msgbuf[-13], srcSystem, srcComponent)
+        last = sig.stream_timestamps.get(stream)
+        if last is not None and stamp <= last:
+            return False  # replayed or reordered
+        if last is None and stamp + 6_000_000 < sig.timestamp:
+            return False  # a new stream more than a minute behind our clock (10 us units)
+        sig.stream_timestamps[stream] = stamp
+        sig.timestamp = max(sig.timestamp, stamp)
+        return True
+
+
 class MavlinkRobot:
     """A MAVLink vehicle (ArduPilot or PX4) as a pointd Robot."""
 
@@ -374,7 +406,7 @@ class MavlinkRobot:
         self.options = options
         self._clock = clock
         self._writer = _Writer()
-        self._mav = mav2.MAVLink(self._writer, options.source_system, options.source_component)
+        self._mav = _MAVLink(self._writer, options.source_system, options.source_component)
         self._mav.robust_parsing = True
         if options.signing_key_file:
             key = load_signing_key(options.signing_key_file)
@@ -389,6 +421,7 @@ class MavlinkRobot:
             "rx_messages": 0,
             "malformed_frames": 0,
             "bad_signature": 0,
+            "nonfinite": 0,
             "setpoints_sent": 0,
             "setpoints_ignored": 0,
             "seq_lost": 0,
@@ -402,6 +435,7 @@ class MavlinkRobot:
         self._target_yaw: float | None = None
         self._cmd_pos: Vec3 | None = None
         self._jump_dz = 0.0
+        self._jump_vz = 0.0
         self._streaming = False
         self._emergency = False
         self._pending: dict[int, asyncio.Future[int]] = {}
@@ -574,7 +608,16 @@ class MavlinkRobot:
         self._connected.set()
         self._update_flight()
 
+    def _finite(self, *values: float) -> bool:
+        """True if all are finite; otherwise count the message as carrying garbage."""
+        if all(math.isfinite(v) for v in values):
+            return True
+        self._stats["nonfinite"] += 1
+        return False
+
     def _on_local_position(self, msg: Any, now: float) -> None:
+        if not self._finite(msg.x, msg.y, msg.z):
+            return
         t = self._clockmap.map(msg.time_boot_ms / 1000.0, now)
         pose = Pose(t, ned_to_enu((msg.x, msg.y, msg.z)), self._yaw)
         self._pose = pose
@@ -586,6 +629,8 @@ class MavlinkRobot:
             self._sink.on_pose(pose)
 
     def _on_attitude(self, msg: Any, now: float) -> None:
+        if not self._finite(msg.yaw):
+            return
         self._yaw = yaw_ned_to_enu(msg.yaw)
 
     def _on_sys_status(self, msg: Any, now: float) -> None:
@@ -794,6 +839,9 @@ class MavlinkRobot:
             mask, yaw = MASK_POSITION_ONLY, 0.0
         else:
             mask, yaw = MASK_POSITION_YAW, yaw_enu_to_ned(self._target_yaw)
+        vd = -self._jump_vz  # NED down velocity
+        if vd:
+            mask &= ~MASK_VELOCITY_BITS
         self._mav.set_position_target_local_ned_send(
             int(self._clock() * 1000) & 0xFFFFFFFF,
             self._sysid,
@@ -805,7 +853,7 @@ class MavlinkRobot:
             d,
             0,
             0,
-            0,
+            vd,
             0,
             0,
             0,
@@ -896,6 +944,11 @@ class MavlinkRobot:
         Also the way to take control back of a vehicle already flying (after a link loss the
         driver stops streaming and the autopilot holds or runs its failsafe).
         """
+        if not self._connected.is_set():  # a takeoff asked for at start-up waits for the link
+            try:
+                await asyncio.wait_for(self._connected.wait(), self.options.connect_timeout)
+            except TimeoutError:
+                raise DeviceError(f"{self.name}: not connected") from None
         self._require_link()
         pose = await self._wait_pose()
         x, y, _ = pose.position
@@ -947,22 +1000,51 @@ class MavlinkRobot:
         self._target_yaw = setpoint.yaw
 
     async def hover(self) -> None:
-        """Hold the current position (a new send_setpoint moves on again)."""
+        """Hold the current position (a new send_setpoint moves on again).
+
+        A vehicle already in the air that this driver does not control yet (a restarted
+        daemon, a link that came back) is taken over at its current position.
+        """
+        # pointd faults (issue 6): adopt an airborne vehicle in hover, never a takeoff climb.
+        if not self._streaming and self.flight_state == FlightState.FLYING:
+            await self._take_over((await self._wait_pose()).position)
+            return
         if not self._streaming or self._pose is None:
             raise DeviceError(f"{self.name}: cannot hover, not flying under driver control")
         self._target = self._pose.position
         self._cmd_pos = self._target
 
+    async def _take_over(self, position: Vec3) -> None:
+        """Hold `position` under setpoint control: stream it, then GUIDED / OFFBOARD (no arming)."""
+        self._target, self._target_yaw, self._cmd_pos = tuple(position), None, None
+        self._streaming = True
+        try:
+            if self._autopilot == "px4":
+                await asyncio.sleep(self.options.offboard_prestream_s)  # PX4 wants a stream first
+                await self.set_mode("OFFBOARD")
+            elif self.mode != "GUIDED":
+                await self.set_mode("GUIDED")
+        except BaseException:
+            self._streaming = False
+            raise
+
     async def jump(self) -> None:
-        """Hop `jump_height` up for `jump_up_s`, then back down over `jump_down_s`."""
+        """Hop `jump_height` up within `jump_up_s`, then back down over `jump_down_s`.
+
+        Position targets carry a velocity feed-forward (height / phase time) during the hop:
+        with a position step alone an autopilot's position controller would barely move in
+        0.15 s. Afterwards the stream is position-only again.
+        """
         if not self._streaming:
             raise DeviceError(f"{self.name}: cannot jump, not flying under driver control")
-        self._jump_dz = self.options.jump_height
+        h, up, down = self.options.jump_height, self.options.jump_up_s, self.options.jump_down_s
         try:
-            await asyncio.sleep(self.options.jump_up_s)
+            self._jump_dz, self._jump_vz = h, h / up
+            await asyncio.sleep(up)
+            self._jump_dz, self._jump_vz = 0.0, -h / down
+            await asyncio.sleep(down)
         finally:
-            self._jump_dz = 0.0
-        await asyncio.sleep(self.options.jump_down_s)
+            self._jump_dz = self._jump_vz = 0.0
 
     async def set_led(self, led: Led) -> None:
         """MAVLink vehicles here have no LED: a no-op, logged once."""

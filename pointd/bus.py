@@ -23,11 +23,14 @@ import json
 import logging
 import math
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
 from pointd.engine import COMMANDS, CommandError, Event
+
+if TYPE_CHECKING:
+    from pointd.security import SecurityConfig
 
 log = logging.getLogger(__name__)
 
@@ -100,8 +103,10 @@ def parse_args(payload: bytes | None) -> dict:
         return {}
     try:
         args = json.loads(payload.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except ValueError as exc:  # bad UTF-8, bad JSON, or an integer past int_max_str_digits
         raise CommandError(f"payload is not valid JSON: {exc}") from None
+    except RecursionError:  # nesting deeper than the interpreter's stack allows
+        raise CommandError("payload is nested too deeply") from None
     if not isinstance(args, dict):
         raise CommandError(f"payload must be a JSON object, got {type(args).__name__}")
     return args
@@ -120,8 +125,10 @@ class Bus:
         multicast_scouting: bool = False,
         state_hz: float = 20.0,
         zenoh_file: str | None = None,
+        security: SecurityConfig | None = None,
     ) -> None:
         self.node = node
+        self._security = security  # None: no authentication or access control
         self._zcfg = (mode, tuple(listen), tuple(connect), multicast_scouting)
         self._zenoh_file = zenoh_file
         self.state_period = 1.0 / state_hz
@@ -146,6 +153,7 @@ class Bus:
             multicast_scouting=b.multicast_scouting,
             state_hz=b.state_hz,
             zenoh_file=b.zenoh_config,
+            security=b.security,
         )
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -159,14 +167,17 @@ class Bus:
         """Open the session and declare everything; `handler(name, args)` runs on `loop`."""
         mode, listen, connect, scouting = self._zcfg
         self._handler, self._loop, self._status = handler, loop, status
-        self._session = s = zenoh.open(
+        from pointd.security import open_daemon_session  # lazy: security imports this module
+
+        self._session = s = open_daemon_session(
+            self._security,
             zenoh_config(
                 mode,
                 listen=listen,
                 connect=connect,
                 multicast_scouting=scouting,
                 base_file=self._zenoh_file,
-            )
+            ),
         )
         self._state_pub = s.declare_publisher(key(self.node, "state"))
         self._events_pub = s.declare_publisher(key(self.node, "events"))

@@ -116,6 +116,8 @@ def run(config_path: str, live: bool) -> None:
 @click.option("--config", "config_path", default=None, type=click.Path(dir_okay=False))
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--record", default=None, type=click.Path(dir_okay=False), help="MCAP output.")
+@click.option("--live", is_flag=True, help="Serve the live 3D view (implies --realtime).")
+@click.option("--port", default=8765, show_default=True, type=int, help="Live view port.")
 def sim(
     scenario: str,
     json_out: bool,
@@ -123,11 +125,14 @@ def sim(
     config_path: str | None,
     seed: int,
     record: str | None,
+    live: bool,
+    port: int,
 ) -> None:
     """Run a simulated session (study3d, landing, identify, ...) and print its metrics."""
     from pointd.sim.runner import run_cli
 
-    sys.exit(run_cli(scenario, json_out, realtime, config_path, seed, record))
+    live_port = port if live else None
+    sys.exit(run_cli(scenario, json_out, realtime, config_path, seed, record, live_port))
 
 
 @cli.command()
@@ -180,6 +185,22 @@ def replay(
     from pointd.replay import run_cli as replay_cli
 
     sys.exit(replay_cli(recording, speed, config_path, live, port, record, check))
+
+
+@cli.command()
+@click.argument("recordings", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False))
+@click.option(
+    "--out", default="results/analysis", show_default=True, type=click.Path(file_okay=False)
+)
+@click.option("--group", default=None, help="Metadata key to compare by (e.g. interface).")
+@click.option(
+    "--subject", default="subject", show_default=True, help="Metadata key of the subject."
+)
+def analyze(recordings: tuple[str, ...], out: str, group: str | None, subject: str) -> None:
+    """Analyse MCAP recordings: the thesis's metrics and plots (h11: pointd.report)."""
+    from pointd.report import run_cli as analyze_cli
+
+    sys.exit(analyze_cli(recordings, out, group, subject))
 
 
 @cli.command(name="check-config")

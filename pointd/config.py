@@ -31,6 +31,7 @@ from typing import Any
 from pointd.devices import ImuSource, Robot
 from pointd.engine import EngineConfig, InteractionConfig, RobotSpec, SafetyConfig, UserSpec
 from pointd.pointing import BodyModel, mount_rotation
+from pointd.security import SecurityConfig, parse_security
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +70,7 @@ class BusConfig:
     multicast_scouting: bool = False
     state_hz: float = 20.0
     zenoh_config: str | None = None
+    security: SecurityConfig | None = None  # [bus.security]; None: no auth or access control
 
 
 @dataclass(frozen=True)
@@ -211,7 +213,12 @@ def _endpoints(value: object, path: str) -> tuple[str, ...]:
 
 
 def _coerce_field(annotation: str, default: object, value: object, path: str) -> object:
-    """Coerce a TOML value to a dataclass field's type (its annotation, else its default)."""
+    """Coerce a TOML value to a dataclass field's type (its annotation, else its default).
+
+    TOML has no null: for an optional field (`float | None`), `false` means None (off).
+    """
+    if value is False and re.search(r"\bNone\b", annotation):
+        return None
     kind = type(default).__name__ if default is not None else ""
     for name in ("bool", "int", "float", "str", "Vec3", "tuple"):
         if re.search(rf"\b{name}\b", annotation):
@@ -267,7 +274,15 @@ def _parse_bus(data: object, base: Path | None = None) -> BusConfig:
         multicast_scouting=_bool(t.get("multicast_scouting", False), "bus.multicast_scouting"),
         state_hz=_number(t.get("state_hz", d.state_hz), "bus.state_hz", minimum=10.0),
         zenoh_config=_zenoh_file(t.get("zenoh_config"), base),
+        security=_security(t.get("security"), base),
     )
+
+
+def _security(value: object, base: Path | None) -> SecurityConfig | None:
+    try:
+        return parse_security(value, base)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 def _zenoh_file(value: object, base: Path | None) -> str | None:
@@ -393,6 +408,14 @@ def _unique(names: list[str], section: str) -> None:
         seen.add(name)
 
 
+def _disjoint(users: list[UserSpec], robots: list[RobotSpec]) -> None:
+    """Refuse a robot named like a user: the Engine (and the bus key space) needs them apart."""
+    user_names = {u.name for u in users}
+    for i, robot in enumerate(robots):
+        if robot.name in user_names:
+            raise _fail(f"robots[{i}].name", f"{robot.name!r} is already a user name")
+
+
 def _array_of_tables(data: dict[str, Any], key: str) -> list[object]:
     value = data.get(key, [])
     if not isinstance(value, list):
@@ -411,6 +434,7 @@ TOP_KEYS = {
     "recording",
     "users",
     "robots",
+    "live",
 }
 
 
@@ -431,6 +455,7 @@ def parse_config(data: dict, *, source: str | None = None) -> Config:
     interaction = _dataclass_from_table(
         InteractionConfig, _table(data.get("interaction", {}), "interaction"), "interaction"
     )
+    _check_live(data.get("live"))
     users, imus = [], []
     for i, entry in enumerate(_array_of_tables(data, "users")):
         spec, imu = _parse_user(entry, f"users[{i}]")
@@ -443,6 +468,7 @@ def parse_config(data: dict, *, source: str | None = None) -> Config:
         robot_devs.append(dev)
     _unique([u.name for u in users], "users")
     _unique([r.name for r in robots], "robots")
+    _disjoint(users, robots)
     engine = EngineConfig(
         users=tuple(users),
         robots=tuple(robots),
@@ -466,6 +492,22 @@ def parse_config(data: dict, *, source: str | None = None) -> Config:
     )
 
 
+def _check_live(table: object) -> None:
+    """Validate the `[live]` table (the Foxglove live view, pointd.live) up front."""
+    if table is None:
+        return
+    _table(table, "live")
+    try:
+        from pointd.live import LiveSettings
+    except ImportError:  # the live view is optional; its own code validates when present
+        return
+    try:
+        LiveSettings.from_table(table)
+    except ValueError as exc:
+        key, sep, reason = str(exc).partition(": ")
+        raise (_fail(key, reason) if sep else _fail("live", str(exc))) from None
+
+
 def load_config(path: str | Path) -> Config:
     """Read and validate one TOML file; ConfigError (with the key path) if anything is wrong."""
     path = Path(path)
@@ -474,6 +516,8 @@ def load_config(path: str | Path) -> Config:
             data = tomllib.load(fh)
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:  # tomllib decodes the bytes itself; TOML must be UTF-8
+        raise ConfigError(f"{path}: not UTF-8 at byte {exc.start}: {exc.reason}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML: {exc}") from None
     return parse_config(data, source=str(path))

@@ -5,7 +5,8 @@ reported to the engine as a disconnected link and restarted with backoff; it nev
 daemon down), then ticks the engine at `tick_hz` on absolute deadlines (no drift: tick k is due
 at start + k / tick_hz, late ticks are skipped rather than bunched). Each tick feeds the engine's
 actions to the devices without blocking (setpoints are synchronous "latest wins" hand-overs;
-everything else is a fire-and-forget task whose failure becomes an event), pings the systemd
+everything else is a fire-and-forget task whose failure becomes an event; a following user's
+setpoint goes out as soon as its IMU sample arrives, via `Engine.step_user`), pings the systemd
 watchdog (only from the tick, so a stalled loop stops the pings), and hands the tick to the
 observers (Zenoh bus, recorder). On stop (SIGTERM/SIGINT or the `stop` event) the engine's
 shutdown actions (hover or land) are executed and awaited with a timeout, devices are
@@ -55,8 +56,9 @@ class Observer(Protocol):
 
     Called on the event loop; must return quickly. `snapshot` builds the engine snapshot on
     demand (call it at most at your publish rate). An observer may also define
-    `async start(supervisor)`, awaited before the devices start (to capture the loop, open
-    sessions, or register a command handler with `supervisor.command`).
+    `start(supervisor)` (plain or async), called before the devices start (to capture the loop,
+    open sessions, or use `supervisor.command`), and `on_command(t, name, args)`, called for
+    every operator command except status.
     """
 
     def on_input(self, t: float, kind: str, name: str, obj: object) -> None:
@@ -203,6 +205,9 @@ class Supervisor:
         self.started_at: float | None = None
         self.running = False
         self._events: list[Event] = []
+        # Per-sample setpoints (see `_fast_setpoint`); False leaves setpoints to the tick.
+        self.fast_path = True
+        self._fast_actions: list[Action] = []
         self._tasks: set[asyncio.Task] = set()
         self._device_tasks: list[asyncio.Task] = []
         self._stop: asyncio.Event | None = None
@@ -218,17 +223,29 @@ class Supervisor:
     def _input(self, kind: str, name: str, obj: object, feed: Callable[[str, Any], None]) -> None:
         if name == self._lead and kind == "sample" and self.phase_lock is not None:
             self.phase_lock.on_arrival(time.monotonic())
+        t = self.clock() if self.observers or kind == "sample" else 0.0
         try:
             feed(name, obj)
+            if kind == "sample" and self.fast_path:
+                self._fast_setpoint(name, t)
         except Exception:
             log.exception("engine rejected %s from %s", kind, name)
         if self.observers:
-            t = self.clock()
             for obs in self.observers:
                 try:
                     obs.on_input(t, kind, name, obj)
                 except Exception:
                     log.exception("observer %r failed on input", obs)
+
+    def _fast_setpoint(self, user: str, t: float) -> None:
+        """Hand `user`'s setpoint for the sample just fed to its robot now (Engine.step_user).
+
+        Why: wearables stream at their own phases, so waiting for the tick would cost each
+        sample up to a tick period. Observers see these actions with the next tick's.
+        """
+        for action in self.engine.step_user(user, t):
+            self.dispatch(action)
+            self._fast_actions.append(action)
 
     def add_observer(self, observer: Observer) -> None:
         """Attach an observer (before `run()`)."""
@@ -244,6 +261,14 @@ class Supervisor:
         """Run an operator command on the engine (call on the loop); raises CommandError."""
         if not isinstance(args, dict):
             raise CommandError(f"arguments must be a JSON object, got {type(args).__name__}")
+        t = self.clock()
+        for obs in self.observers:
+            tap = getattr(obs, "on_command", None)
+            if tap is not None and name != "status":
+                try:
+                    tap(t, name, args)
+                except Exception:
+                    log.exception("observer %r failed on command", obs)
         if name != "status":
             return self.engine.command(name, args, self.clock())
         try:  # the daemon answers status even if the engine has nothing to add
@@ -374,6 +399,7 @@ class Supervisor:
         try:
             actions = self.engine.tick(t)
         except Exception:
+            self._fast_actions.clear()
             self.tick_errors += 1
             if self.tick_errors <= 10 or self.tick_errors % 500 == 0:
                 log.exception("engine tick failed (%d so far)", self.tick_errors)
@@ -385,11 +411,14 @@ class Supervisor:
         if self._events:
             events = self._events + events
             self._events = []
+        seen = actions
+        if self._fast_actions:
+            seen, self._fast_actions = self._fast_actions + actions, []
         if self.observers:
             snap = _lazy_snapshot(self.engine, t)
             for obs in self.observers:
                 try:
-                    obs.on_tick(t, snap, actions)
+                    obs.on_tick(t, snap, seen)
                     if events:
                         obs.on_events(events)
                 except Exception:

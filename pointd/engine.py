@@ -1,13 +1,16 @@
 """The interaction engine: one pure, deterministic object the runtime feeds.
 
 The runtime (or the simulator) calls the `on_*` inputs whenever a device
-delivers, `tick(t)` at the loop rate, and `command()` for operator requests.
+delivers, `tick(t)` at the loop rate, and `command()` for operator requests;
+the daemon also calls `step_user(user, t)` right after each `on_sample`, so a
+following user's setpoint leaves on the sample's arrival, not at the next tick.
 The engine returns `Action`s for devices and records `Event`s; it never does
 I/O and never reads a clock, so a session replays bit for bit. The flows
 themselves live in `pointd.interaction`, the filters in `pointd.safety`, the
 LED and haptic mapping in `pointd.feedback`.
 
 Event kinds (data is JSON-able): user_state, robot_state, imu_stale, imu_fresh,
+imu_jump, reconnected, robot_lost, link_restored, returned, takeoff_failed,
 airborne, selecting, localizing, identified, engaged, jumped, workspace,
 refused, clutch, landing_countdown, landing_tick, landing_cancelled, landing,
 land_above, landed, released, hold, cancelled, emergency_stop, calibrated,
@@ -66,13 +69,49 @@ class RobotSpec:
 
 @dataclass(frozen=True)
 class SafetyConfig:
-    """Always-on filters, in the user frame {H}."""
+    """Always-on filters, in the user frame {H}, and the fault policies.
 
-    geofence_min: Vec3 = (-5.0, -5.0, 0.0)
+    The geofence floor (0.3 m by default) keeps a following robot off the ground: a relaxed
+    arm pointing at the floor never flies it into the floor; landing is its own command.
+
+    `stale_timeout_s`: no IMU sample for this long (or the wearable's link down) and the
+    engaged robot holds position; the user must re-engage. `max_imu_rate_deg_s`: a sample
+    implying a faster rotation than this since the last good one is a quaternion jump: it is
+    rejected as a glitch (dropped, counted, an `imu_jump` event); if the next sample agrees
+    with it, the jump is real (a fusion reset): the robot holds as for a stale stream and the
+    new orientation becomes the reference. The default is about twice a human arm's peak
+    rate (~2000 deg/s), so only changes no arm can make count. `robot_stale_timeout_s`: an airborne robot with no pose
+    for this long is treated as a lost link (None: only the driver's link state counts).
+    `on_link_loss`: what a robot whose link came back does if it is still flying: "hover"
+    (hold, selectable again), "land" (land where it is), "return" (fly back over where it
+    took off, then land) or "failsafe" (send nothing; the vehicle's own failsafe rules).
+    """
+
+    geofence_min: Vec3 = (-5.0, -5.0, 0.3)
     geofence_max: Vec3 = (5.0, 5.0, 2.5)
     keep_out_radius: float = 1.0
     max_speed: float = 1.5
     stale_timeout_s: float = 0.1
+    max_imu_rate_deg_s: float = 4000.0
+    robot_stale_timeout_s: float | None = 1.0
+    on_link_loss: str = "hover"
+
+    def __post_init__(self) -> None:
+        if self.on_link_loss not in LINK_LOSS_POLICIES:
+            raise ValueError(
+                f"on_link_loss: must be one of {', '.join(LINK_LOSS_POLICIES)}, "
+                f"got {self.on_link_loss!r}"
+            )
+        if not self.max_imu_rate_deg_s > 0:
+            raise ValueError(f"max_imu_rate_deg_s: must be positive, got {self.max_imu_rate_deg_s!r}")
+        if self.robot_stale_timeout_s is not None and not self.robot_stale_timeout_s > 0:
+            raise ValueError(
+                f"robot_stale_timeout_s: must be positive, got {self.robot_stale_timeout_s!r}"
+            )
+
+
+#: What a robot does when its lost link returns while it flies (SafetyConfig.on_link_loss).
+LINK_LOSS_POLICIES = ("hover", "land", "return", "failsafe")
 
 
 @dataclass(frozen=True)
@@ -270,6 +309,9 @@ class Engine:
         r = self._robot(robot)
         if r is None:
             return
+        if not all(math.isfinite(v) for v in (pose.t, *pose.position, pose.yaw)):
+            log.debug("non-finite pose of %s dropped: %s", robot, pose)  # the last good one ages
+            return
         r.pose = pose
         if r.owner is not None:
             u = self.core.users[r.owner]
@@ -281,6 +323,8 @@ class Engine:
         r = self._robot(robot)
         if r is not None:
             r.flight = state
+            if r.first_flight is None:
+                r.first_flight = state
 
     def on_robot_link(self, robot: str, status: LinkStatus) -> None:
         """Link health of `robot`."""
@@ -307,6 +351,22 @@ class Engine:
         self._last_t = t
         return self._absorb(self.core.step(t))
 
+    def step_user(self, user: str, t: float) -> list[Action]:
+        """Turn `user`'s newest sample into its robot's setpoint at once (the fast path).
+
+        Call right after `on_sample` so a sample need not wait up to a tick period: returns
+        at most one `SendSetpoint` (none unless the user follows its own robot with a fresh
+        sample not yet used); the next `tick` then sends none for that sample. Everything
+        else, and actions queued by commands, stay with `tick`. Pure: `t` is the time now.
+        """
+        if self._user(user) is None:
+            return []
+        fx = Effects()
+        self.core.step_user(fx, user, t)
+        for te, kind, data in fx.events:
+            self._events.append(Event(te, kind, data))
+        return fx.actions
+
     # ------------------------------------------------------------------ commands
 
     def _arg_user(self, args: dict, required: bool = True) -> UserTrack | None:
@@ -317,7 +377,7 @@ class Engine:
             if required:
                 raise CommandError("argument 'user' is required (more than one user)")
             return None
-        if name not in self.core.users:
+        if not isinstance(name, str) or name not in self.core.users:  # JSON lists are unhashable
             raise CommandError(f"unknown user {name!r} (known: {', '.join(self.core.users)})")
         return self.core.users[name]
 
@@ -329,7 +389,7 @@ class Engine:
             if required:
                 raise CommandError("argument 'robot' is required (more than one robot)")
             return None
-        if name not in self.core.robots:
+        if not isinstance(name, str) or name not in self.core.robots:
             raise CommandError(f"unknown robot {name!r} (known: {', '.join(self.core.robots)})")
         return self.core.robots[name]
 

@@ -34,6 +34,7 @@ ROBOT_LEDS: dict[str, Led] = {
     "hold": Led(RED, LedMode.BLINK),
     "emergency": Led(RED, LedMode.SOLID),
     "lost": Led(RED, LedMode.BLINK),
+    "returning": Led(YELLOW, LedMode.SOLID),
 }
 
 #: Wearable LED per interaction phase of the user.
@@ -59,6 +60,7 @@ HAPTICS: dict[str, Haptic] = {
     "landed": Haptic(100.0, 300.0),
     "released": Haptic(60.0, 150.0),
     "hold": Haptic(100.0, 400.0),
+    "reconnected": Haptic(80.0, 150.0),
 }
 
 

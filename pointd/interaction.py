@@ -23,6 +23,20 @@ Flows
   `countdown_ticks` vibrations one second apart, movement cancels; the robot
   moves above the ground spot under the pointed location, then lands.
 * Stale IMU data: the robot holds position and the user must re-engage.
+Faults (see SafetyConfig)
+-------------------------
+* IMU: a sample older than the last one (a late burst) is dropped. One
+  implying an implausibly fast rotation (a quaternion jump) is rejected as a
+  glitch; if the next sample agrees with it, the orientation really changed
+  (fusion reset): a fault, the robot holds as for stale data and the new
+  orientation is the reference. When it comes back after a hold the user feels a
+  `reconnected` buzz and the wearable's LED is sent again.
+* Robot link down (driver state, or no pose for `robot_stale_timeout_s`): the
+  robot is LOST, detached, and nothing is streamed to it. When it returns and
+  still flies, `on_link_loss` decides (hover, land, return home, or leave it to
+  its own failsafe).
+* A robot that reports FLYING while the engine thinks it is landed (first
+  contact after a daemon restart) is adopted in hover, never sent a takeoff.
 """
 
 from __future__ import annotations
@@ -53,7 +67,7 @@ from pointd.geometry import angle_between, rot_z
 from pointd.gestures import Countdown, StillnessDetector
 from pointd.localization import MultiLocalizer
 from pointd.pointing import PointingModel, Ray
-from pointd.safety import SafetyFilter, SafetyLimits, project_safe
+from pointd.safety import SafetyFilter, SafetyLimits, limit_step, project_safe, with_margin
 from pointd.surfaces import SwitchResult, WorkspaceSwitcher
 from pointd.types import Battery, FlightState, LinkState, LinkStatus, Pose, Sample, Setpoint
 
@@ -90,6 +104,7 @@ class RobotMode(enum.StrEnum):
     LANDED = "landed"
     TAKING_OFF = "taking_off"
     AUTONOMOUS = "autonomous"
+    RETURNING = "returning"
     LOCALIZING = "localizing"
     FOLLOWING = "following"
     PAUSED = "paused"
@@ -103,6 +118,7 @@ class RobotMode(enum.StrEnum):
 
 AIRBORNE = {
     RobotMode.AUTONOMOUS,
+    RobotMode.RETURNING,
     RobotMode.LOCALIZING,
     RobotMode.FOLLOWING,
     RobotMode.PAUSED,
@@ -110,6 +126,9 @@ AIRBORNE = {
     RobotMode.APPROACH,
     RobotMode.HOLD,
 }
+
+#: A robot still LANDED this long (s) after its takeoff was asked for did not take off.
+TAKEOFF_TIMEOUT_S = 10.0
 
 #: Robots hovering on their own that a user may select, localize or engage.
 SELECTABLE = {RobotMode.AUTONOMOUS, RobotMode.HOLD}
@@ -206,6 +225,12 @@ class RobotTrack:
     mode_t0: float = 0.0
     last_user: str | None = None
     led: object = None
+    home_r: np.ndarray | None = None  # where it took off, in {R} (the "return" policy)
+    return_sp: np.ndarray | None = None
+    return_deadline: float = 0.0
+    link_back_t: float | None = None
+    first_flight: FlightState | None = None  # the first flight state the robot reported
+    contact_checked: bool = False
     filter: SafetyFilter = field(init=False)
 
     def __post_init__(self) -> None:
@@ -262,6 +287,13 @@ class UserTrack:
     led: object = None
     pending_presses: list[tuple[float, int]] = field(default_factory=list)
     pending_releases: list[tuple[float, int]] = field(default_factory=list)
+    rejected: dict[str, int] = field(default_factory=lambda: {"jump": 0, "late": 0})
+    new_jumps: int = 0
+    jump_candidate: Sample | None = None
+    jump_fault: bool = False
+    ever_fresh: bool = False
+    held: bool = False  # a robot was taken from this user by a stale stream
+    fast_sample: Sample | None = None  # the sample `step_user` last sent a setpoint from
 
     @property
     def name(self) -> str:
@@ -274,6 +306,7 @@ class UserTrack:
         self.switcher = None
         self.countdown = None
         self.target_h = None
+        self.fast_sample = None
 
 
 # --------------------------------------------------------------------------- the machine
@@ -305,12 +338,41 @@ class Interaction:
     def on_sample(self, user: str, sample: Sample) -> None:
         """Store the latest orientation and its ray."""
         u = self.users[user]
+        prev = u.sample
+        if prev is not None and sample.t < prev.t:
+            u.rejected["late"] += 1  # out of order: never let the pointing go back in time
+            return
+        cand, u.jump_candidate = u.jump_candidate, None
+        if cand is not None and not self._jump(cand, sample):
+            # The sample after a jump agrees with it, not with the old orientation (a fusion
+            # reset, a slipped strap): a fault. The robot holds at the next step and this
+            # orientation becomes the reference.
+            u.jump_fault = True
+        elif prev is not None and self._jump(prev, sample):
+            u.jump_candidate = sample  # a glitch, unless the next sample agrees with it
+            u.rejected["jump"] += 1
+            u.new_jumps += 1
+            return
         try:
             u.ray = u.model.ray(sample.q)
         except ValueError as exc:
             log.warning("user %s: dropping bad sample: %s", user, exc)
             return
         u.sample = sample
+
+    def _jump(self, prev: Sample, sample: Sample) -> bool:
+        """True if `sample` turned implausibly fast from `prev` (after a gap anything goes)."""
+        dt = sample.t - prev.t
+        if dt > self.config.safety.stale_timeout_s:
+            return False  # the stream was stale anyway: this is the new reference
+        a = np.asarray(prev.q, dtype=float)
+        b = np.asarray(sample.q, dtype=float)
+        na, nb = float(np.linalg.norm(a)), float(np.linalg.norm(b))
+        if not (na > 0 and nb > 0 and math.isfinite(na) and math.isfinite(nb)):
+            return False  # the pointing model rejects malformed quaternions itself
+        dot = min(1.0, abs(float(a @ b)) / (na * nb))
+        angle = 2.0 * math.degrees(math.acos(dot))
+        return angle > self.config.safety.max_imu_rate_deg_s * max(dt, 0.01)
 
     def on_button(self, user: str, pressed: bool, button: int, t: float) -> None:
         """Queue a press or release; handled in order at the next step."""
@@ -333,6 +395,9 @@ class Interaction:
             fx.event(t, "robot_state", robot=r.name, state=str(mode), previous=str(r.mode))
             r.mode = mode
             r.mode_t0 = t
+        if mode == RobotMode.LOST:
+            r.led = None  # send nothing to a dead link; the next state's LED goes out again
+            return
         led = feedback.robot_led(str(mode))
         if led != r.led:
             r.led = led
@@ -369,6 +434,8 @@ class Interaction:
 
     def takeoff(self, fx: Effects, r: RobotTrack, t: float) -> None:
         """Ask a landed robot to take off."""
+        p = r.position_r()
+        r.home_r = None if p is None else p.copy()
         fx.act(Takeoff(r.name, r.spec.takeoff_height))
         self.set_mode(fx, r, RobotMode.TAKING_OFF, t)
 
@@ -408,6 +475,8 @@ class Interaction:
             r.pattern_start = p.copy()
             r.pattern_t0 = t
             r.owner = u.name
+            frame_user = self._frame_user(r)  # the pattern streams through the filter from here
+            r.filter.reset(None if frame_user is None else r.position_h(frame_user), t)
             u.localizer.add_robot(r.name)
             self.set_mode(fx, r, RobotMode.LOCALIZING, t)
         if not u.localizer.names:
@@ -427,7 +496,12 @@ class Interaction:
             if name == keep:
                 continue
             if r.pattern_start is not None and r.mode == RobotMode.LOCALIZING:
-                fx.act(SendSetpoint(name, Setpoint(t, tuple(float(v) for v in r.pattern_start))))
+                back = r.pattern_start
+                frame_user = self._frame_user(r)
+                if frame_user is not None:  # inside the fence and out of the keep-out
+                    frame = r.frames[frame_user]
+                    back = to_r(frame, project_safe(to_h(frame, back), r.limits))
+                fx.act(SendSetpoint(name, Setpoint(t, tuple(float(v) for v in back))))
             r.owner = None
             self.set_mode(fx, r, RobotMode.AUTONOMOUS, t)
         u.localizer = None
@@ -459,6 +533,7 @@ class Interaction:
         u.follow_height = self.ic.ground_follow_height or float(p_h[2])
         u.land_still = StillnessDetector(self.ic.land_hold_s, self.ic.land_still_threshold_deg)
         u.countdown = None
+        u.fast_sample = None
         r.filter.reset(p_h, t)
         fx.act(Jump(r.name))
         self.buzz(fx, u, "engaged", t, robot=r.name, how=how, position=p_h.tolist())
@@ -562,6 +637,7 @@ class Interaction:
             if p_h is not None and u.switcher is not None:
                 u.switcher.anchor(p_h)
                 r.filter.reset(p_h, t)
+            u.fast_sample = None
             self.set_mode(fx, r, RobotMode.FOLLOWING, t)
             self.set_phase(fx, u, UserPhase.FOLLOWING, t)
             fx.event(t, "clutch", user=u.name, robot=r.name, engaged=True)
@@ -619,6 +695,45 @@ class Interaction:
 
     # ------------------------------------------------------------------ step
 
+    def step_user(self, fx: Effects, user: str, t: float) -> None:
+        """The fast path: one following user's fresh sample to its robot's setpoint, now.
+
+        Only the pointing -> target -> safety filter -> setpoint path of `user`, so a sample
+        need not wait for the next tick; everything else (buttons, detectors, countdown, stale
+        and link checks, localization) stays in `step`. Sends nothing unless the user is
+        following (or counting down) its own robot with a fresh, not yet used sample, no
+        pending button event and no jump fault, and the robot's link is up; `step` then sends
+        no second setpoint for that sample.
+        """
+        u = self.users[user]
+        sample = u.sample
+        if (
+            sample is None
+            or sample is u.fast_sample
+            or u.robot is None
+            or u.phase not in (UserPhase.FOLLOWING, UserPhase.COUNTDOWN)
+            or u.stale
+            or u.jump_fault
+            or u.pending_presses
+            or u.pending_releases
+            or self.is_stale(u, t)
+        ):
+            return
+        r = self.robots[u.robot]
+        if (
+            r.owner != u.name
+            or r.mode not in (RobotMode.FOLLOWING, RobotMode.COUNTDOWN)
+            or self._link_down(r, t) is not None
+        ):
+            return
+        tgt = self._pointed_target(u, r)
+        if tgt is not None:
+            u.target_h = tgt
+        if u.target_h is None:
+            return
+        self._send(fx, r, u.name, u.target_h, t)
+        u.fast_sample = sample
+
     def step(self, t: float) -> Effects:
         """One tick: robots' flight bookkeeping, then every user's flow."""
         fx = Effects()
@@ -630,24 +745,122 @@ class Interaction:
             self._robot_motion(fx, r, t)
         return fx
 
-    def _robot_bookkeeping(self, fx: Effects, r: RobotTrack, t: float) -> None:
-        if not r.link_ok() and r.mode not in (
-            RobotMode.LOST,
-            RobotMode.LANDED,
-            RobotMode.EMERGENCY,
+    def _link_down(self, r: RobotTrack, t: float) -> str | None:
+        """Why `r` counts as unreachable now, or None: link state, or an airborne robot silent."""
+        if not r.link_ok():
+            return f"robot link {r.link.state}" + (f": {r.link.detail}" if r.link.detail else "")
+        timeout = self.config.safety.robot_stale_timeout_s
+        if (
+            timeout is not None
+            and r.mode in AIRBORNE
+            and r.pose is not None
+            and t - r.pose.t > timeout
         ):
+            return f"no pose for {t - r.pose.t:.2f} s"
+        return None
+
+    def _link_back(self, fx: Effects, r: RobotTrack, t: float) -> None:
+        """A LOST robot is reachable again: apply `on_link_loss` once its flight state is known."""
+        if r.link_back_t is None:
+            r.link_back_t = t
+        z = None if r.pose is None else r.pose.position[2]
+        if r.flight == FlightState.UNKNOWN and t - r.link_back_t < 1.0:
+            return  # wait (up to 1 s) for the vehicle to say whether it still flies
+        flying = r.flight == FlightState.FLYING or (
+            r.flight == FlightState.UNKNOWN and z is not None and z > 0.2
+        )
+        policy = self.config.safety.on_link_loss
+        fx.event(t, "link_restored", robot=r.name, flight=str(r.flight), policy=policy)
+        r.link_back_t = None
+        if r.flight == FlightState.LANDING:
+            self.set_mode(fx, r, RobotMode.LANDING, t)  # its own failsafe is landing it
+        elif r.flight == FlightState.EMERGENCY:
+            self.set_mode(fx, r, RobotMode.EMERGENCY, t)
+        elif not flying:
+            self.set_mode(fx, r, RobotMode.LANDED, t)
+        elif policy == "land":
+            self.set_mode(fx, r, RobotMode.AUTONOMOUS, t)
+            self.land_robot(fx, r, t)
+        elif policy == "return" and r.home_r is not None and r.pose is not None:
+            self.start_return(fx, r, t)
+        elif policy == "failsafe":
+            self.set_mode(fx, r, RobotMode.AUTONOMOUS, t)
+        else:  # "hover", or "return" with no known home
+            self.set_mode(fx, r, RobotMode.AUTONOMOUS, t)
+            self.hover(fx, r, t)
+
+    def start_return(self, fx: Effects, r: RobotTrack, t: float) -> None:
+        """Fly back over the take-off spot at the current height, then land (`_returning`)."""
+        p = r.position_r()
+        assert p is not None and r.home_r is not None
+        r.return_sp = p.copy()
+        dist = math.hypot(p[0] - r.home_r[0], p[1] - r.home_r[1])
+        r.return_deadline = t + self.ic.land_approach_timeout_s + dist / self.config.safety.max_speed
+        frame_user = next(iter(r.frames), None)
+        r.filter.reset(None if frame_user is None else r.position_h(frame_user), t)
+        self.set_mode(fx, r, RobotMode.RETURNING, t)
+
+    def _returning(self, fx: Effects, r: RobotTrack, t: float) -> None:
+        p = r.position_r()
+        if p is None or r.home_r is None or r.return_sp is None:
+            self.land_robot(fx, r, t)
+            return
+        goal = np.array([r.home_r[0], r.home_r[1], p[2]])
+        if math.hypot(p[0] - goal[0], p[1] - goal[1]) <= self.ic.land_approach_tol or (
+            t > r.return_deadline
+        ):
+            fx.event(t, "returned", robot=r.name, error=float(math.hypot(*(p - goal)[:2])))
+            self.land_robot(fx, r, t)
+            return
+        frame_user = next(iter(r.frames), None)
+        if frame_user is not None:  # through the safety filter (geofence, keep-out, speed)
+            self._send(fx, r, frame_user, to_h(r.frames[frame_user], goal), t)
+            return
+        step = self.config.safety.max_speed / self.config.tick_hz
+        r.return_sp = limit_step(r.return_sp, goal, step)
+        sp = tuple(float(v) for v in r.return_sp)
+        fx.act(SendSetpoint(r.name, Setpoint(t, sp)))
+
+    def _robot_bookkeeping(self, fx: Effects, r: RobotTrack, t: float) -> None:
+        down = None if r.mode == RobotMode.LOST else self._link_down(r, t)
+        if down is not None and r.mode not in (RobotMode.LANDED, RobotMode.EMERGENCY):
             self._disown(fx, r, t, "robot link lost")
+            fx.event(t, "robot_lost", robot=r.name, reason=down, mode=str(r.mode))
+            r.flight = FlightState.UNKNOWN  # until the vehicle tells us again
+            r.link_back_t = None
             self.set_mode(fx, r, RobotMode.LOST, t)
             return
-        if r.mode == RobotMode.LOST and r.link_ok():
-            flying = r.flight == FlightState.FLYING
-            self.set_mode(fx, r, RobotMode.AUTONOMOUS if flying else RobotMode.LANDED, t)
+        if r.mode == RobotMode.LOST:
+            timeout = self.config.safety.robot_stale_timeout_s
+            fresh = timeout is None or (r.pose is not None and t - r.pose.t <= timeout)
+            if r.link_ok() and fresh:
+                self._link_back(fx, r, t)
+            else:
+                r.link_back_t = None
+            return
+        if not r.contact_checked and r.first_flight is not None and r.pose is not None:
+            r.contact_checked = True
+            up = (FlightState.FLYING, FlightState.TAKING_OFF)
+            if r.mode == RobotMode.LANDED and r.first_flight in up:
+                # First contact with a vehicle already in the air (a daemon restart): take
+                # it over in hover; never assume it is on the ground, never send a takeoff.
+                self.set_mode(fx, r, RobotMode.AUTONOMOUS, t)
+                fx.act(Hover(r.name))
+                fx.event(t, "airborne", robot=r.name, adopted=True)
+                return
+            if r.mode == RobotMode.LANDED and r.first_flight == FlightState.LANDING:
+                self.set_mode(fx, r, RobotMode.LANDING, t)  # let it finish
         if r.mode == RobotMode.TAKING_OFF:
             z = None if r.pose is None else r.pose.position[2]
             high = z is not None and z >= 0.9 * r.spec.takeoff_height
             if r.flight == FlightState.FLYING or (r.flight == FlightState.UNKNOWN and high):
                 self.set_mode(fx, r, RobotMode.AUTONOMOUS, t)
                 fx.event(t, "airborne", robot=r.name)
+            elif r.flight == FlightState.LANDED and t - r.mode_t0 > TAKEOFF_TIMEOUT_S:
+                # the takeoff was refused or never happened (battery, arming checks): say so
+                # rather than wait forever; a new press or command may try again
+                fx.event(t, "takeoff_failed", robot=r.name)
+                self.set_mode(fx, r, RobotMode.LANDED, t)
         elif r.mode == RobotMode.LANDING and r.flight in (FlightState.LANDED, FlightState.UNKNOWN):
             z = None if r.pose is None else r.pose.position[2]
             if r.flight == FlightState.LANDED or (z is not None and z < 0.05):
@@ -673,25 +886,45 @@ class Interaction:
 
     def _user_step(self, fx: Effects, u: UserTrack, t: float) -> None:
         stale = self.is_stale(u, t)
+        jump_fault, u.jump_fault = u.jump_fault, False
+        if u.new_jumps or jump_fault:
+            fx.event(
+                t,
+                "imu_jump",
+                user=u.name,
+                rejected=u.new_jumps,
+                total=u.rejected["jump"],
+                confirmed=jump_fault,
+            )
+            u.new_jumps = 0
         if stale and not u.stale:
             fx.event(t, "imu_stale", user=u.name)
         if not stale and u.stale:
             fx.event(t, "imu_fresh", user=u.name)
+            if u.ever_fresh:  # back after an outage: show the LED again, buzz if we held
+                u.led = None
+                self.set_phase(fx, u, u.phase, t)
+                if u.held:
+                    self.buzz(fx, u, "reconnected", t)
+            u.held = False
+            u.ever_fresh = True
         u.stale = stale
         self._handle_buttons(fx, u, t)
-        if stale:
+        if stale or jump_fault:
+            reason = "imu stale" if stale else "quaternion jump"
             if u.phase in (UserPhase.FOLLOWING, UserPhase.PAUSED, UserPhase.COUNTDOWN):
                 r = self.robots[u.robot] if u.robot else None
                 if r is not None:
                     self.hover(fx, r, t, RobotMode.HOLD)
                     r.owner = None
-                self.buzz(fx, u, "hold", t, robot=None if r is None else r.name)
+                self.buzz(fx, u, "hold", t, robot=None if r is None else r.name, reason=reason)
+                u.held = stale
                 u.detach()
                 self.set_phase(fx, u, UserPhase.READY, t)
             elif u.phase in (UserPhase.SELECTING, UserPhase.LOCALIZING):
                 if u.phase == UserPhase.LOCALIZING:
                     self.end_localization(fx, u, t)
-                fx.event(t, "cancelled", user=u.name, reason="imu stale")
+                fx.event(t, "cancelled", user=u.name, reason=reason)
                 self.set_phase(fx, u, UserPhase.READY, t)
             return
         if u.phase == UserPhase.SELECTING:
@@ -797,7 +1030,7 @@ class Interaction:
                 u.target_h is not None and u.target_h[2] <= ic.land_max_height
             )
             p_h = r.position_h(u.name)
-            goal = None if u.target_h is None else project_safe(u.target_h, r.limits)
+            goal = None if u.target_h is None else project_safe(u.target_h, with_margin(r.limits))
             settled = (
                 p_h is not None
                 and goal is not None
@@ -829,7 +1062,7 @@ class Interaction:
                 return
             elif kind == "done":
                 # Never a spot the robot may not fly above (keep-out, geofence).
-                above = project_safe(u.target_h, r.limits)
+                above = project_safe(u.target_h, with_margin(r.limits))
                 spot = np.array([above[0], above[1], 0.0])
                 r.landing_spot_h = spot
                 r.approach_t0 = t
@@ -869,14 +1102,28 @@ class Interaction:
             )
         )
 
+    @staticmethod
+    def _frame_user(r: RobotTrack) -> str | None:
+        """A user whose frame places `r` in the fence: its owner's if known, else any."""
+        if r.owner is not None and r.owner in r.frames:
+            return r.owner
+        return next(iter(r.frames), None)
+
     def _robot_motion(self, fx: Effects, r: RobotTrack, t: float) -> None:
         if r.mode == RobotMode.LOCALIZING and r.pattern_start is not None and r.pattern:
             s = (t - r.pattern_t0) / (self.ic.pattern_period_s * PATTERN_RATES[r.pattern])
             p = r.pattern_start + pattern_offset(r.pattern, s, self.ic.pattern_radius)
-            fx.act(SendSetpoint(r.name, Setpoint(t, (float(p[0]), float(p[1]), float(p[2])))))
+            frame_user = self._frame_user(r)
+            if frame_user is not None:  # a known frame: filtered like any other setpoint
+                self._send(fx, r, frame_user, to_h(r.frames[frame_user], p), t)
+            else:  # {R} only: the fence (in {H}) cannot be evaluated yet
+                fx.act(SendSetpoint(r.name, Setpoint(t, (float(p[0]), float(p[1]), float(p[2])))))
+        elif r.mode == RobotMode.RETURNING:
+            self._returning(fx, r, t)
         elif r.mode in (RobotMode.FOLLOWING, RobotMode.COUNTDOWN) and r.owner is not None:
             u = self.users[r.owner]
-            if u.target_h is not None:
+            # Not twice for one sample: `step_user` may already have sent this one's setpoint.
+            if u.target_h is not None and (u.fast_sample is None or u.fast_sample is not u.sample):
                 self._send(fx, r, u.name, u.target_h, t)
         elif r.mode == RobotMode.APPROACH and r.landing_spot_h is not None:
             user = r.owner

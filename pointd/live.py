@@ -138,6 +138,11 @@ class LiveView:
         if self.owns:
             self.telemetry.on_tick(t, snapshot, actions)
 
+    def on_command(self, t: float, name: str, args: Mapping) -> None:
+        """See Telemetry.on_command (only when this view owns its Telemetry)."""
+        if self.owns:
+            self.telemetry.on_command(t, name, args)
+
     def on_events(self, events: Sequence[Event]) -> None:
         """See Telemetry.on_events (only when this view owns its Telemetry)."""
         if self.owns:

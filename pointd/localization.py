@@ -8,17 +8,21 @@ the mean unsigned angle between each ray and the line from its origin to the tra
 Why not the thesis's BFGS from a zero guess: that objective has wrong local minima as soon as the
 robot's yaw or origin is far from the user's, so the solve here is global, then exact:
 
-1. Global initialisation in closed form. The squared point-to-line distance is quadratic in
-   (t, cos yaw, sin yaw); t is eliminated exactly (Schur complement), leaving a degree-2
-   trigonometric polynomial in yaw whose minima are found by a dense scan plus Newton steps. Each
-   minimum is a candidate (a planar trajectory always has a mirror candidate, the points behind the
-   eyes, which the angle objective then rejects). Two re-weighted rounds (1/range^2, then the L1
-   weights) make the closed form approximate the angular objective.
-2. Exact polish: Gauss-Newton on the gnomonic (tangent-plane) residuals with an analytic Jacobian,
-   iteratively re-weighted so its fixed point is a stationary point of sum(angle) itself, with a
-   backtracking line search on the true mean angle.
+1. Global start in closed form. The squared point-to-line distance is quadratic in
+   (t, cos yaw, sin yaw); t is eliminated exactly, leaving a degree-2 trigonometric polynomial in
+   yaw whose minima (at most two: a planar path always has a mirror, points behind the eyes) are
+   found by a scan plus Newton steps, then scored on the angle objective.
+2. Exact polish: Newton's method on sum(angle_i) itself, with its analytic gradient and Hessian
+   (the gnomonic residual e_i, |e_i| = tan(angle_i), is rational in (t, cos, sin)), made positive
+   definite where needed, with Levenberg-Marquardt fallbacks (a majorising curvature for pairs at
+   the kink |e_i| = 0, a chordal metric while points are behind the eyes).
+3. Ambiguous windows (short, nearly straight paths, large uncertainty) have several basins of
+   similar residual: starts with the mean depth pinned at 0.5-16 m find them, and competitive
+   ones from other basins are polished too.
 
-Everything is pure and deterministic; the online classes take timestamps as arguments.
+The Newton iterations run in a small numba kernel (compiled once, cached on disk): with a few
+hundred pairs, numpy's per-call overhead would otherwise dominate. Everything is pure and
+deterministic; the online classes take timestamps as arguments.
 """
 
 from __future__ import annotations
@@ -27,13 +31,15 @@ import logging
 import math
 from collections import deque
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg.lapack import dposv as _dposv
 
 log = logging.getLogger(__name__)
+_njit = njit(cache=True)
 
 __all__ = [
     "Estimate",
@@ -41,8 +47,12 @@ __all__ = [
     "MultiLocalizer",
     "OnlineLocalizer",
     "identify",
+    "identify_lagged",
     "localize",
+    "localize_lagged",
     "mean_angle",
+    "pair_by_time",
+    "warm_up",
 ]
 
 _EPS_E = 1e-12  # floor on the tangent residual |e| (radians)
@@ -53,11 +63,13 @@ _PREV = np.roll(np.arange(len(_SCAN)), 1)
 _NEXT = np.roll(np.arange(len(_SCAN)), -1)
 _DEFAULT_THRESHOLD = math.radians(10.0)
 _DEPTHS = 0.5 * 2.0 ** np.arange(0.0, 5.5, 0.5)  # m, 0.5-16: pinned mean depths of starts
-_WIDE_SEARCH_UNCERTAINTY = 0.75  # m: above this the window is ambiguous, search wider
+_WIDE_SEARCH_UNCERTAINTY = 0.5  # m: above this the window is ambiguous, search wider
 _WIDE_SEARCH_RESIDUAL = math.radians(20.0)  # a fit this bad is probably the wrong basin
 _MAX_POLISH = 4  # starts polished per solve, at most
 _COMPETITIVE = 6.0  # a start is worth polishing if its mean angle < this x the best so far
 _SAME_BASIN_YAW = 0.3  # rad: starts this close in yaw to a polished one are skipped
+DEFAULT_LAGS = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3)  # s, the arm trailing the robot
+MIN_LAG_WINDOW = 2.5  # s: shorter windows do not constrain the lag (benchmark: it overfits)
 
 
 def _rz(yaw: float) -> NDArray[np.float64]:
@@ -77,10 +89,12 @@ class Estimate:
 
     `residual` is the mean unsigned ray-point angle (eq. 4.6, radians). `uncertainty` is the
     1-sigma horizontal uncertainty, in metres, of the user's position as the robot would compute
-    it (T_hr^-1 of the user's origin): the expected value of the thesis's head-position error
-    metric. It comes from the Gauss-Newton covariance of the angular residuals, inflated for their
-    autocorrelation (arm lag and tremor make neighbouring samples far from independent); it is
-    `inf` when the geometry does not constrain the transform (`degenerate`).
+    it (T_hr^-1 of the user's origin), i.e. of the thesis's head-position error metric. It comes
+    from the Gauss-Newton covariance of the angular residuals, inflated for their autocorrelation
+    (arm lag and tremor make neighbouring samples far from independent), so it covers the random
+    part only: a systematic bias (pointing-model error, uncompensated lag) adds to it (in the
+    benchmark the error is within 2 sigma in about 30-70% of windows). It is `inf` when the
+    geometry does not constrain the transform (`degenerate`).
     """
 
     yaw: float
@@ -216,6 +230,240 @@ def _lift(x: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.array([x[0], x[1], x[2], math.cos(x[3]), math.sin(x[3]), 1.0])
 
 
+# ------------------------------------------------------------------------------------------------
+# The polish kernel, compiled with numba: Python-level numpy overhead per Newton iteration (tens
+# of small array operations) would otherwise dominate a window of a few hundred pairs.
+# ------------------------------------------------------------------------------------------------
+
+
+@_njit
+def _k_state(m2, md, x, e, along):  # noqa: ANN001, ANN202
+    """Mean angle at x = [t, yaw]; fills e (N,2) (gnomonic residuals) and along (N,).
+    Returns (mean angle, whether some point is behind its ray's origin)."""
+    n = md.shape[0]
+    c, s = math.cos(x[3]), math.sin(x[3])
+    y = (x[0], x[1], x[2], c, s, 1.0)
+    total = 0.0
+    behind = False
+    for i in range(n):
+        al = 0.0
+        p0 = 0.0
+        p1 = 0.0
+        for j in range(6):
+            al += md[i, j] * y[j]
+            p0 += m2[2 * i, j] * y[j]
+            p1 += m2[2 * i + 1, j] * y[j]
+        along[i] = al
+        total += math.atan2(math.hypot(p0, p1), al)
+        if al <= 1e-9:
+            behind = True
+            e[i, 0] = p0
+            e[i, 1] = p1
+        else:
+            e[i, 0] = p0 / al
+            e[i, 1] = p1 / al
+    return total / n, behind
+
+
+@_njit
+def _k_to_x(gy, hy, c, s, g, h):  # noqa: ANN001, ANN202
+    """Chain y-space gradient (6) and Hessian (6x6) to x = [t, yaw] (no d2y/dyaw2 term)."""
+    for a in range(3):
+        g[a] = gy[a]
+        for b in range(3):
+            h[a, b] = hy[a, b]
+        h[a, 3] = -s * hy[a, 3] + c * hy[a, 4]
+        h[3, a] = h[a, 3]
+    g[3] = -s * gy[3] + c * gy[4]
+    h[3, 3] = s * s * hy[3, 3] - 2.0 * s * c * hy[3, 4] + c * c * hy[4, 4]
+
+
+@_njit
+def _k_newton(m2, md, x, e, along, kink_frac, g, h_full, h_psd):  # noqa: ANN001, ANN202
+    """Gradient and Hessians of sum(atan|e_i|) in x (all points in front): the exact Hessian
+    and its PSD Gauss-Newton part, where pairs near the kink |e| = 0 get the majorising IRLS
+    curvature (the exact model, linear along e/|e| there, overshoots through the kink)."""
+    n = md.shape[0]
+    rsum = 0.0
+    for i in range(n):
+        rsum += math.sqrt(max(e[i, 0] ** 2 + e[i, 1] ** 2, _EPS_E * _EPS_E))
+    kink_r = kink_frac * rsum / n
+    gy = np.zeros(6)
+    h_gn = np.zeros((6, 6))
+    h_ex = np.zeros((6, 6))
+    h_kk = np.zeros((6, 6))
+    d0 = np.empty(6)
+    d1 = np.empty(6)
+    je = np.empty(6)
+    q = np.empty(6)
+    for i in range(n):
+        inv = 1.0 / along[i]
+        e0, e1 = e[i, 0], e[i, 1]
+        r2 = e0 * e0 + e1 * e1
+        r = math.sqrt(max(r2, _EPS_E * _EPS_E))
+        r2p = 1.0 + r2
+        a = 1.0 / (r * r2p)  # phi'(r) / r for phi = atan
+        b = -2.0 * r / (r2p * r2p)  # phi''(r)
+        for j in range(6):
+            d0[j] = (m2[2 * i, j] - e0 * md[i, j]) * inv  # de/dy = (M - e m^T) / den
+            d1[j] = (m2[2 * i + 1, j] - e1 * md[i, j]) * inv
+            je[j] = (e0 * d0[j] + e1 * d1[j]) / r  # d|e|/dy
+            q[j] = je[j] / r2p  # d phi / dy
+            gy[j] += q[j]
+        kink = r < kink_r
+        for j in range(6):
+            for k in range(6):
+                jj = je[j] * je[k]
+                h_gn[j, k] += a * (d0[j] * d0[k] + d1[j] * d1[k] - jj)
+                # Second derivatives of the rational e: -(q m^T + m q^T) / den.
+                h_ex[j, k] += b * jj - (q[j] * md[i, k] + md[i, j] * q[k]) * inv
+                if kink:
+                    h_kk[j, k] += a * jj
+    c, s = math.cos(x[3]), math.sin(x[3])
+    _k_to_x(gy, h_gn + h_ex, c, s, g, h_full)
+    h_full[3, 3] -= c * gy[3] + s * gy[4]  # d2y/dyaw2 = -(cos, sin)
+    g_unused = np.empty(4)
+    _k_to_x(gy, h_gn + h_kk, c, s, g_unused, h_psd)
+
+
+@_njit
+def _k_far(m2, md, x, g, h_psd):  # noqa: ANN001, ANN202
+    """Gradient of sum(angle) and a PSD metric (Gauss-Newton of the chordal residual v/|v| - d),
+    valid when points lie behind the eyes."""
+    n = md.shape[0]
+    c, s = math.cos(x[3]), math.sin(x[3])
+    y = (x[0], x[1], x[2], c, s, 1.0)
+    gy = np.zeros(6)
+    hy = np.zeros((6, 6))
+    v = np.empty((3, 6))
+    proj = np.empty((3, 6))
+    for i in range(n):
+        for j in range(6):
+            v[0, j] = m2[2 * i, j]
+            v[1, j] = m2[2 * i + 1, j]
+            v[2, j] = md[i, j]
+        loc = np.zeros(3)
+        for k in range(3):
+            for j in range(6):
+                loc[k] += v[k, j] * y[j]
+        sn = max(math.hypot(loc[0], loc[1]), _EPS_E)
+        rho2 = sn * sn + loc[2] * loc[2]
+        rho = math.sqrt(rho2)
+        dp0 = loc[0] * loc[2] / (sn * rho2)  # d angle / d perp
+        dp1 = loc[1] * loc[2] / (sn * rho2)
+        dal = -sn / rho2  # d angle / d along
+        for j in range(6):
+            gy[j] += dp0 * v[0, j] + dp1 * v[1, j] + dal * v[2, j]
+            vhv = (loc[0] * v[0, j] + loc[1] * v[1, j] + loc[2] * v[2, j]) / rho
+            for k in range(3):
+                proj[k, j] = (v[k, j] - loc[k] / rho * vhv) / rho
+        for j in range(6):
+            for k in range(6):
+                hy[j, k] += (
+                    proj[0, j] * proj[0, k] + proj[1, j] * proj[1, k] + proj[2, j] * proj[2, k]
+                )
+    _k_to_x(gy, hy, c, s, g, h_psd)
+
+
+@_njit
+def _k_cholesky_step(h, g, step):  # noqa: ANN001, ANN202
+    """step = -h^-1 g by Cholesky; False if h is not (numerically) positive definite."""
+    lo = np.zeros((4, 4))
+    for i in range(4):
+        for j in range(i + 1):
+            acc = h[i, j]
+            for k in range(j):
+                acc -= lo[i, k] * lo[j, k]
+            if i == j:
+                if not acc > 0.0:
+                    return False
+                lo[i, i] = math.sqrt(acc)
+            else:
+                lo[i, j] = acc / lo[j, j]
+    z = np.empty(4)
+    for i in range(4):
+        acc = -g[i]
+        for k in range(i):
+            acc -= lo[i, k] * z[k]
+        z[i] = acc / lo[i, i]
+    for i in range(3, -1, -1):
+        acc = z[i]
+        for k in range(i + 1, 4):
+            acc -= lo[k, i] * step[k]
+        step[i] = acc / lo[i, i]
+    return np.all(np.isfinite(step))
+
+
+@_njit
+def _k_polish(m2, md, x0, max_iter, tol, kink_frac):  # noqa: ANN001, ANN202
+    """Minimise the mean angle from x0: Newton's method on the exact Hessian (made positive
+    definite where it is not) with backtracking; Levenberg-Marquardt on its Gauss-Newton part
+    when that fails, and on the chordal metric while points are behind the eyes."""
+    n = md.shape[0]
+    x = x0.copy()
+    e, along = np.empty((n, 2)), np.empty(n)
+    e_new, along_new = np.empty((n, 2)), np.empty(n)
+    f, behind = _k_state(m2, md, x, e, along)
+    g, step = np.empty(4), np.empty(4)
+    h_full, h_psd = np.empty((4, 4)), np.empty((4, 4))
+    mu = 0.0
+    it = 0
+    while it < max_iter:
+        it += 1
+        if behind:
+            _k_far(m2, md, x, g, h_psd)
+        else:
+            _k_newton(m2, md, x, e, along, kink_frac, g, h_full, h_psd)
+        newton = use_newton = not behind and mu == 0.0
+        if use_newton:
+            newton = _k_cholesky_step(h_full, g, step)
+            if not newton:
+                lam, vec = np.linalg.eigh(h_full)
+                big = np.max(np.abs(lam))
+                lam = np.maximum(np.abs(lam), 1e-8 * big + 1e-300)
+                step[:] = -(vec @ ((vec.T @ g) / lam))
+        base = step.copy()
+        scale = np.max(np.abs(h_psd))
+        accepted = False
+        f_new, behind_new = f, behind
+        x_new = x.copy()
+        for attempt in range(16):
+            if use_newton and attempt < 4:  # the Newton step, backtracking
+                if attempt:
+                    step[:] = base * 0.5**attempt
+                    newton = False
+                ok = np.all(np.isfinite(step))
+            else:  # Levenberg-Marquardt on the PSD part
+                newton = False
+                mu = max(mu, 1e-6)
+                damped = h_psd.copy()
+                for k in range(4):
+                    damped[k, k] += mu * (h_psd[k, k] + 1e-12 * scale + 1e-300)
+                ok = _k_cholesky_step(damped, g, step)
+                mu *= 10.0
+            if ok:
+                x_new = x + step
+                f_new, behind_new = _k_state(m2, md, x_new, e_new, along_new)
+                if f_new <= f:
+                    accepted = True
+                    break
+        if not accepted:
+            break
+        decrement = -0.5 * (g[0] * step[0] + g[1] * step[1] + g[2] * step[2] + g[3] * step[3])
+        done = (
+            newton
+            and (decrement <= tol * f * n or f - f_new <= tol * f or np.max(np.abs(step)) < 1e-9)
+        ) or f - f_new <= 1e-3 * tol * f  # stalled (e.g. pinned at a kink)
+        x = x_new
+        f, behind = f_new, behind_new
+        e, e_new = e_new, e
+        along, along_new = along_new, along
+        mu = 0.0 if mu <= 1e-4 else mu * 0.01  # undo the last x10 and relax
+        if done and not behind:
+            break
+    return x, f, it
+
+
 class _Problem:
     """Per-window precomputation shared by the closed-form rounds and the polish.
 
@@ -233,10 +481,9 @@ class _Problem:
         basis = np.empty((2 * n, 3))  # rows u1_0, u2_0, u1_1, ...
         basis[0::2], basis[1::2] = u1, u2
         self.m2 = _design(basis, np.repeat(o, 2, axis=0), np.repeat(p, 2, axis=0))
-        self.md = _design(d, o, p)
+        self.m2 = np.ascontiguousarray(self.m2)
+        self.md = np.ascontiguousarray(_design(d, o, p))
         self.kk = self.m2.T @ self.m2  # sum |perp_i|^2 = y^T kk y
-        m2r = self.m2.reshape(n, 2, 6)
-        self.kflat = np.einsum("nka,nkb->nab", m2r, m2r).reshape(n, 36)  # K_i = M_i^T M_i
         spread = p - p.mean(axis=0)
         self.extent = float(np.sqrt(np.max(np.einsum("ij,ij->i", spread, spread))))
 
@@ -309,138 +556,13 @@ class _Problem:
             return float(np.arctan2(s, along).sum()) / len(s), None, along, y
         return float(np.arctan(s / along).sum()) / len(s), perp / along[:, None], along, y
 
-    def _far_model(
-        self, y: NDArray[np.float64], chain: NDArray[np.float64]
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Gradient of sum(angle) and a positive semi-definite metric (Gauss-Newton of the
-        chordal residual v/|v| - d), valid when points lie behind the eyes."""
-        perp = (self.m2 @ y).reshape(-1, 2)
-        along = self.md @ y
-        s = np.maximum(np.hypot(perp[:, 0], perp[:, 1]), _EPS_E)
-        rho2 = s * s + along * along
-        dperp = perp * (along / (s * rho2))[:, None]  # d angle / d perp
-        dalong = -s / rho2  # d angle / d along
-        m2r = self.m2.reshape(-1, 2, 6)
-        g_y = np.einsum("nk,nka->a", dperp, m2r) + dalong @ self.md
-        # Chordal metric: (I - vh vh^T) / |v|^2 in the ray's local frame (perp, along).
-        vloc = np.concatenate([m2r, self.md[:, None, :]], axis=1)  # (N, 3, 6) dv_local / dy
-        vh = np.column_stack([perp, along]) / np.sqrt(rho2)[:, None]
-        proj = vloc - vh[:, :, None] * np.einsum("nk,nka->na", vh, vloc)[:, None, :]
-        proj /= np.sqrt(rho2)[:, None, None]
-        p2 = proj.reshape(-1, 6) @ chain
-        return g_y @ chain, p2.T @ p2
-
-    def _newton_model(
-        self, e: NDArray[np.float64], along: NDArray[np.float64], y: NDArray[np.float64],
-        chain: NDArray[np.float64],
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-        """Gradient, exact Hessian and its PSD Gauss-Newton part of sum(atan|e_i|), in x.
-
-        Derivatives are taken in y, where e_i = M_i y / (m_i . y) is rational, then chained."""
-        m2r = self.m2.reshape(-1, 2, 6)
-        md = self.md
-        inv = 1.0 / along
-        r2 = e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1]
-        r = np.sqrt(np.maximum(r2, _EPS_E * _EPS_E))
-        r2p = 1.0 + r2
-        a = 1.0 / (r * r2p)  # phi'(r) / r for phi = atan
-        b = -2.0 * r / (r2p * r2p)  # phi''(r)
-        # With D_i = de_i/dy = (M_i - e_i m_i^T) / den_i: D_i^T e_i = (M_i^T e_i - r^2 m_i) / den.
-        me = np.einsum("nk,nka->na", e, m2r)
-        je = (me / r[:, None] - r[:, None] * md) * inv[:, None]  # dr/dy per pair
-        q = je / r2p[:, None]  # d phi / dy per pair
-        g_y = q.sum(axis=0)
-        # Gauss-Newton part: sum D^T [a (I - eh eh^T) + b eh eh^T] D; the a-part is PSD. With
-        # K_i = M_i^T M_i precomputed, sum w D^T D = sum w (K - me m^T - m me^T + r^2 m m^T).
-        w = a * inv * inv
-        cross = (me * w[:, None]).T @ md
-        h_gn = (
-            (w @ self.kflat).reshape(6, 6)
-            - cross
-            - cross.T
-            + (md * (w * r2)[:, None]).T @ md
-            - (je * a[:, None]).T @ je
-        )
-        # Pairs near the kink of |e| at 0 get the isotropic IRLS curvature a I in the fallback
-        # (a majoriser): the exact model, linear along eh there, overshoots through the kink.
-        kink = r < _KINK * (r.sum() / len(r))
-        h_psd = h_gn + (je[kink] * a[kink, None]).T @ je[kink]
-        # Second derivatives of the rational e: -(q m^T + m q^T) / den per pair.
-        qm = (q * inv[:, None]).T @ md
-        h_full = chain.T @ (h_gn + (je * b[:, None]).T @ je - qm - qm.T) @ chain
-        h_full[3, 3] -= y[3] * g_y[3] + y[4] * g_y[4]  # d2y/dyaw2 = -(cos, sin)
-        return g_y @ chain, h_full, chain.T @ h_psd @ chain
-
     def polish(
         self, x: NDArray[np.float64], max_iter: int = 50, tol: float = 1e-8
     ) -> tuple[NDArray[np.float64], float, int]:
-        """Minimise the mean angle from x: Newton's method on the exact Hessian (made positive
-        definite where it is not) with backtracking; Levenberg-Marquardt on its Gauss-Newton part
-        when that fails, and on the chordal metric while points are behind the eyes."""
-        n = len(self.md)
-        f, e, along, y = self._state(x)
-        mu = 0.0
-        it = 0
-        for it in range(1, max_iter + 1):
-            chain = np.zeros((6, 4))  # dy/dx
-            chain[0, 0] = chain[1, 1] = chain[2, 2] = 1.0
-            chain[3, 3], chain[4, 3] = -y[4], y[3]
-            if e is None:
-                g, h_psd = self._far_model(y, chain)
-                h_full = None
-            else:
-                g, h_full, h_psd = self._newton_model(e, along, y, chain)
-            accepted = newton = False
-            if h_full is not None and mu == 0.0:
-                # Newton; where the Hessian is indefinite, its eigenvalues are made positive
-                # (|lambda|, floored): curvature the Gauss-Newton part lacks matters here, as the
-                # L1-like objective's second-order terms do not vanish at the optimum.
-                _, step, info = _dposv(h_full, -g)
-                newton = info == 0
-                if not newton:
-                    lam, vec = np.linalg.eigh(h_full)
-                    lam = np.maximum(np.abs(lam), 1e-8 * float(np.abs(lam).max()) + 1e-300)
-                    step = -(vec @ ((vec.T @ g) / lam))
-                for _ in range(4):  # backtracking
-                    if not np.all(np.isfinite(step)):
-                        break
-                    state = self._state(x + step)
-                    if state[0] <= f:
-                        accepted = True
-                        break
-                    step = 0.5 * step
-                    newton = False
-            if not accepted:
-                diag = np.diag(h_psd).copy() + 1e-12 * float(np.abs(h_psd).max()) + 1e-300
-                for _ in range(12):  # Levenberg-Marquardt on the PSD part
-                    mu = max(mu, 1e-6)
-                    _, step, info = _dposv(h_psd + np.diag(mu * diag), -g)
-                    if info == 0 and np.all(np.isfinite(step)):
-                        state = self._state(x + step)
-                        if state[0] <= f:
-                            accepted = True
-                            break
-                    mu *= 10.0
-            if not accepted:
-                break
-            # Converged when an undamped Newton step predicts (Newton decrement) or achieves a
-            # negligible decrease; damped steps say nothing about convergence.
-            decrement = -0.5 * float(g @ step)
-            done = (
-                newton
-                and (
-                    decrement <= tol * f * n
-                    or f - state[0] <= tol * f
-                    or float(np.max(np.abs(step))) < 1e-9
-                )
-            ) or f - state[0] <= 1e-3 * tol * f  # stalled (e.g. pinned at a kink)
-            x = x + step
-            f, e, along, y = state
-            mu = 0.0 if mu <= 1e-5 else mu * 0.1
-            if done and e is not None:
-                break
+        """Minimise the mean angle from x (see _k_polish); returns (x, mean angle, iterations)."""
+        x, f, it = _k_polish(self.m2, self.md, np.asarray(x, dtype=float), max_iter, tol, _KINK)
         x[3] = _wrap(x[3])
-        return x, f, it
+        return x, float(f), int(it)
 
     # -- uncertainty -------------------------------------------------------------------------
     def uncertainty(self, x: NDArray[np.float64]) -> float:
@@ -548,6 +670,15 @@ def localize(
     return _solve(_Problem(o, d, p), x0)
 
 
+def warm_up() -> None:
+    """Compile (or load from numba's on-disk cache) the solver kernels now, e.g. at daemon start,
+    so the first real solve does not pay for it (seconds without a cache)."""
+    t = np.linspace(0.0, 2.0, 20)
+    points = np.column_stack([np.cos(t), np.sin(t), 0.1 * t])
+    origins = np.zeros((20, 3))
+    localize(origins, points + [2.0, 0.0, 0.0], points)
+
+
 def identify(
     origins: ArrayLike,
     directions: ArrayLike,
@@ -556,7 +687,14 @@ def identify(
     """Localize one set of rays against each candidate robot's positions (thesis 5.2).
 
     Returns (name, estimate) pairs sorted by residual, smallest first: the first is the robot the
-    user most likely followed.
+    user most likely followed. The raw mean angle was kept as the score after measuring
+    alternatives on the benchmark (2 and 5 s windows, 150-300 replicas per sigma): RMS, median,
+    range-weighted angles, a whitened (GLS) residual with the simulator's own noise covariance,
+    an uncertainty (evidence) term, an acceleration-profile correlation and plausibility gates
+    (fitted path under the ground, nearer than 0.5 m or farther than 15 m) each moved the rate by
+    at most 1-2 points or lowered it. Short-window misses come from the slow pointing wobble
+    (without it, 2 s identification is 93% instead of 81-84%); with timestamps, identify_lagged
+    does better from 2.5 s on.
     """
     if not candidates:
         raise ValueError("no candidate robots")
@@ -565,42 +703,121 @@ def identify(
     return ranked
 
 
+def identify_lagged(
+    ray_times: ArrayLike,
+    origins: ArrayLike,
+    directions: ArrayLike,
+    candidates: Mapping[str, tuple[ArrayLike, ArrayLike]],
+    lags: Iterable[float] = DEFAULT_LAGS,
+    max_gap: float = 0.5,
+    min_duration: float = MIN_LAG_WINDOW,
+) -> list[tuple[str, Estimate, float]]:
+    """identify() from raw odometry, estimating each candidate's arm lag (localize_lagged).
+
+    `candidates` maps a name to (pose_times, positions) in that robot's frame. Returns
+    (name, estimate, lag) sorted by residual, smallest first. Why: the arm trails the followed
+    robot, and at triangle corners that lag costs the right candidate more residual than shape
+    mismatch costs the wrong one; on the benchmark (sigma 0.005, 5 s windows) pairing with the
+    lagged position raises identification from ~96% to ~99%. Windows shorter than
+    `min_duration` use the smallest lag only, as in localize_lagged, so this then equals identify.
+    """
+    if not candidates:
+        raise ValueError("no candidate robots")
+    lags = tuple(lags)
+    return sorted(
+        (
+            (
+                name,
+                *localize_lagged(
+                    ray_times, origins, directions, *poses, lags, max_gap, None, min_duration
+                ),
+            )
+            for name, poses in candidates.items()
+        ),
+        key=lambda item: item[1].residual,
+    )
+
+
+def pair_by_time(
+    ray_times: ArrayLike,
+    pose_times: ArrayLike,
+    positions: ArrayLike,
+    lag: float = 0.0,
+    max_gap: float = 0.5,
+) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
+    """Robot positions at each ray's time minus `lag`, linearly interpolated between poses.
+
+    Returns (valid mask over rays, positions (M,3) of the valid rays). A ray is valid when poses
+    bracket its (lagged) time at most `max_gap` seconds apart, or a pose has exactly its time.
+    `pose_times` must be increasing."""
+    tr = np.asarray(ray_times, dtype=float) - lag
+    tp = np.asarray(pose_times, dtype=float)
+    pp = np.asarray(positions, dtype=float).reshape(-1, 3)
+    if len(tp) == 0:
+        return np.zeros(len(tr), dtype=bool), np.zeros((0, 3))
+    hi = np.searchsorted(tp, tr, side="left")  # first pose at or after the ray
+    exact = (hi < len(tp)) & (tp[np.minimum(hi, len(tp) - 1)] == tr)
+    inside = (hi > 0) & (hi < len(tp))
+    hi_c = np.clip(hi, 1, len(tp) - 1)
+    gap_ok = (tp[hi_c] - tp[hi_c - 1]) <= max_gap
+    valid = exact | (inside & gap_ok)
+    if len(tp) == 1:
+        return valid, np.repeat(pp, int(valid.sum()), axis=0)
+    h = hi_c[valid]
+    a = ((tr[valid] - tp[h - 1]) / (tp[h] - tp[h - 1]))[:, None]
+    out = pp[h - 1] + a * (pp[h] - pp[h - 1])
+    ex = exact[valid]
+    out[ex] = pp[np.minimum(hi[valid][ex], len(tp) - 1)]
+    return valid, out
+
+
+def localize_lagged(
+    ray_times: ArrayLike,
+    origins: ArrayLike,
+    directions: ArrayLike,
+    pose_times: ArrayLike,
+    positions: ArrayLike,
+    lags: Iterable[float] = DEFAULT_LAGS,
+    max_gap: float = 0.5,
+    initial: Estimate | None = None,
+    min_duration: float = MIN_LAG_WINDOW,
+) -> tuple[Estimate, float]:
+    """Localize while also estimating how far (s) the arm lags the robot.
+
+    People follow a moving robot a little late; pairing each ray with the robot position `lag`
+    seconds earlier removes that systematic error. Every lag in `lags` is tried on the rays that
+    are pairable at all of them (so residuals compare like with like), warm-starting each solve
+    from the previous one; returns the estimate with the smallest residual and its lag. Windows
+    shorter than `min_duration` seconds cannot tell a lag from a shift of the path, so only the
+    smallest lag is used there."""
+    lags = sorted(float(x) for x in lags)
+    if not lags:
+        raise ValueError("no lags to try")
+    tr = np.asarray(ray_times, dtype=float)
+    if len(tr) and tr.max() - tr.min() < min_duration:
+        lags = lags[:1]
+    o, d = np.asarray(origins, dtype=float), np.asarray(directions, dtype=float)
+    masks, points = [], []
+    for lag in lags:
+        valid, pts = pair_by_time(tr, pose_times, positions, lag, max_gap)
+        masks.append(valid)
+        points.append(pts)
+    common = np.logical_and.reduce(masks)
+    best: tuple[Estimate, float] | None = None
+    guess = initial
+    for lag, valid, pts in zip(lags, masks, points, strict=True):
+        keep = common[valid]
+        est = localize(o[common], d[common], pts[keep], initial=guess)
+        guess = est
+        if best is None or est.residual < best[0].residual:
+            best = (est, lag)
+    assert best is not None
+    return best
+
+
 # ------------------------------------------------------------------------------------------------
 # Online use
 # ------------------------------------------------------------------------------------------------
-
-
-@dataclass
-class _Pairs:
-    t: deque[float] = field(default_factory=deque)
-    origin: deque[NDArray[np.float64]] = field(default_factory=deque)
-    direction: deque[NDArray[np.float64]] = field(default_factory=deque)
-    point: deque[NDArray[np.float64]] = field(default_factory=deque)
-
-    def append(
-        self,
-        t: float,
-        origin: NDArray[np.float64],
-        direction: NDArray[np.float64],
-        point: NDArray[np.float64],
-    ) -> None:
-        self.t.append(t)
-        self.origin.append(origin)
-        self.direction.append(direction)
-        self.point.append(point)
-
-    def popleft(self) -> None:
-        self.t.popleft()
-        self.origin.popleft()
-        self.direction.popleft()
-        self.point.popleft()
-
-    def clear(self) -> None:
-        for q in (self.t, self.origin, self.direction, self.point):
-            q.clear()
-
-    def __len__(self) -> int:
-        return len(self.t)
 
 
 def _vec3(value: ArrayLike, name: str) -> NDArray[np.float64]:
@@ -611,16 +828,22 @@ def _vec3(value: ArrayLike, name: str) -> NDArray[np.float64]:
 
 
 class OnlineLocalizer:
-    """Buffers time-synchronised ray/robot-position pairs and re-estimates T_hr as data arrives.
+    """Buffers rays and robot poses and re-estimates T_hr as data arrives (pure: timestamps are
+    arguments).
 
-    Each ray waits until a robot pose newer than it exists, then is paired with the robot position
-    linearly interpolated at the ray's timestamp (rays older than the first pose, or falling in a
-    pose gap longer than `max_pose_gap`, are dropped). Only pairs in the last `window` seconds are
-    kept (at most `max_pairs`). `estimate(t)` warm-starts from the previous estimate.
+    Each ray is paired with the robot position linearly interpolated at the ray's timestamp (minus
+    the arm's lag, when `lags` has more than one value: the best lag is then estimated too, from
+    windows of at least `min_lag_window` s, see localize_lagged). Rays
+    newer than the last pose wait for it; rays older than the first pose, or falling in a pose gap
+    longer than `max_pose_gap`, are not used. Only rays of the last `window` seconds are kept (at
+    most `max_pairs`). `estimate(t)` warm-starts from the previous estimate.
 
     `good_enough` holds when the latest estimate has residual < `residual_threshold` (radians,
-    10 degrees by default as in the thesis author's implementation), uncertainty (metres, see
-    Estimate) < `uncertainty_bound`, at least `min_pairs` pairs over at least `min_duration` s.
+    10 degrees by default as in the thesis author's implementation) and uncertainty (metres: the
+    1-sigma horizontal error of the user's position as the robot would compute it, see Estimate)
+    < `uncertainty_bound`, from at least `min_pairs` pairs spanning at least `min_duration` s.
+    On the benchmark's simulated sessions (sigma 0.005) with `lags=DEFAULT_LAGS` and the 0.15 m
+    default bound, that is reached after ~4 s (median) with a median head error of ~0.3 m.
     """
 
     def __init__(
@@ -629,10 +852,12 @@ class OnlineLocalizer:
         *,
         max_pairs: int = 1000,
         residual_threshold: float = _DEFAULT_THRESHOLD,
-        uncertainty_bound: float = 0.3,
+        uncertainty_bound: float = 0.15,
         min_pairs: int = 25,
         min_duration: float = 1.0,
         max_pose_gap: float = 0.5,
+        lags: Iterable[float] = (0.0,),
+        min_lag_window: float = MIN_LAG_WINDOW,
     ) -> None:
         if window <= 0 or max_pairs < 3:
             raise ValueError("window must be > 0 and max_pairs >= 3")
@@ -643,10 +868,15 @@ class OnlineLocalizer:
         self.min_pairs = max(int(min_pairs), 3)
         self.min_duration = float(min_duration)
         self.max_pose_gap = float(max_pose_gap)
+        self.lags = tuple(sorted(float(x) for x in lags)) or (0.0,)
+        self.min_lag_window = float(min_lag_window)
+        self._rays: deque[tuple[float, NDArray[np.float64], NDArray[np.float64]]] = deque(
+            maxlen=self.max_pairs
+        )
         self._poses: deque[tuple[float, NDArray[np.float64]]] = deque()
-        self._rays: deque[tuple[float, NDArray[np.float64], NDArray[np.float64]]] = deque()
-        self._pairs = _Pairs()
         self._last: Estimate | None = None
+        self._lag = 0.0
+        self._duration = 0.0
         self._dirty = False
 
     # -- input -------------------------------------------------------------------------------
@@ -657,89 +887,77 @@ class OnlineLocalizer:
         if norm < 1e-12:
             raise ValueError("direction must be non-zero")
         self._rays.append((float(t), o, d / norm))
-        self._pair()
+        self._dirty = True
 
     def add_pose(self, t: float, position: ArrayLike) -> None:
-        """The robot's position in its frame {R} at time t; poses must arrive in time order."""
+        """The robot's position in its frame {R} at time t; out-of-order poses are ignored."""
         t = float(t)
+        p = _vec3(position, "position")
         if self._poses and t <= self._poses[-1][0]:
             log.debug("ignoring out-of-order pose at %.3f", t)
             return
-        self._poses.append((t, _vec3(position, "position")))
-        self._pair()
-
-    def _pair(self) -> None:
-        if not self._poses:
-            return
-        last_t = self._poses[-1][0]
-        while self._rays and self._rays[0][0] <= last_t:
-            t, o, d = self._rays.popleft()
-            p = self._interpolate(t)
-            if p is not None:
-                self._pairs.append(t, o, d, p)
-                self._dirty = True
-                if len(self._pairs) > self.max_pairs:
-                    self._pairs.popleft()
-        # Keep only the poses still needed to bracket waiting or future rays.
-        while len(self._poses) > 2 and self._poses[1][0] < min(
-            self._rays[0][0] if self._rays else last_t, last_t
-        ):
+        self._poses.append((t, p))
+        # Keep what a ray of the window (or an older buffered one) could need, lag included.
+        oldest = min(self._rays[0][0], t - self.window) if self._rays else t - self.window
+        horizon = oldest - self.lags[-1] - self.max_pose_gap
+        while len(self._poses) > 2 and self._poses[1][0] < horizon:
             self._poses.popleft()
-        horizon = last_t - self.window
-        while self._rays and self._rays[0][0] < horizon:  # should not happen; bounded anyway
-            self._rays.popleft()
-
-    def _interpolate(self, t: float) -> NDArray[np.float64] | None:
-        poses = self._poses
-        if t < poses[0][0]:
-            return None
-        for i in range(len(poses) - 1, 0, -1):
-            t0, p0 = poses[i - 1]
-            t1, p1 = poses[i]
-            if t0 <= t <= t1:
-                if t1 - t0 > self.max_pose_gap:
-                    return None
-                a = (t - t0) / (t1 - t0)
-                return p0 + a * (p1 - p0)
-        if t == poses[-1][0]:
-            return poses[-1][1].copy()
-        return None
-
-    # -- output ------------------------------------------------------------------------------
-    @property
-    def n_pairs(self) -> int:
-        """Number of buffered pairs."""
-        return len(self._pairs)
-
-    def pairs(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-        """The buffered (origins, directions, points) as (N,3) arrays."""
-        if not self._pairs:
-            empty = np.zeros((0, 3))
-            return empty, empty.copy(), empty.copy()
-        return (
-            np.array(self._pairs.origin),
-            np.array(self._pairs.direction),
-            np.array(self._pairs.point),
-        )
+        self._dirty = True
 
     def _trim(self, t: float) -> None:
-        while self._pairs and self._pairs.t[0] < t - self.window:
-            self._pairs.popleft()
+        while self._rays and self._rays[0][0] < t - self.window:
+            self._rays.popleft()
             self._dirty = True
 
+    def pairs(
+        self, lag: float = 0.0
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """The pairable (times, origins, directions, robot positions) at `lag`, as arrays."""
+        if not self._rays or not self._poses:
+            empty = np.zeros((0, 3))
+            return np.zeros(0), empty, empty.copy(), empty.copy()
+        tr = np.fromiter((r[0] for r in self._rays), float, len(self._rays))
+        tp = np.fromiter((q[0] for q in self._poses), float, len(self._poses))
+        pp = np.array([q[1] for q in self._poses])
+        valid, pts = pair_by_time(tr, tp, pp, lag, self.max_pose_gap)
+        o = np.array([r[1] for r in self._rays])[valid]
+        d = np.array([r[2] for r in self._rays])[valid]
+        return tr[valid], o, d, pts
+
+    @property
+    def n_pairs(self) -> int:
+        """Number of rays currently paired with a robot position (at zero lag)."""
+        return len(self.pairs()[0])
+
+    # -- output ------------------------------------------------------------------------------
     def estimate(self, t: float) -> Estimate | None:
-        """Re-estimate from the pairs of the last `window` seconds before t; None if too few."""
+        """Re-estimate from the rays of the last `window` seconds before t; None if too few."""
         self._trim(t)
-        if len(self._pairs) < self.min_pairs:
+        if not self._dirty:
+            return self._last
+        self._dirty = False
+        tr, o, d, p = self.pairs(0.0)
+        if len(self.lags) > 1 and len(tr) >= self.min_pairs:
+            tp = np.fromiter((q[0] for q in self._poses), float, len(self._poses))
+            pp = np.array([q[1] for q in self._poses])
+            est, self._lag = localize_lagged(
+                tr, o, d, tp, pp, self.lags, self.max_pose_gap, self._last, self.min_lag_window
+            )
+            n = est.n
+        else:
+            n = len(tr)
+            est = None
+            if n >= self.min_pairs:
+                est = _solve(_Problem(*_validate(o, d, p)), self._warm())
+        self._duration = float(tr[-1] - tr[0]) if len(tr) > 1 else 0.0
+        if est is None or n < self.min_pairs:
             self._last = None
             return None
-        if not self._dirty and self._last is not None:
-            return self._last
-        o, d, p = self.pairs()
-        est = _solve(_Problem(o, d, p), None if self._last is None else self._last.params)
         self._last = est
-        self._dirty = False
         return est
+
+    def _warm(self) -> NDArray[np.float64] | None:
+        return None if self._last is None else self._last.params
 
     @property
     def last(self) -> Estimate | None:
@@ -747,9 +965,14 @@ class OnlineLocalizer:
         return self._last
 
     @property
+    def lag(self) -> float:
+        """The arm's lag (s) behind the robot that the latest estimate used."""
+        return self._lag
+
+    @property
     def duration(self) -> float:
-        """Time span of the buffered pairs, seconds."""
-        return self._pairs.t[-1] - self._pairs.t[0] if len(self._pairs) > 1 else 0.0
+        """Time span (s) of the pairs the latest estimate used."""
+        return self._duration
 
     def is_good_enough(self, est: Estimate | None) -> bool:
         """Whether `est` (from this buffer) passes the residual, uncertainty and size tests."""
@@ -757,7 +980,7 @@ class OnlineLocalizer:
             est is not None
             and not est.degenerate
             and est.n >= self.min_pairs
-            and self.duration >= self.min_duration
+            and self._duration >= self.min_duration
             and est.residual < self.residual_threshold
             and est.uncertainty < self.uncertainty_bound
         )
@@ -769,10 +992,11 @@ class OnlineLocalizer:
 
     def reset(self) -> None:
         """Drop all buffered data and the last estimate."""
-        self._poses.clear()
         self._rays.clear()
-        self._pairs.clear()
+        self._poses.clear()
         self._last = None
+        self._lag = 0.0
+        self._duration = 0.0
         self._dirty = False
 
 
@@ -791,6 +1015,11 @@ class MultiLocalizer:
     A robot is chosen when its estimate is good enough (see OnlineLocalizer) and its residual is
     clearly below the runner-up's: runner-up >= `separation` x best AND runner-up - best >=
     `min_margin` (radians). With a single candidate only the good-enough test applies.
+
+    Passing `lags=DEFAULT_LAGS` (an OnlineLocalizer option) makes every candidate estimate the
+    arm's lag too, which separates candidates better offline (see identify_lagged); it is not
+    the default because in the simulated landing scenario the lagged frames brought the
+    diagonal passes ~0.1 m closer to the user.
     """
 
     def __init__(
@@ -798,8 +1027,8 @@ class MultiLocalizer:
         names: Iterable[str] = (),
         *,
         separation: float = 1.5,
-        min_margin: float = math.radians(1.0),
-        **online_kwargs: float,
+        min_margin: float = math.radians(0.5),
+        **online_kwargs: object,
     ) -> None:
         self.separation = float(separation)
         self.min_margin = float(min_margin)

@@ -1,8 +1,9 @@
 """pointctl: control a running pointd over Zenoh (client mode) and systemd.
 
-With no arguments it reaches the daemon on this machine through the default local endpoint
-(the same one the daemon listens on, tcp/127.0.0.1:7448); `--connect ENDPOINT` reaches one
-elsewhere, `--node NAME` picks one of several daemons. The node is found from the liveliness
+With no arguments it reaches the daemon on this machine through its local command socket
+(`unixsock-stream/$RUNTIME_DIRECTORY/pointd.sock`, /run/pointd by default, see pointd.security) or,
+when there is none, tcp/127.0.0.1:7448; `--connect ENDPOINT` reaches one elsewhere, logging in with
+a client certificate (`--cert/--key/--ca`, mTLS) and/or `--user/--password`, `--node NAME` picks one of several daemons. The node is found from the liveliness
 tokens `pointd/*/alive`, so it works the same for a daemon started by hand or by systemd.
 
 Exit codes follow systemctl: `status` returns 0 running, 3 not running, 4 unknown (reachable
@@ -19,14 +20,15 @@ import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import click
 import zenoh
 
-from pointd.bus import dumps, key, zenoh_config
+from pointd.bus import dumps, key
 from pointd.config import DEFAULT_ENDPOINT
+from pointd.security import client_config, default_endpoint
 
 log = logging.getLogger(__name__)
 
@@ -51,13 +53,19 @@ class Ctx:
     timeout: float
     unit: str
     zenoh_config: str | None = None
+    login: dict[str, str | None] = field(default_factory=dict)
 
 
 @contextmanager
-def session(endpoint: str, base_file: str | None = None) -> Iterator[zenoh.Session]:
-    """A client-mode Zenoh session to `endpoint`; NotRunning if nothing listens there."""
+def session(
+    endpoint: str, base_file: str | None = None, **login: str | None
+) -> Iterator[zenoh.Session]:
+    """A client-mode Zenoh session to `endpoint`; NotRunning if nothing listens there.
+
+    `login` is `ca`, `cert`, `key`, `user`, `password` for `pointd.security.client_config`.
+    """
     try:
-        s = zenoh.open(zenoh_config("client", connect=[endpoint], base_file=base_file))
+        s = zenoh.open(client_config(endpoint, base_file=base_file, **login))
     except zenoh.ZError as exc:
         raise NotRunning(f"no pointd reachable at {endpoint} ({str(exc).split('!')[0]})") from None
     try:
@@ -102,13 +110,16 @@ def call(s: zenoh.Session, node: str, name: str, args: dict, timeout: float) -> 
         if reply.ok is None and isinstance(body, dict):
             body.setdefault("ok", False)
         return body if isinstance(body, dict) else {"ok": False, "error": repr(body)}
-    raise Unknown(f"pointd {node} did not answer {name!r} within {timeout} s")
+    raise Unknown(
+        f"pointd {node} did not answer {name!r} within {timeout} s"
+        " (access control drops commands from users who may not send them)"
+    )
 
 
 def run_command(ctx: Ctx, name: str, args: dict, *, as_json: bool = False) -> int:
     """Connect, resolve the node, send `name`, print the outcome; returns the exit code."""
     try:
-        with session(ctx.connect, ctx.zenoh_config) as s:
+        with session(ctx.connect, ctx.zenoh_config, **ctx.login) as s:
             node = resolve_node(s, ctx)
             reply = call(s, node, name, args, ctx.timeout)
     except NotRunning as exc:
@@ -219,10 +230,10 @@ def _systemctl(*argv: str) -> int:
 @click.group()
 @click.option(
     "--connect",
-    default=DEFAULT_ENDPOINT,
-    show_default=True,
+    default=None,
     envvar="POINTD_CONNECT",
-    help="Zenoh endpoint of the daemon (env POINTD_CONNECT).",
+    help="Zenoh endpoint of the daemon (env POINTD_CONNECT; default: the local socket, "
+    f"else {DEFAULT_ENDPOINT}).",
 )
 @click.option(
     "--node",
@@ -239,6 +250,13 @@ def _systemctl(*argv: str) -> int:
     type=click.Path(exists=True, dir_okay=False),
     help="Zenoh JSON5 file (TLS, credentials) under the client settings.",
 )
+@click.option("--ca", type=click.Path(exists=True, dir_okay=False), help="CA certificate (TLS).")
+@click.option(
+    "--cert", type=click.Path(exists=True, dir_okay=False), help="Client certificate (mTLS)."
+)
+@click.option("--key", type=click.Path(exists=True, dir_okay=False), help="Its private key.")
+@click.option("--user", "login_user", envvar="POINTD_USER", help="Zenoh login (env POINTD_USER).")
+@click.option("--password", envvar="POINTD_PASSWORD", help="Its password (env POINTD_PASSWORD).")
 @click.pass_context
 def cli(
     ctx: click.Context,
@@ -247,9 +265,26 @@ def cli(
     timeout: float,
     unit: str,
     zenoh_config: str | None,
+    ca: str | None,
+    cert: str | None,
+    key: str | None,
+    login_user: str | None,
+    password: str | None,
 ) -> None:
     """Control a running pointd daemon."""
-    ctx.obj = Ctx(connect=connect, node=node, timeout=timeout, unit=unit, zenoh_config=zenoh_config)
+    if (cert is None) != (key is None):
+        raise click.UsageError("--cert and --key go together")
+    if (login_user is None) != (password is None):
+        raise click.UsageError("--user and --password go together")
+    login = {"ca": ca, "cert": cert, "key": key, "user": login_user, "password": password}
+    ctx.obj = Ctx(
+        connect=connect or default_endpoint(DEFAULT_ENDPOINT),
+        node=node,
+        timeout=timeout,
+        unit=unit,
+        zenoh_config=zenoh_config,
+        login={k: v for k, v in login.items() if v is not None},
+    )
 
 
 @cli.command()
@@ -271,7 +306,7 @@ def watch(ctx: Ctx, count: int, rate: float) -> None:
     seen = 0
     last_draw = -1e9
     try:
-        with session(ctx.connect, ctx.zenoh_config) as s:
+        with session(ctx.connect, ctx.zenoh_config, **ctx.login) as s:
             node = resolve_node(s, ctx)
             sub = s.declare_subscriber(key(node, "state"))
             deadline = time.monotonic() + max(ctx.timeout, 2.0)

@@ -20,7 +20,8 @@ Inputs (what devices delivered; the replayer feeds these back):
   /robot/<name>/flight_state {t, state}                                 (on change)
   /robot/<name>/link        {t, state, quality, latency_ms, detail}     (on change)
   /robot/<name>/battery     {t, fraction, volts}                        (on change)
-  /commands                 {t, name, args}   operator commands, where the caller is tapped
+  /commands                 {t, name, args}   operator commands, before they run (the
+                            daemon's on_command hook, the simulator's engine tap)
 Engine outputs, every tick:
   /tick                     {t}
   /user/<name>/ray          {t, origin, direction (unit, {H}) | null, target ({H}) | null,
@@ -42,7 +43,9 @@ Session and ground truth:
   /sim/truth/<robot>        every tick (sim): {t, position_h, position_r}
   /sim/progress             {t, text}  the runner's progress lines
   /sim/result               once at the end (sim): the metrics dict `pointd sim --json` prints
-The same session metadata is also an MCAP metadata record named "pointd".
+The same session metadata is also an MCAP metadata record named "pointd". Periodic channels
+carry their nominal rate as channel metadata `rate_hz` (also advertised by the live view).
+Positions are metres, {H} the user frame at the feet (z up), {R} the robot's odometry frame.
 
 `read_recording(path, progress=None)` reads a file (also one cut short by a kill) into a
 `Recording` of `Message`s in file order with per-topic access.
@@ -55,6 +58,7 @@ import datetime as _dt
 import json
 import logging
 import math
+import struct
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -257,9 +261,24 @@ class Telemetry:
         if ch is None:
             import foxglove
 
-            ch = foxglove.Channel(topic, message_encoding="json", context=self.context)
+            meta = {"rate_hz": f"{rate:g}"} if (rate := self.rate_hz(topic)) else None
+            ch = foxglove.Channel(
+                topic, message_encoding="json", context=self.context, metadata=meta
+            )
             self._channels[topic] = ch
         return ch
+
+    def rate_hz(self, topic: str) -> float | None:
+        """The nominal rate of a periodic topic (advertised as channel metadata `rate_hz`)."""
+        tick = self.engine_config.tick_hz if self.engine_config is not None else None
+        if topic == "/scene":
+            return 1.0 / self.scene_period if math.isfinite(self.scene_period) else None
+        if topic == "/state":
+            return 1.0 / self.state_period if math.isfinite(self.state_period) else None
+        periodic = topic.startswith(("/user/", "/robot/")) and topic.endswith(("/ray", "/state"))
+        if topic == "/tick" or periodic or topic.startswith("/sim/truth/"):
+            return tick
+        return None
 
     def _special(self, topic: str, make: Callable[[], Any]) -> Any:
         ch = self._channels.get(topic)
@@ -279,8 +298,11 @@ class Telemetry:
             return
         ns = self._ns(t)
         self._last_t = t
+        ch = self.channel(topic)
+        if not ch.has_sinks():  # e.g. a live view nobody watches: advertise, build nothing
+            return
         data = json.dumps(msg, separators=(",", ":"), allow_nan=False, default=_jsonable)
-        self.channel(topic).log(data.encode(), log_time=ns)
+        ch.log(data.encode(), log_time=ns)
         self.messages += 1
 
     def _session(self, t: float) -> None:
@@ -328,7 +350,7 @@ class Telemetry:
         self.log(topic, msg["t"] if kind in ("sample", "button", "pose") else t, msg)
 
     def on_command(self, t: float, name: str, args: Mapping) -> None:
-        """Record an operator command (where the caller is tapped, e.g. the simulator)."""
+        """Record an operator command before it runs (replays issue it at the same point)."""
         self.log("/commands", t, {"t": t, "name": name, "args": _jsonable(args)})
 
     def on_tick(self, t: float, snapshot: Callable[[], dict], actions: Sequence[Action]) -> None:
@@ -437,6 +459,8 @@ class Telemetry:
 
         ns = self._ns(t)
         ch = self._special("/log", lambda: LogChannel("/log", context=self.context))
+        if not ch.has_sinks():
+            return
         lvl = {"info": LogLevel.Info, "warning": LogLevel.Warning, "error": LogLevel.Error}
         ch.log(
             Log(
@@ -454,7 +478,14 @@ class Telemetry:
         from foxglove.channels import SceneUpdateChannel
 
         ns = self._ns(t)
-        ch = self._special("/scene", lambda: SceneUpdateChannel("/scene", context=self.context))
+        ch = self._special(
+            "/scene",
+            lambda: SceneUpdateChannel(
+                "/scene", context=self.context, metadata={"rate_hz": f"{self.rate_hz('/scene'):g}"}
+            ),
+        )
+        if not ch.has_sinks():
+            return
         entities = self.scene.update(t, snap, self._setpoints)
         ch.log(to_scene_update(entities, ns / 1e9), log_time=ns)
         self.messages += 1
@@ -652,42 +683,59 @@ class Recorder(Telemetry):
 # ----------------------------------------------------------------------------- the simulator
 
 
-class SimRecorder(Recorder):
-    """A Recorder for `pointd sim`'s plain loop: taps the World's engine, adds ground truth.
+class SimSession:
+    """Records and/or serves `pointd sim`'s plain loop: taps the World's engine, adds truth.
 
-    Use: `rec = SimRecorder(path, scenario, seed)`, build the World with
-    `progress=rec.tap_progress(progress)`, then `rec.attach(world)`; call `rec.after_step()`
-    after every `world.step()`, and `rec.finish(result)` at the end.
+    `record` (a path) writes an MCAP file; `live_port` serves the live view (sharing the
+    recorder's channels when both are on). Use: build the World with
+    `progress=session.tap_progress(progress)`, then `session.attach(world)`; call
+    `session.after_step()` after every `world.step()`, and `session.finish(result)` at the end.
     """
 
     def __init__(
-        self, target: str | Path | IO[bytes], scenario: object, seed: int, **kw: Any
+        self,
+        scenario: object,
+        seed: int,
+        *,
+        record: str | Path | IO[bytes] | None = None,
+        live_port: int | None = None,
+        metadata: Mapping[str, object] | None = None,
     ) -> None:
-        meta = {"kind": "sim", "scenario": scenario.name, "seed": seed}
-        meta.update(kw.pop("metadata", {}) or {})
-        super().__init__(target, engine_config=scenario.engine_config(), metadata=meta, **kw)
-        self.scenario_obj = scenario
+        meta = {"kind": "sim", "scenario": scenario.name, "seed": seed, **(metadata or {})}
+        config = scenario.engine_config()
+        self.recorder = None
+        if record is not None:
+            self.recorder = Recorder(record, engine_config=config, metadata=meta)
+            self.telemetry: Telemetry = self.recorder
+        else:
+            self.telemetry = Telemetry(engine_config=config, metadata=meta)
+        self.live = None
+        if live_port is not None:
+            from pointd.live import LiveView
+
+            self.live = LiveView(telemetry=self.telemetry, port=live_port)
+        self.scenario = scenario
         self.seed = seed
         self.world: Any = None
-        self.scene.set_markers({t.name: t.position for t in scenario.targets})
+        self.telemetry.scene.set_markers({t.name: t.position for t in scenario.targets})
 
     def tap_progress(self, progress: Callable[[str], None] | None) -> Callable[[str], None]:
         """A progress callback that also records each line on /sim/progress."""
 
         def tapped(line: str) -> None:
             t = self.world.t if self.world is not None else 0.0
-            self.log("/sim/progress", t, {"t": t, "text": line})
+            self.telemetry.log("/sim/progress", t, {"t": t, "text": line})
             if progress is not None:
                 progress(line)
 
         return tapped
 
     def attach(self, world: object) -> None:
-        """Route the world's engine through this recorder and write the scenario record."""
+        """Route the world's engine through the telemetry and write the scenario record."""
         self.world = world
-        world.engine = TappedEngine(world.engine, self, clock=lambda: world.t)
-        sc = self.scenario_obj
-        self.log(
+        world.engine = TappedEngine(world.engine, self.telemetry, clock=lambda: world.t)
+        sc = self.scenario
+        self.telemetry.log(
             "/sim/scenario",
             world.t,
             {
@@ -712,11 +760,22 @@ class SimRecorder(Recorder):
         )
 
     def after_step(self) -> None:
-        """Record the robots' true positions at the current step."""
+        """Record the robots' true positions at the step just taken."""
         w = self.world
         t = w.trace_t[-1] if w.trace_t else w.t
         for name, robot in w.robots.items():
-            self.on_truth(t, name, robot.true_position_h, robot.true_position)
+            self.telemetry.on_truth(t, name, robot.true_position_h, robot.true_position)
+
+    def finish(self, result: Mapping) -> None:
+        """Record the final metrics, close the file and stop the live server."""
+        if self.recorder is not None:
+            self.recorder.finish(result)
+        else:
+            t = self.world.t if self.world is not None else 0.0
+            self.telemetry.log("/sim/result", t, {**_jsonable(result), "t": t})
+        if self.live is not None:
+            self.live.close()
+        self.telemetry.close()
 
 
 class TappedEngine:
@@ -905,7 +964,7 @@ def read_recording(path: str | Path, progress: Callable[[float], None] | None = 
                 if progress is not None and fh.tell() >= next_report:
                     progress(min(1.0, fh.tell() / size))
                     next_report = fh.tell() + step
-        except (McapError, EOFError, ValueError) as exc:  # cut short: keep what is there
+        except (McapError, EOFError, ValueError, struct.error) as exc:  # cut short: keep it
             rec.truncated = True
             log.info(
                 "%s ends early (%s); read %d messages", path, type(exc).__name__, len(rec.messages)

@@ -160,20 +160,23 @@ def _messages(recording: Recording, family: str, name: str) -> list[Message]:
     return out
 
 
-class ReplayImu:
-    """A recorded wearable: plays one user's inputs back (an ImuSource)."""
+class _ReplayDevice:
+    """What both replay devices share: the recorded messages of one name, played back."""
+
+    family = ""
 
     def __init__(
         self,
         recording: Recording,
-        user: str,
+        name: str,
         *,
         speed: float = 1.0,
         clock: Callable[[], float] = time.monotonic,
-        name: str | None = None,
     ) -> None:
-        self.name = name or user
-        self.player = _Player(user, "imu", _messages(recording, "imu", user), speed, clock)
+        self.name = name
+        self.player = _Player(
+            name, self.family, _messages(recording, self.family, name), speed, clock
+        )
 
     @property
     def finished(self) -> asyncio.Event:
@@ -182,12 +185,18 @@ class ReplayImu:
 
     @property
     def commands(self) -> list[tuple[float, str, object]]:
-        """What the runtime asked of this device: (time, "led" | "vibrate", value)."""
+        """What the runtime asked of this device: (time, verb, argument)."""
         return self.player.commands
 
     async def run(self, sink: Any) -> None:
         """Emit the recorded inputs at their timing / speed, then idle until cancelled."""
         await self.player.play(sink)
+
+
+class ReplayImu(_ReplayDevice):
+    """A recorded wearable: plays one user's inputs back (an ImuSource)."""
+
+    family = "imu"
 
     async def set_led(self, led: Led) -> None:
         """Recorded, no effect."""
@@ -198,34 +207,10 @@ class ReplayImu:
         self.player.command("vibrate", haptic)
 
 
-class ReplayRobot:
+class ReplayRobot(_ReplayDevice):
     """A recorded robot: plays its telemetry back (a Robot); commands move nothing."""
 
-    def __init__(
-        self,
-        recording: Recording,
-        robot: str,
-        *,
-        speed: float = 1.0,
-        clock: Callable[[], float] = time.monotonic,
-        name: str | None = None,
-    ) -> None:
-        self.name = name or robot
-        self.player = _Player(robot, "robot", _messages(recording, "robot", robot), speed, clock)
-
-    @property
-    def finished(self) -> asyncio.Event:
-        """Set once every recorded message has been emitted."""
-        return self.player.finished
-
-    @property
-    def commands(self) -> list[tuple[float, str, object]]:
-        """What the runtime asked of this robot: (time, verb, argument)."""
-        return self.player.commands
-
-    async def run(self, sink: Any) -> None:
-        """Emit the recorded telemetry at its timing / speed, then idle until cancelled."""
-        await self.player.play(sink)
+    family = "robot"
 
     async def takeoff(self, height: float) -> None:
         """Recorded, no effect."""
@@ -284,16 +269,23 @@ def replay_engine(
             raise ValueError(f"{recording.path}: no engine_config in /meta/session")
         engine = Engine(config)
     out: list[TickResult] = []
+    # Without a /commands tap (the daemon), commands come from their "command" events, which
+    # are logged after the tick that ran them: apply each before the first tick at or after it.
+    pending = []
+    if recording.first("/commands") is None:
+        pending = [m.data for m in recording.iter(["/events"]) if m.data.get("kind") == "command"]
+        pending = [{"t": e["t"], **e["data"]} for e in pending]
+        pending.sort(key=lambda c: c["t"])
     for m in recording.messages:
+        if pending and m.topic == "/tick":
+            while pending and pending[0]["t"] <= m.data["t"]:
+                _command(engine, pending.pop(0))
         split = _split(m.topic)
         if split is not None:
             family, name, kind = split
             getattr(engine, _ENGINE[(family, kind)])(name, decode_input(kind, m.data))
         elif m.topic == "/commands":
-            try:
-                engine.command(m.data["name"], m.data.get("args") or {}, m.data["t"])
-            except ValueError as exc:  # refused then, refused now
-                log.debug("replayed command %s refused: %s", m.data["name"], exc)
+            _command(engine, m.data)
         elif m.topic == "/tick":
             t = m.data["t"]
             engine.tick(t)
@@ -312,6 +304,13 @@ def replay_engine(
             if on_tick is not None:
                 on_tick(t, engine)
     return out
+
+
+def _command(engine: Engine, c: dict) -> None:
+    try:
+        engine.command(c["name"], c.get("args") or {}, c["t"])
+    except ValueError as exc:  # refused then, refused now
+        log.debug("replayed command %s refused: %s", c["name"], exc)
 
 
 def recorded_rays(recording: Recording) -> dict[str, list[dict]]:
@@ -382,29 +381,88 @@ async def replay_session(
     path: str,
     *,
     speed: float = 1.0,
-    config: Any | None = None,
+    engine_config: EngineConfig | None = None,
     observers: Iterable[object] = (),
     progress: Callable[[float], None] | None = None,
-    bus: bool = False,
 ) -> int:
     """Run a recording through the Supervisor until every device has played; returns 0.
 
-    `config` (a daemon Config) overrides the recorded engine configuration; `bus` publishes
-    on Zenoh as configured (off by default, so a replay never collides with a daemon).
+    `engine_config` overrides the recorded one. No Zenoh bus: a replay never collides with a
+    running daemon.
     """
+    recording = read_recording(path, progress=progress)
+    cfg = replay_config(recording, engine_config)
+    return await _replay_loaded(recording, cfg, speed, list(observers))
+
+
+def run_cli(
+    path: str,
+    speed: float = 1.0,
+    config_path: str | None = None,
+    live: bool = False,
+    port: int | None = None,
+    record: str | None = None,
+    check: bool = False,
+) -> int:
+    """Entry point of `pointd replay`; returns the exit code (2: unusable input).
+
+    `--check` replays exactly (no devices, no clock) and prints the largest ray/target
+    differences to the recording (exit 1 if any). Otherwise the recording plays through the
+    Supervisor at `speed`, optionally served live and/or recorded again.
+    """
+    import json
+    import sys
+
+    from pointd.config import ConfigError, load_config
+
+    def progress(fraction: float) -> None:
+        if sys.stderr.isatty():
+            print(f"\rreading {fraction:4.0%}", end="", file=sys.stderr, flush=True)
+
+    if speed <= 0:
+        print("pointd replay: --speed must be positive", file=sys.stderr)
+        return 2
+    try:
+        config = load_config(config_path) if config_path else None
+        recording = read_recording(path, progress=progress)
+        if sys.stderr.isatty():
+            print("", file=sys.stderr)
+        if check:
+            engine = Engine(config.engine) if config is not None else None
+            worst = compare(recording, replay_engine(recording, engine))
+            print(json.dumps(worst, indent=2))
+            same = (
+                worst["mismatched"] == 0
+                and max(worst["origin"], worst["direction"], worst["target"]) < 1e-9
+            )
+            return 0 if same else 1
+        cfg = replay_config(recording, None if config is None else config.engine)
+    except (ConfigError, ValueError, OSError) as exc:
+        print(f"pointd replay: {exc}", file=sys.stderr)
+        return 2
+    observers: list[object] = []
+    rec = None
+    if record is not None:
+        from pointd.recorder import Recorder
+
+        rec = Recorder(
+            record, engine_config=cfg.engine, metadata={"kind": "replay", "source": path}
+        )
+        observers.append(rec)
+    if live:
+        from pointd.live import LiveView
+
+        observers.append(
+            LiveView(telemetry=rec, engine_config=cfg.engine, port=8765 if port is None else port)
+        )
+    return asyncio.run(_replay_loaded(recording, cfg, speed, observers))
+
+
+async def _replay_loaded(recording: Recording, cfg: Any, speed: float, observers: list) -> int:
     from pointd.daemon import Supervisor
 
-    recording = read_recording(path, progress=progress)
-    cfg = replay_config(recording, None if config is None else config.engine)
-    if config is not None and bus:
-        cfg = config
     imus, robots = replay_devices(recording, cfg, speed)
-    obs = list(observers)
-    if bus:
-        from pointd.bus import Bus
-
-        obs.append(Bus.from_config(cfg))
-    sup = Supervisor(cfg, imus=imus, robots=robots, observers=obs)
+    sup = Supervisor(cfg, imus=imus, robots=robots, observers=observers)
     stop = asyncio.Event()
 
     async def watch() -> None:

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -69,6 +69,11 @@ def outside_keep_out(p: Vec3 | np.ndarray, limits: SafetyLimits, tol: float = 1e
 def is_safe(p: Vec3 | np.ndarray, limits: SafetyLimits) -> bool:
     """Inside the geofence and outside the keep-out cylinder."""
     return in_geofence(p, limits) and outside_keep_out(p, limits)
+
+
+def with_margin(limits: SafetyLimits) -> SafetyLimits:
+    """The limits with the keep-out radius grown by `KEEP_OUT_MARGIN` (for landing spots)."""
+    return replace(limits, keep_out_radius=limits.keep_out_radius * (1.0 + KEEP_OUT_MARGIN))
 
 
 def project_safe(p: Vec3 | np.ndarray, limits: SafetyLimits) -> np.ndarray:
@@ -142,22 +147,24 @@ def guard_path(robot: np.ndarray, target: np.ndarray, limits: SafetyLimits) -> n
     sliding around the keep-out rim would make the robot cut the corner through
     it. If the path robot -> target cuts the cylinder, the target becomes a point
     on a ring `KEEP_OUT_MARGIN` outside the rim, as far toward the target's
-    bearing as a clear straight path allows; a robot already inside that ring is
-    sent radially outward first.
+    bearing as a clear straight path allows; a robot already inside the
+    cylinder is sent radially outward first.
     """
     r = limits.keep_out_radius
-    if r <= 0.0 or path_clear(robot, target, r * (1.0 + 0.5 * KEEP_OUT_MARGIN)):
+    rho = math.hypot(robot[0], robot[1])
+    # Aim for half the margin of clearance (robots overshoot a little), but never
+    # demand more than the robot has now, so one near the rim is not trapped.
+    clear = max(r, min(r * (1.0 + 0.5 * KEEP_OUT_MARGIN), rho))
+    if r <= 0.0 or path_clear(robot, target, clear):
         return np.asarray(target, dtype=float).copy()
     ring = r * (1.0 + KEEP_OUT_MARGIN)
-    rho = math.hypot(robot[0], robot[1])
     a0 = math.atan2(robot[1], robot[0]) if rho > _EPS else math.atan2(target[1], target[0])
     z = float(target[2])
-    if rho < ring:
+    if rho < r:
         return np.array([ring * math.cos(a0), ring * math.sin(a0), z])
     a1 = math.atan2(target[1], target[0])
     da = (a1 - a0 + math.pi) % (2.0 * math.pi) - math.pi
-    inner = r * (1.0 + 0.5 * KEEP_OUT_MARGIN)
-    reach = 0.9 * (math.acos(min(1.0, inner / rho)) + math.acos(min(1.0, inner / ring)))
+    reach = 0.9 * (math.acos(min(1.0, clear / rho)) + math.acos(min(1.0, clear / ring)))
     a = a0 + max(-reach, min(reach, da))
     return np.array([ring * math.cos(a), ring * math.sin(a), z])
 

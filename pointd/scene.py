@@ -5,7 +5,8 @@
 {H} (frame id "H"; several users share it, since their relative pose is unknown).
 The builder keeps only what the picture needs over time: each robot's trail and
 the rays a localizing user pointed with. `to_scene_update()` encodes entities as
-a foxglove `SceneUpdate` (protobuf, schema "foxglove.SceneUpdate"), so a
+a foxglove `SceneUpdate` (protobuf, schema "foxglove.SceneUpdate") that first
+deletes every older entity, so each message is the whole picture and a
 recording opens in Foxglove with the same picture as the live view.
 
 Entity ids (stable, so each update replaces the previous one):
@@ -512,6 +513,8 @@ def to_scene_update(entities: Iterable[Entity], t: float | None = None) -> objec
         Pose,
         Quaternion,
         SceneEntity,
+        SceneEntityDeletion,
+        SceneEntityDeletionType,
         SceneUpdate,
         SpherePrimitive,
         TextPrimitive,
@@ -616,7 +619,9 @@ def to_scene_update(entities: Iterable[Entity], t: float | None = None) -> objec
                 texts=texts,
             )
         )
-    return SceneUpdate(entities=out)
+    # Each update is the whole picture: first delete everything older (what is no longer there).
+    clear = SceneEntityDeletion(timestamp=stamp, type=SceneEntityDeletionType.All)
+    return SceneUpdate(deletions=[clear], entities=out)
 
 
 def _quat_yaw_pitch(yaw: float, pitch: float) -> tuple[float, float, float, float]:

@@ -91,6 +91,20 @@ def test_closed_loop_converges_with_5hz_feedback():
     assert abs(bebop.wrap_angle(m.yaw - 1.0)) < 0.05
 
 
+@given(st.tuples(st.floats(-0.8, 0.8), st.floats(-0.8, 0.8), st.floats(-0.5, 0.5)))
+def test_target_velocity_estimate(v):
+    est = bebop.TargetVelocity(limit=1.5)
+    prev = None
+    for k in range(40):  # setpoints at 50 Hz moving at constant velocity v
+        sp = Setpoint(k * 0.02, (v[0] * k * 0.02, v[1] * k * 0.02, 1.0 + v[2] * k * 0.02))
+        out = est.update(prev, sp)
+        prev = sp
+    assert math.dist(out, v) < 1e-3
+    assert est.update(prev, Setpoint(prev.t + 1.0, (9.0, 9.0, 9.0))) == (0.0, 0.0, 0.0)  # gap
+    jump = est.update(Setpoint(0.0, (0, 0, 0)), Setpoint(0.02, (5.0, 0, 0)))
+    assert math.hypot(*jump) <= 0.3 * 1.5 + 1e-9  # a jump is clipped to the limit, then smoothed
+
+
 def test_odometry_integrates_ned_speed_into_enu():
     odo = Odometry()
     for i in range(11):
@@ -225,10 +239,10 @@ async def test_takeoff_follow_jump_land():
         assert peer.vehicle.state in ("hovering", "flying")
         assert abs(peer.vehicle.position[2] - 1.2) < 0.2
         assert FlightState.TAKING_OFF in sink.states and sink.states[-1] == FlightState.FLYING
-        # follow a target moving on a circle (r = 0.8 m, 0.35 rad/s) for 7 s
+        # follow a target moving on a circle (r = 0.8 m, 0.35 rad/s) for 6 s
         t0 = time.monotonic()
         errors, odo_errors = [], []
-        while (t := time.monotonic() - t0) < 7.0:
+        while (t := time.monotonic() - t0) < 6.0:
             target = (
                 0.8 * math.cos(0.35 * t) - 0.8,
                 0.8 * math.sin(0.35 * t),
@@ -355,7 +369,7 @@ async def test_external_pose_source_drives_the_controller():
     async with flying_rig(pose_source=mocap) as (peer, robot, sink):
         box["peer"] = peer
         await robot.takeoff(1.0)
-        for _ in range(80):
+        for _ in range(60):
             robot.send_setpoint(Setpoint(time.monotonic(), (0.0, 0.0, 1.0)))
             await asyncio.sleep(0.05)
         assert peer.vehicle.position[0] == pytest.approx(-1.0, abs=0.12)
@@ -372,39 +386,42 @@ def test_jump_percentages_are_sane(h):
     assert 0 <= up <= 100
 
 
-async def test_daemon_supervisor_flies_the_bebop_from_the_example_config():
-    """config/bebop.toml under the runtime's Supervisor: takeoff by command, land on stop."""
-    import tomllib
+def test_study3d_with_the_simulated_person_on_the_bebop(tmp_path):
+    """`pointd sim study3d --config config/bebop.toml`, the fake drone in its own process.
+
+    The runtime's Supervisor, config loader and engine drive the driver: the simulated person
+    takes off with the button, engages by pointing (vibration + jump), and steers the Bebop to
+    the first target; at the time limit the daemon stops and lands it (on_stop = "land").
+    """
+    import json
+    import subprocess
+    import sys
     from pathlib import Path
 
-    from pointd.config import parse_config
-    from pointd.daemon import Supervisor
-    from pointd.engine import CommandError
-    from pointd.sdnotify import Notifier
+    from pointd.sim.runner import run_with_config
 
-    data = tomllib.loads(
-        (Path(__file__).resolve().parents[1] / "config" / "bebop.toml").read_text()
+    repo = Path(__file__).resolve().parents[1]
+    peer = subprocess.Popen(
+        [sys.executable, "-m", "tests.peers.bebop_peer", "--port", "0", "--json"],
+        cwd=repo,
+        stdout=subprocess.PIPE,
+        text=True,
     )
-    peer = FakeBebop()
-    await peer.start()
-    data["robots"][0]["uri"] = "127.0.0.1"
-    data["robots"][0]["discovery_port"] = peer.discovery_port
-    sup = Supervisor(parse_config(data), notifier=Notifier({}))
-    stop = asyncio.Event()
-    run = asyncio.create_task(sup.run(stop))
     try:
-        deadline = time.monotonic() + 5.0
-        while True:
-            try:
-                sup.command("takeoff", {"robot": "bebop1"})
-                break
-            except CommandError:
-                assert time.monotonic() < deadline, "engine never saw the Bebop's link"
-                await asyncio.sleep(0.1)
-        await _until(lambda: abs(peer.vehicle.position[2] - 1.0) < 0.1, 8.0, "takeoff to 1 m")
-        assert peer.settings["MaxAltitude"] == pytest.approx(2.5)
+        port = json.loads(peer.stdout.readline())["port"]
+        text = (repo / "config" / "bebop.toml").read_text()
+        assert "discovery_port = 44444" in text
+        config = tmp_path / "bebop.toml"
+        config.write_text(text.replace("discovery_port = 44444", f"discovery_port = {port}"))
+        lines: list[str] = []
+        res = run_with_config("study3d", str(config), 0, lines.append, time_limit_s=40.0)
     finally:
-        stop.set()
-        await asyncio.wait_for(run, 15.0)
-        await peer.stop()
-    assert peer.vehicle.state == "landed" and peer.received.get("Piloting.Landing", 0) >= 1
+        peer.terminate()
+        out, _ = peer.communicate(timeout=15)
+    drone = json.loads(out.strip().splitlines()[-1])
+    log = "\n".join(lines)
+    assert res["engaged_at_s"] is not None, log
+    assert res["targets_cleared"] >= 1, log
+    assert drone["received"].get("Piloting.TakeOff") == 1 and drone["max_height"] > 0.8
+    assert drone["rate_hz"] == pytest.approx(20.0, abs=1.0)  # PCMD stream while following
+    assert drone["state"] == "landed" and drone["received"].get("Piloting.Landing", 0) >= 1

@@ -81,6 +81,13 @@ def test_good_config_builds_engine_config():
     assert cfg.imus[1].driver_table()["name"] == "bob"
 
 
+def test_optional_fields_take_false_for_none():
+    cfg = parse_config({"safety": {"robot_stale_timeout_s": False}})
+    assert cfg.engine.safety.robot_stale_timeout_s is None
+    with pytest.raises(ConfigError, match="safety.max_speed: must be a number"):
+        parse_config({"safety": {"max_speed": False}})  # not optional: false is refused
+
+
 def test_defaults():
     cfg = parse_config({})
     assert cfg.tick_hz == 50.0 and cfg.on_stop == "hover" and cfg.node
@@ -139,10 +146,14 @@ def _with(path: str, value: object) -> dict:
         ("safety.geofence_max", [3, -4, 2], "safety.geofence_max[1]: must exceed"),
         ("safety.geofence_min", [0, 0], "safety.geofence_min: must be an array of 3 numbers"),
         ("safety.max_speed", 0, "safety.max_speed: must be positive"),
+        ("safety.on_link_loss", "panic", "safety.on_link_loss: must be one of"),
+        ("safety.robot_stale_timeout_s", "1s", "safety.robot_stale_timeout_s: must be a number"),
         ("interaction.clutch", "yes", "interaction.clutch: must be true or false"),
         ("interaction.countdown_ticks", 2.5, "interaction.countdown_ticks: must be an integer"),
         ("interaction.hold_forever", 1, "interaction.hold_forever: unknown key"),
         ("recording.dir", "", "recording.dir: must not be empty"),
+        ("live", {"port": "x"}, "live.port: must be an integer"),
+        ("live", {"prt": 1}, "live.prt: unknown key"),
         ("users", {"name": "x"}, "users: must be an array of tables"),
         ("robotz", [], "robotz: unknown key"),
     ],

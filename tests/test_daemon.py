@@ -398,3 +398,26 @@ async def test_tick_phase_free_disables_the_lock():
     sup = Supervisor(cfg, imus={"alice": FakeImu("alice")}, robots={}, notifier=Notifier({}))
     assert sup.phase_lock is None
     assert make_supervisor().phase_lock is not None
+
+
+async def test_observers_may_tap_commands():
+    class Tap(Recorder):
+        def __init__(self):
+            super().__init__()
+            self.commands = []
+
+        def on_command(self, t, name, args):
+            self.commands.append((name, args))
+
+    tap = Tap()
+    sup = make_supervisor(observers=[tap])
+    stop = asyncio.Event()
+    task = asyncio.create_task(sup.run(stop))
+    await asyncio.sleep(0.05)
+    sup.command("status", {})
+    sup.command("takeoff", {"robot": "r0"})
+    with pytest.raises(ValueError):
+        sup.command("land", {"robot": "nope"})
+    stop.set()
+    assert await asyncio.wait_for(task, 10) == 0
+    assert tap.commands == [("takeoff", {"robot": "r0"}), ("land", {"robot": "nope"})]

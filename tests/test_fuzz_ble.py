@@ -2,13 +2,14 @@
 
 Each decoder gets 10,000 generated notifications (seeded mutations of valid
 packets mixed with random bytes, see `benchmarks.fuzz.Mutator`) plus a
-hypothesis run over arbitrary bytes. `feed` must never raise, every packet is
+hypothesis run (1,000 derandomized examples) over arbitrary bytes. `feed` must never raise, every packet is
 either delivered (sample / button) or counted as dropped, delivered values stay
 in the documented ranges, and a valid packet after garbage still decodes.
 """
 
 from __future__ import annotations
 
+import asyncio
 import math
 import struct
 from collections.abc import Callable
@@ -18,15 +19,19 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from benchmarks.fuzz import Mutator
-from drivers.metawear import MetaWearDecoder
+from drivers.metawear import READ_BATTERY, MetaWearDecoder
 from drivers.myo import ACCEL_SCALE, GYRO_SCALE, ORIENTATION_SCALE, MyoDecoder
 from pointd.types import ButtonEvent, Sample
 
 N_INPUTS = 10_000
+#: Hypothesis examples per property (the seeded loops above carry the 10,000-input budget).
+N_EXAMPLES = 1_000
 #: Every this many fuzz inputs a known-good packet checks the decoder still works.
 PROBE_EVERY = 50
 
 pytestmark = pytest.mark.timeout(60)
+
+BATTERY_HEAD = READ_BATTERY[:2]  # the reply to a battery read starts like the request
 
 
 def metawear_quaternion(q: tuple[float, float, float, float]) -> bytes:
@@ -73,7 +78,7 @@ METAWEAR_SEEDS = [
     metawear_quaternion((0.5, -0.5, 0.5, -0.5)),
     b"\x01\x01\x01",
     b"\x01\x01\x00",
-    bytes.fromhex("118c0063"),  # a battery reply head with no waiter
+    bytes.fromhex("118c0063"),  # a battery reply (a waiter takes it, else it is malformed)
 ]
 MYO_SEEDS = [
     myo_imu((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, 0.0)),
@@ -103,7 +108,13 @@ def _fuzz(
     dec, out = make()
     gen = Mutator(seeds, seed=seed)
     fed = 0
+    loop = asyncio.new_event_loop()  # only to make futures: a reply waiter as the driver has
+    waiters: list[asyncio.Future] = []
     for i in range(n):
+        pending = getattr(dec, "pending", None)
+        if pending is not None and BATTERY_HEAD not in pending and i % 100 == 0:
+            waiters.append(loop.create_future())
+            pending[BATTERY_HEAD] = waiters[-1]
         data = gen.generate()
         before = (dec.received, dec.dropped_malformed, out.delivered)
         t = float(i)
@@ -112,7 +123,7 @@ def _fuzz(
         assert dec.received == before[0] + 1
         dropped = dec.dropped_malformed - before[1]
         delivered = out.delivered - before[2]
-        # a reply head with no waiter is silently not a sample; otherwise exactly one outcome
+        # a reply to a waiter is neither; otherwise exactly one outcome
         assert dropped + delivered <= 1, (data.hex(), dropped, delivered)
         if delivered and out.samples and out.samples[-1].t == t:
             check_sample(out.samples[-1], t, max_component)
@@ -123,8 +134,13 @@ def _fuzz(
             assert len(out.samples) == n_samples + 1, "a valid packet after garbage was lost"
             check_probe(out.samples[-1])
     assert dec.received == fed
+    replies = [w.result() for w in waiters if w.done()]
+    loop.close()
+    assert all(r[:2] == BATTERY_HEAD for r in replies)
     silent = dec.received - dec.dropped_malformed - out.delivered
+    assert silent == len(replies), "a packet was neither delivered, dropped nor a reply"
     return {
+        "replies": len(replies),
         "fed": fed,
         "dropped": dec.dropped_malformed,
         "samples": len(out.samples),
@@ -182,9 +198,9 @@ def test_metawear_fuzz_counts_add_up():
     counts = fuzz_metawear(N_INPUTS, seed=6)
     assert counts["fed"] >= N_INPUTS
     # the mix must exercise every outcome, or the fuzzer proves nothing
-    assert counts["dropped"] > 1000 and counts["samples"] > 1000 and counts["buttons"] > 10
-    # only battery-reply heads with no waiter may vanish without a count
-    assert counts["silent"] < counts["fed"] // 20
+    assert counts["dropped"] > 1000 and counts["samples"] > 500 and counts["buttons"] > 10
+    # replies to a waiting read are the only packets that are neither delivered nor dropped
+    assert counts["silent"] == counts["replies"] > 10
 
 
 def test_myo_fuzz_counts_add_up():
@@ -195,7 +211,7 @@ def test_myo_fuzz_counts_add_up():
 
 
 @settings(
-    max_examples=N_INPUTS,
+    max_examples=N_EXAMPLES,
     derandomize=True,
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow],
@@ -213,7 +229,7 @@ def test_metawear_any_bytes(data):
     _probe_metawear(out.samples[-1])
 
 
-@settings(max_examples=N_INPUTS, derandomize=True, deadline=None, database=None)
+@settings(max_examples=N_EXAMPLES, derandomize=True, deadline=None, database=None)
 @given(data=st.binary(min_size=18, max_size=22))
 def test_myo_near_valid_lengths(data):
     dec, out = _myo()

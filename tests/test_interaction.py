@@ -345,7 +345,7 @@ def test_landing_spot_never_inside_the_keep_out():
     w.run(12.0, (0.4, 0.2, 0.0))  # pointing at the floor next to the user's feet
     assert w.of(Land)
     spot = next(e for e in w.events if e.kind == "landing").data["spot"]
-    assert math.hypot(spot[0], spot[1]) >= 1.0 - 1e-6
+    assert math.hypot(spot[0], spot[1]) >= 1.2 - 1e-6  # keep-out plus its margin
     w.run(2.0, (0.4, 0.2, 0.0))
     p = w.robot_h("cf1")
     assert p[2] == pytest.approx(0.0, abs=1e-6) and math.hypot(p[0], p[1]) >= 1.0 - 0.05

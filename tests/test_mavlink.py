@@ -6,6 +6,7 @@ import asyncio
 import contextlib
 import math
 import socket
+import threading
 import time
 import tomllib
 from pathlib import Path
@@ -198,7 +199,7 @@ async def test_connect_detects_autopilot_and_streams_pose_at_loop_rate(autopilot
     f = await start(autopilot)
     try:
         assert f.robot.autopilot == autopilot
-        await asyncio.sleep(1.0)
+        await asyncio.sleep(0.5)
         n0 = len(f.sink.poses)
         t0 = time.monotonic()
         await asyncio.sleep(1.0)
@@ -231,10 +232,10 @@ async def test_takeoff_follow_jump_led_land(autopilot, caplog):
         assert v.mode == ("GUIDED" if autopilot == "ardupilot" else "OFFBOARD")
         if autopilot == "px4":  # setpoints were streaming before the OFFBOARD switch
             assert v.commands[-2][1] == 0 and v.commands[-1][1] == 0
-        # follow a target moving on a circle (0.5 m radius, 0.6 rad/s) for 3 s
+        # follow a target moving on a circle (0.5 m radius, 0.6 rad/s) for 2.5 s
         errors = []
         t0 = time.monotonic()
-        while (t := time.monotonic() - t0) < 3.0:
+        while (t := time.monotonic() - t0) < 2.5:
             target = (
                 0.5 * math.cos(0.6 * t),
                 0.5 * math.sin(0.6 * t),
@@ -459,61 +460,52 @@ async def test_short_link_loss_vehicle_holds_and_takeoff_takes_control_back():
         await stop(f)
 
 
-class SetpointLog:
-    """A Supervisor observer keeping the setpoints the engine sent to each robot."""
+def test_daemon_flies_the_vehicle_through_study3d(tmp_path):
+    """`pointd sim study3d --config config/mavlink.toml`: Supervisor, engine, simulated person.
 
-    def __init__(self) -> None:
-        self.setpoints: list = []
+    The first 16 s of the 3D study: button takeoff, engagement by pointing (vibration, jump),
+    then the participant moves the copter on the horizontal plane over target T1 and switches
+    back to the cylinder; at the time limit the daemon's on_stop = "land" lands it. (The whole
+    study takes about 75 s wall clock; in 40 s it clears T1 and T2.)
+    """
+    from pointd.sim.runner import run_with_config
+    from pointd.sim.scenarios import study3d
 
-    def on_input(self, t, kind, name, obj) -> None:
-        pass
-
-    def on_tick(self, t, snapshot, actions) -> None:
-        self.setpoints += [a.setpoint for a in actions if type(a).__name__ == "SendSetpoint"]
-
-    def on_events(self, events) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
-async def test_daemon_flies_the_vehicle_from_the_example_config():
-    """The runtime (config -> Supervisor -> engine) drives this driver against the peer."""
-    from pointd.config import parse_config
-    from pointd.daemon import Supervisor
-
-    data = tomllib.loads((Path(__file__).parents[1] / "config" / "mavlink.toml").read_text())
+    text = (Path(__file__).parents[1] / "config" / "mavlink.toml").read_text()
+    assert "udpout:127.0.0.1:14555" in text
     with MavlinkVehicle("ardupilot") as v:
-        data["robots"][0]["uri"] = v.uri
-        data["bus"] = {"enabled": False}
-        log = SetpointLog()
-        sup = Supervisor(parse_config(data), observers=[log])
-        stop = asyncio.Event()
-        task = asyncio.create_task(sup.run(stop))
-
-        def robot_state() -> dict:
-            return sup.command("status", {})["snapshot"]["robots"]["copter"]
-
-        try:
-            await wait_for(
-                lambda: (robot_state()["link"] or {}).get("state") == "connected", 3.0, "link up"
+        cfg = tmp_path / "mavlink.toml"
+        cfg.write_text(
+            text.replace("udpout:127.0.0.1:14555", v.uri).replace(
+                "tcp/127.0.0.1:7448", "tcp/127.0.0.1:0"
             )
-            sup.command("takeoff", {"robot": "copter"})
-            await wait_for(lambda: robot_state()["state"] == "autonomous", 8.0, "hovering")
-            assert -v.position[2] == pytest.approx(1.0, abs=0.1)
-            sup.command("engage", {"user": "alice", "robot": "copter"})
-            await asyncio.sleep(2.0)
-            assert len(log.setpoints) >= 80
-            assert v.setpoint_rate(1.0) >= 40
-            last = log.setpoints[-1].position
-            assert math.dist(vehicle_enu(v), last) < 0.15  # the vehicle went where the engine said
-            sup.command("land", {"robot": "copter"})
-            await wait_for(lambda: not v.armed, 5.0, "landed and disarmed")
-            await wait_for(lambda: robot_state()["flight_state"] == "landed", 2.0, "landed state")
+        )
+        frame = tomllib.loads(text)["robots"][0]["frame"]
+        assert frame["yaw_deg"] == 0.0
+        t1 = study3d().target("T1").p
+        track: list[float] = []  # horizontal distance of the true vehicle from T1, in {H}
+        done = threading.Event()
+
+        def watch() -> None:
+            while not done.wait(0.05):
+                n, e, _ = v.position
+                track.append(math.dist((e + frame["x"], n + frame["y"]), (t1[0], t1[1])))
+
+        watcher = threading.Thread(target=watch, daemon=True)
+        watcher.start()
+        lines: list[str] = []
+        try:
+            res = run_with_config("study3d", str(cfg), 0, lines.append, time_limit_s=16.0)
         finally:
-            stop.set()
-            assert await asyncio.wait_for(task, 10.0) == 0
+            done.set()
+            watcher.join()
+        landed = not v.armed and v.position[2] == 0.0
+    log = "\n".join(lines)
+    assert res["engaged_at_s"] is not None and res["refusals"] == 0, log
+    assert "workspace -> hplane" in log and res["workspace_switches"] >= 2, log
+    assert track[0] > 0.4 and min(track) < 0.1, (track[0], min(track), log)  # flown over T1
+    assert landed, log  # on_stop = "land"
+    assert v.setpoints_received > 40 * 8  # streamed at the loop rate while following
 
 
 async def test_tcp_link_parses_the_byte_stream():

@@ -37,6 +37,10 @@ def daemon(tmp_path_factory):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     text = (REPO / "config" / "sim.toml").read_text()
     text = text.replace('listen = ["tcp/127.0.0.1:7448"]', f'listen = ["{endpoint}"]')
+    text = text.replace(
+        "[recording]\nenabled = false", f'[recording]\nenabled = true\ndir = "{tmp}/rec"'
+    )
+    assert f"{tmp}/rec" in text
     cfg = tmp / "sim.toml"
     cfg.write_text('node = "simnode"\n' + text)
     log = (tmp / "daemon.log").open("w+")
@@ -56,7 +60,7 @@ def daemon(tmp_path_factory):
         time.sleep(0.05)
     else:
         raise AssertionError("daemon did not start")
-    yield proc, endpoint
+    yield proc, endpoint, tmp / "rec"
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
         proc.wait(10)
@@ -64,7 +68,7 @@ def daemon(tmp_path_factory):
 
 
 def test_status_running_exit_0(daemon):
-    _, endpoint = daemon
+    _, endpoint, _ = daemon
     r = pointctl("--connect", endpoint, "status")
     assert r.returncode == 0, r.stderr
     assert "pointd simnode: running" in r.stdout
@@ -77,7 +81,7 @@ def test_status_running_exit_0(daemon):
 
 
 def test_state_and_commands_between_processes(daemon):
-    _, endpoint = daemon
+    _, endpoint, _ = daemon
     s = zenoh.open(zenoh_config("client", connect=[endpoint]))
     try:
         got = []
@@ -109,7 +113,7 @@ def test_state_and_commands_between_processes(daemon):
 
 
 def test_pointctl_commands_and_refusals(daemon):
-    _, endpoint = daemon
+    _, endpoint, _ = daemon
     r = pointctl("--connect", endpoint, "land", "sim1")
     assert r.returncode == 1 and "land: refused" in r.stderr and "nothing to land" in r.stderr
     r = pointctl("--connect", endpoint, "workspace", "hplane", "--user", "alice")
@@ -121,7 +125,7 @@ def test_pointctl_commands_and_refusals(daemon):
 
 
 def test_watch_renders_the_live_view(daemon):
-    _, endpoint = daemon
+    _, endpoint, _ = daemon
     r = pointctl("--connect", endpoint, "watch", "--count", "2")
     assert r.returncode == 0, r.stderr
     assert r.stdout.count("USERS") == 2 and "alice" in r.stdout and "sim2" in r.stdout
@@ -168,10 +172,18 @@ def test_invalid_config_exits_2_naming_the_key(tmp_path):
 
 
 def test_sigterm_exit_0_last(daemon):
-    proc, endpoint = daemon
+    proc, endpoint, rec_dir = daemon
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(15) == 0
     assert pointctl("--connect", endpoint, "status").returncode == 3
+    # the run was recorded (pointd.recorder, attached by `pointd run` when [recording] is on)
+    files = list(rec_dir.glob("pointd-simnode-*.mcap"))
+    assert len(files) == 1 and files[0].stat().st_size > 1000
+    from pointd.recorder import read_recording
+
+    topics = read_recording(str(files[0])).topics()
+    assert topics.get("/tick", 0) > 100 and topics.get("/imu/alice/sample", 0) > 100
+    assert topics.get("/robot/sim2/pose", 0) > 100
 
 
 # -- the pointd CLI (in-process) ----------------------------------------------------------
@@ -231,6 +243,6 @@ def test_sim_passes_its_options_to_the_runner(monkeypatch):
     monkeypatch.setitem(sys.modules, "pointd.sim.runner", fake)
     r = CliRunner().invoke(cli, ["sim", "landing", "--json", "--seed", "7", "--record", "x.mcap"])
     assert r.exit_code == 0
-    assert calls == [("landing", True, False, None, 7, "x.mcap")]
+    assert calls[0][:6] == ("landing", True, False, None, 7, "x.mcap")
     r = CliRunner().invoke(cli, ["sim"])
-    assert calls[-1] == ("study3d", False, False, None, 0, None)
+    assert calls[-1][:6] == ("study3d", False, False, None, 0, None)

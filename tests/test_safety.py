@@ -9,7 +9,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pointd.safety import (
-    KEEP_OUT_MARGIN,
     SafetyFilter,
     SafetyLimits,
     guard_path,
@@ -104,7 +103,7 @@ def test_geofence_clamps_out_of_box_targets():
 @given(point, point)
 def test_guarded_path_clears_the_keep_out(robot, target):
     robot = np.array(robot)
-    if math.hypot(robot[0], robot[1]) < LIMITS.keep_out_radius * (1 + KEEP_OUT_MARGIN):
+    if math.hypot(robot[0], robot[1]) < LIMITS.keep_out_radius:
         return
     out = guard_path(robot, np.array(target), LIMITS)
     assert path_clear(robot, out, LIMITS.keep_out_radius)

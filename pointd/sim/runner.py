@@ -57,19 +57,20 @@ def run_scenario(
     scenario: Scenario | None = None,
     on_step: Callable[[World], None] | None = None,
     record: str | None = None,
+    live_port: int | None = None,
 ) -> dict:
     """Run scenario `name` (or the given `scenario` object) and return its metrics dict.
 
     `on_step(world)` is called after every tick (tests use it to inject faults).
-    `record` writes the session to that MCAP file (pointd.recorder.SimRecorder).
-    Ends when the participant is done or the scenario's time limit passes.
+    `record` writes the session to that MCAP file, `live_port` serves the live 3D view
+    (pointd.recorder.SimSession). Ends when the participant is done or the time limit passes.
     """
     sc = scenario if scenario is not None else scenarios.get(name)
     rec = None
-    if record is not None:  # recording (h10): tap the world's engine, add ground truth
-        from pointd.recorder import SimRecorder
+    if record is not None or live_port is not None:  # h10: tap the engine, add ground truth
+        from pointd.recorder import SimSession
 
-        rec = SimRecorder(record, sc, seed)
+        rec = SimSession(sc, seed, record=record, live_port=live_port)
         progress = rec.tap_progress(progress)
     world = World(sc, seed=seed, progress=progress)
     if rec is not None:
@@ -184,6 +185,7 @@ def run_cli(
     config_path: str | None = None,
     seed: int = 0,
     record: str | None = None,
+    live_port: int | None = None,
 ) -> int:
     """Entry point of `pointd sim`; returns the exit code (0 = scenario passed).
 
@@ -208,13 +210,26 @@ def run_cli(
     if config_path is not None:
         try:
             res = run_with_config(
-                scenario, config_path, seed, progress, realtime=realtime, record=record
+                scenario,
+                config_path,
+                seed,
+                progress,
+                realtime=realtime,
+                record=record,
+                live_port=live_port,
             )
         except (ValueError, OSError) as exc:
             print(f"pointd sim: {exc}", file=sys.stderr)
             return 2
     else:
-        res = run_scenario(scenario, seed=seed, progress=progress, realtime=realtime, record=record)
+        res = run_scenario(
+            scenario,
+            seed=seed,
+            progress=progress,
+            realtime=realtime or live_port is not None,  # a live view at wall-clock pace
+            record=record,
+            live_port=live_port,
+        )
     if json_out:
         print(json.dumps(res, indent=2, default=str))
     else:
@@ -332,6 +347,7 @@ def run_with_config(
     realtime: bool = True,
     time_limit_s: float | None = None,
     record: str | None = None,
+    live_port: int | None = None,
 ) -> dict:
     """Run the scenario's participant against the configured robots, under the Supervisor.
 
@@ -376,6 +392,10 @@ def run_with_config(
         rec = Recorder(record, engine_config=engine.config, metadata=meta, hold_open=True)
         rec.scene.set_markers({t.name: t.position for t in sc.targets})
         observers.append(rec)
+    if live_port is not None:  # live view (h10), sharing the recorder's channels if any
+        from pointd.live import LiveView
+
+        observers.append(LiveView(telemetry=rec, engine_config=engine.config, port=live_port))
     sup = Supervisor(config, imus={user: imu}, engine=engine, observers=observers)
     world = LiveWorld(sc, user, engine, person, sup.robots, sup.clock, progress)
     holder["world"] = world

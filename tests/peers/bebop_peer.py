@@ -486,7 +486,6 @@ class FakeBebop:
 
 async def _serve(port: int, as_json: bool) -> None:
     import signal
-    import sys
 
     peer = FakeBebop(discovery_port=port)
     await peer.start()
@@ -508,11 +507,15 @@ async def _serve(port: int, as_json: bool) -> None:
         flying = [t for t, a in peer.pcmd_log if a["flag"]]
         span = flying[-1] - flying[0] if len(flying) > 1 else math.nan
         rate = (len(flying) - 1) / span if len(flying) > 1 else 0.0
-        print(
-            json.dumps({"pcmds": len(times), "pcmds_flag": len(flying), "rate_hz": rate}),
-            flush=True,
-        )
-        sys.stdout.flush()
+        summary = {
+            "pcmds": len(times),
+            "pcmds_flag": len(flying),
+            "rate_hz": rate,
+            "state": peer.vehicle.state,
+            "max_height": max((p[2] for _, p in peer.history), default=0.0),
+            "received": peer.received,
+        }
+        print(json.dumps(summary), flush=True)
 
 
 def main() -> None:

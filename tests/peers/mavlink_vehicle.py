@@ -3,7 +3,10 @@
 It listens on 127.0.0.1 (a free port unless given) and answers whoever talks
 to it, like an autopilot's UDP telemetry port (or, with ``transport="tcp"``,
 accepts one TCP client like SITL's port 5760). pymavlink is the codec; the
-vehicle is a point mass flying toward its position target at `max_speed`.
+vehicle is a point mass under an autopilot-like position controller (P gain on
+position to a velocity, plus the target's velocity feed-forward when given,
+limited in speed and acceleration), so it lags and smooths a jittery target
+like a real copter instead of copying it.
 
 Behaviour:
 - Heartbeat at 1 Hz with the flavour's autopilot id and custom_mode encoding
@@ -78,6 +81,8 @@ class MavlinkVehicle:
         signing_key: bytes | None = None,
         gcs_timeout: float = 5.0,
         max_speed: float = 3.0,
+        pos_gain: float = 3.0,
+        max_accel: float = 4.0,
         climb_rate: float = 2.0,
         land_speed: float = 2.0,
         fence_alt: float = 20.0,
@@ -92,6 +97,8 @@ class MavlinkVehicle:
         self.autopilot = autopilot
         self.gcs_timeout = gcs_timeout
         self.max_speed = max_speed
+        self.pos_gain = pos_gain
+        self.max_accel = max_accel
         self.climb_rate = climb_rate
         self.land_speed = land_speed
         self.fence_alt = fence_alt
@@ -130,6 +137,8 @@ class MavlinkVehicle:
         self._t0 = time.monotonic()
         # vehicle state (NED, metres)
         self.position = [0.0, 0.0, 0.0]
+        self.velocity = [0.0, 0.0, 0.0]
+        self.target_vel = [0.0, 0.0, 0.0]  # velocity feed-forward of the last target
         self.yaw = 0.0
         self.target: list[float] | None = None
         self.armed = False
@@ -426,6 +435,8 @@ class MavlinkVehicle:
             self._px4_pending = target  # streamed before the switch; used on entering OFFBOARD
             return
         self.target = target
+        ff = not msg.type_mask & 0b111000  # velocity given: a feed-forward term
+        self.target_vel = [msg.vx, msg.vy, msg.vz] if ff else [0.0, 0.0, 0.0]
         if not msg.type_mask & 0x400:  # yaw not ignored
             self.yaw = msg.yaw
 
@@ -443,6 +454,7 @@ class MavlinkVehicle:
             self.failsafe = "gcs loss"
             self._enter_mode("LAND" if self.autopilot == "ardupilot" else "RTL")
         if not self.armed:
+            self.velocity = [0.0, 0.0, 0.0]
             if self.position[2] < 0:  # disarmed in the air: falls
                 self.position[2] = min(0.0, self.position[2] + 5.0 * dt)
             if self.position[2] >= 0:
@@ -452,8 +464,8 @@ class MavlinkVehicle:
             self.target = [0.0, 0.0, self.position[2]]
             if math.hypot(self.position[0], self.position[1]) < 0.1:
                 self._enter_mode("LAND")
-        if self.mode == "LAND":
-            self.target = [self.position[0], self.position[1], 0.0]
+        if self.mode == "LAND":  # descend at land_speed to the ground
+            self.target = [self.position[0], self.position[1], 1.0]
             if self._flying():
                 self.landed_state = mav2.MAV_LANDED_STATE_LANDING
         if self.target is None:
@@ -462,7 +474,7 @@ class MavlinkVehicle:
         alt = -self.position[2]
         if self.landed_state == mav2.MAV_LANDED_STATE_TAKEOFF and alt >= -self.target[2] - 0.05:
             self.landed_state = mav2.MAV_LANDED_STATE_IN_AIR
-        elif self.landed_state == mav2.MAV_LANDED_STATE_ON_GROUND and self.target[2] < -0.05:
+        elif self.landed_state == mav2.MAV_LANDED_STATE_ON_GROUND and alt > 0.05:
             self.landed_state = mav2.MAV_LANDED_STATE_TAKEOFF
         elif self.landed_state == mav2.MAV_LANDED_STATE_LANDING and alt <= 0.01:
             self.position[2] = 0.0
@@ -472,18 +484,29 @@ class MavlinkVehicle:
         self.battery_v = max(13.2, self.battery_v - 0.002 * dt)
 
     def _move(self, dt: float) -> None:
+        """A position controller like the autopilots': P on position -> velocity, limited
+        in speed (horizontal max_speed, climb/descent rates) and in acceleration."""
         assert self.target is not None
-        delta = [t - p for t, p in zip(self.target, self.position, strict=True)]
-        horiz = math.hypot(delta[0], delta[1])
-        h_step = self.max_speed * dt
-        if horiz > h_step:
-            delta[0] *= h_step / horiz
-            delta[1] *= h_step / horiz
-        v_rate = self.land_speed if delta[2] > 0 else self.climb_rate
-        delta[2] = max(-v_rate * dt, min(v_rate * dt, delta[2]))
+        ff = self.target_vel if self.mode in ("GUIDED", "OFFBOARD") else [0.0, 0.0, 0.0]
+        want = [
+            self.pos_gain * (t - p) + f
+            for t, p, f in zip(self.target, self.position, ff, strict=True)
+        ]
+        horiz = math.hypot(want[0], want[1])
+        if horiz > self.max_speed:
+            want[0] *= self.max_speed / horiz
+            want[1] *= self.max_speed / horiz
+        want[2] = max(-self.climb_rate, min(self.land_speed, want[2]))
+        dv = [w - v for w, v in zip(want, self.velocity, strict=True)]
+        dv_norm = math.sqrt(sum(d * d for d in dv))
+        if dv_norm > self.max_accel * dt:
+            dv = [d * self.max_accel * dt / dv_norm for d in dv]
         for i in range(3):
-            self.position[i] += delta[i]
-        self.position[2] = min(self.position[2], 0.0)
+            self.velocity[i] += dv[i]
+            self.position[i] += self.velocity[i] * dt
+        if self.position[2] > 0.0:  # the ground
+            self.position[2] = 0.0
+            self.velocity[2] = min(self.velocity[2], 0.0)
 
     def _send_heartbeat(self) -> None:
         base = mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav2.MAV_MODE_FLAG_GUIDED_ENABLED
@@ -511,7 +534,7 @@ class MavlinkVehicle:
         t = self._time_ms()
         x, y, z = self.position
         if msg_id == mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            self._mav.local_position_ned_send(t, x, y, z, 0, 0, 0)
+            self._mav.local_position_ned_send(t, x, y, z, *self.velocity)
         elif msg_id == mav2.MAVLINK_MSG_ID_ATTITUDE:
             self._mav.attitude_send(t, 0, 0, self.yaw, 0, 0, 0)
         elif msg_id == mav2.MAVLINK_MSG_ID_SYS_STATUS:

@@ -1,0 +1,68 @@
+"""All robot drivers over loopback, side by side: setpoint rate delivered, pose age, driver CPU.
+
+Runs each per-kind benchmark (benchmarks/robots_<kind>.py) in its own process, one after
+the other so they do not compete for the two cores, then prints one table and writes
+results/robots.json with every kind's full result.
+
+    python -m benchmarks.robots [--seconds 60 | --quick] [--kinds crazyflie,mavlink,bebop]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+KINDS = ("crazyflie", "mavlink", "bebop")
+
+
+def run_kind(kind: str, seconds: float, workdir: Path) -> dict:
+    """Run one kind's benchmark and return its JSON result."""
+    out = workdir / kind
+    out.mkdir()
+    # The crazyflie benchmark takes a file path; the others take a folder.
+    target = out / "robots_crazyflie.json" if kind == "crazyflie" else out
+    cmd = [sys.executable, "-m", f"benchmarks.robots_{kind}", "--seconds", str(seconds),
+           "--out", str(target)]
+    print(f"[{kind}] running {seconds:.0f} s ...", flush=True)
+    subprocess.run(cmd, cwd=REPO, check=True, stdout=subprocess.DEVNULL)
+    return json.loads((out / f"robots_{kind}.json").read_text())
+
+
+def _get(d: dict, *keys: str) -> object:
+    for k in keys:
+        if k in d:
+            return d[k]
+    return None
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--quick", action="store_true", help="10 s per kind")
+    ap.add_argument("--kinds", default=",".join(KINDS))
+    ap.add_argument("--out", type=Path, default=REPO / "results" / "robots.json")
+    args = ap.parse_args()
+    seconds = 10.0 if args.quick else args.seconds
+    results: dict[str, dict] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for kind in args.kinds.split(","):
+            results[kind] = run_kind(kind, seconds, Path(tmp))
+    print(f"\n{'kind':<10} {'setpoint Hz delivered':>22} {'pose age':>28} {'driver CPU %':>13}")
+    for kind, r in results.items():
+        rate = _get(r, "setpoint_rate_delivered_hz", "setpoint_rate_at_peer_hz")
+        age = _get(r, "pose_age_ms")
+        cpu = _get(r, "driver_cpu_pct", "driver_cpu_pct_of_one_core")
+        age_txt = f"p50 {age.get('median')} / p99 {age.get('p99')} ms" if age else "-"
+        print(f"{kind:<10} {rate!s:>22} {age_txt:>28} {cpu!s:>13}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"seconds": seconds, "kinds": results}, indent=2) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
