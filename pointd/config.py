@@ -274,7 +274,7 @@ def _parse_bus(data: object, base: Path | None = None) -> BusConfig:
         multicast_scouting=_bool(t.get("multicast_scouting", False), "bus.multicast_scouting"),
         state_hz=_number(t.get("state_hz", d.state_hz), "bus.state_hz", minimum=10.0),
         zenoh_config=_zenoh_file(t.get("zenoh_config"), base),
-        security=_security(t.get("security"), base),
+        security=_security(t.get("security", {}), base),
     )
 
 

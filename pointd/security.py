@@ -209,9 +209,18 @@ def check(cfg: SecurityConfig) -> None:
 
 
 def runtime_dir() -> Path:
-    """The daemon's runtime directory: $RUNTIME_DIRECTORY (systemd) else /run/pointd."""
+    """The daemon's runtime directory.
+
+    $RUNTIME_DIRECTORY (systemd), else /run/pointd for root, else $XDG_RUNTIME_DIR/pointd for
+    a daemon started by hand by an ordinary user (both sides compute the same path).
+    """
     env = os.environ.get("RUNTIME_DIRECTORY", "")
-    return Path(env.split(":")[0]) if env else Path(DEFAULT_RUNTIME_DIR)
+    if env:
+        return Path(env.split(":")[0])
+    xdg = os.environ.get("XDG_RUNTIME_DIR", "")
+    if os.geteuid() != 0 and xdg:
+        return Path(xdg) / "pointd"
+    return Path(DEFAULT_RUNTIME_DIR)
 
 
 def socket_path(cfg: SecurityConfig | None = None) -> Path:

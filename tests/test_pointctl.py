@@ -36,7 +36,12 @@ def daemon(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("pointd")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     text = (REPO / "config" / "sim.toml").read_text()
-    text = text.replace('listen = ["tcp/127.0.0.1:7448"]', f'listen = ["{endpoint}"]')
+    # Commands over plain TCP, as a daemon configured for network control takes them (the
+    # secure default, commands only over the local socket, is covered by test_security.py).
+    text = text.replace(
+        'listen = ["tcp/127.0.0.1:7448"]',
+        f'listen = ["{endpoint}"]\n[bus.security]\nenabled = false',
+    )
     text = text.replace(
         "[recording]\nenabled = false", f'[recording]\nenabled = true\ndir = "{tmp}/rec"'
     )

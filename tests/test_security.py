@@ -372,9 +372,17 @@ def test_bad_security_tables_are_rejected_naming_the_key(tmp_path, table, messag
         parse_config({"node": NODE, "bus": {"security": table}}, source=str(tmp_path / "x.toml"))
 
 
-def test_no_security_table_means_no_access_control():
+def test_no_security_table_means_local_control_by_default():
     cfg = parse_config({"node": NODE})
-    assert cfg.bus.security is None
+    sec = cfg.bus.security
+    assert sec is not None and sec.enabled and sec.local_socket and not sec.network_commands
+    acl = security.access_control(sec)
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+
+
+def test_security_disabled_means_no_access_control():
+    cfg = parse_config({"node": NODE, "bus": {"security": {"enabled": False}}})
+    assert cfg.bus.security is None or not cfg.bus.security.enabled
     zcfg = security.secure_config(None, zenoh_config("peer", listen=["tcp/127.0.0.1:0"]))
     assert json.loads(zcfg.get_json("access_control"))["enabled"] is False
     off = SecurityConfig(enabled=False)
