@@ -24,56 +24,11 @@ import sys
 import time
 from pathlib import Path
 
+from benchmarks._robotbench import RecordingSink, gaps, ms_summary, pct
 from drivers.bebop import create_robot
 from pointd.types import LinkState, Setpoint
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-class _Sink:
-    def __init__(self) -> None:
-        self.last_pose = None
-        self.delivery: list[float] = []
-        self.pose_rx: list[float] = []
-        self.latencies: list[float] = []
-        self.quality: list[float] = []
-        self.link = None
-        self.record = False
-
-    def on_pose(self, pose) -> None:
-        now = time.monotonic()
-        self.last_pose = pose
-        if self.record:
-            self.delivery.append(now - pose.t)
-            self.pose_rx.append(now)
-
-    def on_flight_state(self, state) -> None:
-        pass
-
-    def on_link(self, status) -> None:
-        self.link = status.state
-        if self.record and status.latency_ms is not None:
-            self.latencies.append(status.latency_ms)
-        if self.record and status.quality is not None:
-            self.quality.append(status.quality)
-
-    def on_battery(self, battery) -> None:
-        pass
-
-
-def _pct(values: list[float], q: float) -> float:
-    if not values:
-        return math.nan
-    s = sorted(values)
-    return s[min(len(s) - 1, int(q * len(s)))]
-
-
-def _ms(values: list[float]) -> dict:
-    return {
-        "median": round(1000 * statistics.median(values), 3),
-        "p99": round(1000 * _pct(values, 0.99), 3),
-        "max": round(1000 * max(values), 3),
-    }
 
 
 async def bench(seconds: float) -> dict:
@@ -86,7 +41,7 @@ async def bench(seconds: float) -> dict:
     try:
         port = json.loads(peer.stdout.readline())["port"]
         robot = create_robot({"name": "bench", "kind": "bebop", "uri": f"127.0.0.1:{port}"})
-        sink = _Sink()
+        sink = RecordingSink()
         task = asyncio.create_task(robot.run(sink))
         while sink.link != LinkState.CONNECTED or sink.last_pose is None:
             await asyncio.sleep(0.05)
@@ -114,7 +69,7 @@ async def bench(seconds: float) -> dict:
         peer.terminate()
         out, _ = peer.communicate(timeout=10)
     delivered = json.loads(out.strip().splitlines()[-1])
-    gaps = [b - a for a, b in zip(sink.pose_rx, sink.pose_rx[1:], strict=False)]
+    pose_gaps = gaps(sink.pose_rx)
     return {
         "kind": "bebop",
         "seconds": round(wall, 2),
@@ -122,9 +77,9 @@ async def bench(seconds: float) -> dict:
         "setpoint_rate_delivered_hz": round(delivered["rate_hz"], 2),
         "setpoints_delivered": delivered["pcmds_flag"],
         "pose_rate_hz": round(len(sink.pose_rx) / wall, 2),
-        "pose_age_ms": _ms(ages),
-        "pose_delivery_ms": _ms(sink.delivery),
-        "pose_gap_ms_p99": round(1000 * _pct(gaps, 0.99), 3),
+        "pose_age_ms": ms_summary(ages),
+        "pose_delivery_ms": ms_summary(sink.delivery),
+        "pose_gap_ms_p99": round(1000 * pct(pose_gaps, 0.99), 3),
         "ping_rtt_ms_median": round(statistics.median(sink.latencies), 3)
         if sink.latencies
         else None,

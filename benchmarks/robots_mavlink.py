@@ -21,41 +21,11 @@ import sys
 import time
 from pathlib import Path
 
+from benchmarks._robotbench import RecordingSink, gaps, ms_summary, pct
 from drivers.mavlink import create_robot
 from pointd.types import LinkState, Setpoint
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-class _Sink:
-    def __init__(self) -> None:
-        self.ages: list[float] = []
-        self.pose_rx: list[float] = []
-        self.latencies: list[float] = []
-        self.record = False
-
-    def on_pose(self, pose) -> None:
-        if self.record:
-            now = time.monotonic()
-            self.ages.append(now - pose.t)
-            self.pose_rx.append(now)
-
-    def on_flight_state(self, state) -> None:
-        pass
-
-    def on_link(self, status) -> None:
-        if self.record and status.latency_ms is not None:
-            self.latencies.append(status.latency_ms)
-
-    def on_battery(self, battery) -> None:
-        pass
-
-
-def _pct(values: list[float], q: float) -> float:
-    if not values:
-        return math.nan
-    s = sorted(values)
-    return s[min(len(s) - 1, int(q * len(s)))]
 
 
 async def bench(seconds: float, autopilot: str) -> dict:
@@ -78,7 +48,7 @@ async def bench(seconds: float, autopilot: str) -> dict:
         robot = create_robot(
             {"name": "bench", "kind": "mavlink", "uri": f"udpout:127.0.0.1:{port}"}
         )
-        sink = _Sink()
+        sink = RecordingSink()
         task = asyncio.create_task(robot.run(sink))
         while robot.link_state != LinkState.CONNECTED or robot.pose is None:
             await asyncio.sleep(0.05)
@@ -104,7 +74,7 @@ async def bench(seconds: float, autopilot: str) -> dict:
         peer.terminate()
         out, _ = peer.communicate(timeout=10)
     delivered = json.loads(out.strip().splitlines()[-1])
-    gaps = [b - a for a, b in zip(sink.pose_rx, sink.pose_rx[1:], strict=False)]
+    pose_gaps = gaps(sink.pose_rx)
     return {
         "kind": "mavlink",
         "autopilot": autopilot,
@@ -112,13 +82,9 @@ async def bench(seconds: float, autopilot: str) -> dict:
         "setpoint_rate_sent_hz": round(sent / wall, 2),
         "setpoint_rate_delivered_hz": round(delivered["rate_hz"], 2),
         "setpoints_delivered": delivered["setpoints"],
-        "pose_rate_hz": round(len(sink.ages) / wall, 2),
-        "pose_age_ms": {
-            "median": round(1000 * statistics.median(sink.ages), 3),
-            "p99": round(1000 * _pct(sink.ages, 0.99), 3),
-            "max": round(1000 * max(sink.ages), 3),
-        },
-        "pose_gap_ms_p99": round(1000 * _pct(gaps, 0.99), 3),
+        "pose_rate_hz": round(len(sink.delivery) / wall, 2),
+        "pose_age_ms": ms_summary(sink.delivery),
+        "pose_gap_ms_p99": round(1000 * pct(pose_gaps, 0.99), 3),
         "timesync_one_way_ms_median": round(statistics.median(sink.latencies), 3)
         if sink.latencies
         else None,
