@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import asyncio
 import math
 import statistics
 import time
+from collections.abc import Callable
 
-from pointd.types import Battery, FlightState, LinkState, LinkStatus, Pose
+from pointd.types import Battery, FlightState, LinkState, LinkStatus, Pose, Setpoint
 
 
 class RecordingSink:
@@ -64,3 +66,21 @@ def ms_summary(values: list[float]) -> dict:
 def gaps(times: list[float]) -> list[float]:
     """Intervals between successive times."""
     return [b - a for a, b in zip(times, times[1:], strict=False)]
+
+
+async def follow_circle(
+    robot: object, seconds: float, *, x0: float = 0.0, each: Callable[[float], None] | None = None
+) -> tuple[float, float]:
+    """Stream a slow circle (radius 1 m around (x0, 0), z 1.0 +- 0.2 m) as 50 Hz setpoints for
+    `seconds`, calling `each(now)` every tick; returns (CPU seconds, wall seconds)."""
+    cpu0, t0 = time.process_time(), time.monotonic()
+    next_t = t0
+    while (t := time.monotonic() - t0) < seconds:
+        now = time.monotonic()
+        target = (x0 + math.cos(0.3 * t), math.sin(0.3 * t), 1.0 + 0.2 * math.sin(0.5 * t))
+        robot.send_setpoint(Setpoint(now, target))
+        if each is not None:
+            each(now)
+        next_t += 0.02
+        await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+    return time.process_time() - cpu0, time.monotonic() - t0

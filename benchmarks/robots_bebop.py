@@ -17,16 +17,14 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import math
 import statistics
 import subprocess
 import sys
-import time
 from pathlib import Path
 
-from benchmarks._robotbench import RecordingSink, gaps, ms_summary, pct
+from benchmarks._robotbench import RecordingSink, follow_circle, gaps, ms_summary, pct
 from drivers.bebop import create_robot
-from pointd.types import LinkState, Setpoint
+from pointd.types import LinkState
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -49,16 +47,9 @@ async def bench(seconds: float) -> dict:
         sink.record = True
         sent0 = robot.stats["pcmd_sent"]
         ages: list[float] = []
-        cpu0, t0 = time.process_time(), time.monotonic()
-        next_t = t0
-        while (t := time.monotonic() - t0) < seconds:
-            now = time.monotonic()
-            target = (math.cos(0.3 * t) - 1.0, math.sin(0.3 * t), 1.0 + 0.2 * math.sin(0.5 * t))
-            robot.send_setpoint(Setpoint(now, target))
-            ages.append(now - sink.last_pose.t)
-            next_t += 0.02
-            await asyncio.sleep(max(0.0, next_t - time.monotonic()))
-        cpu, wall = time.process_time() - cpu0, time.monotonic() - t0
+        cpu, wall = await follow_circle(
+            robot, seconds, x0=-1.0, each=lambda now: ages.append(now - sink.last_pose.t)
+        )
         sink.record = False
         sent = robot.stats["pcmd_sent"] - sent0
         await robot.land()
