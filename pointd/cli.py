@@ -93,10 +93,21 @@ def _live_view(config: Config, recorder: Any | None, live: bool) -> Any | None:
         return None
 
 
+# Commands whose own progress lines already tell the story: their log defaults to warnings.
+QUIET_COMMANDS = frozenset({"sim", "analyze"})
+
+
 @click.group()
-@click.option("--log-level", default="info", show_default=True, help="debug, info, warning.")
-def cli(log_level: str) -> None:
+@click.option(
+    "--log-level",
+    default=None,
+    help="debug, info, warning (default: info; warning for sim and analyze, which print progress).",
+)
+@click.pass_context
+def cli(ctx: click.Context, log_level: str | None) -> None:
     """pointd: command drones by pointing at where they should go."""
+    if log_level is None:
+        log_level = "warning" if ctx.invoked_subcommand in QUIET_COMMANDS else "info"
     _setup_logging(log_level)
 
 
