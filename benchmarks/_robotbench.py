@@ -84,3 +84,28 @@ async def follow_circle(
         next_t += 0.02
         await asyncio.sleep(max(0.0, next_t - time.monotonic()))
     return time.process_time() - cpu0, time.monotonic() - t0
+
+
+async def fly_session(
+    robot: object, sink: RecordingSink, seconds: float, sent_key: str, **follow: object
+) -> tuple[float, float, int, dict]:
+    """Connect, take off, follow the circle while `sink` records, land and disconnect.
+
+    Returns (CPU seconds, wall seconds, setpoints the driver sent meanwhile (its `stats`
+    counter `sent_key`), the driver's final stats).
+    """
+    task = asyncio.create_task(robot.run(sink))
+    try:
+        while sink.link != LinkState.CONNECTED or sink.last_pose is None:
+            await asyncio.sleep(0.05)
+        await robot.takeoff(1.0)
+        sink.record = True
+        sent0 = robot.stats[sent_key]
+        cpu, wall = await follow_circle(robot, seconds, **follow)
+        sink.record = False
+        sent = robot.stats[sent_key] - sent0
+        await robot.land()
+        return cpu, wall, sent, robot.stats
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)

@@ -22,9 +22,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from benchmarks._robotbench import RecordingSink, follow_circle, gaps, ms_summary, pct
+from benchmarks._robotbench import RecordingSink, fly_session, gaps, ms_summary, pct
 from drivers.bebop import create_robot
-from pointd.types import LinkState
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -40,22 +39,15 @@ async def bench(seconds: float) -> dict:
         port = json.loads(peer.stdout.readline())["port"]
         robot = create_robot({"name": "bench", "kind": "bebop", "uri": f"127.0.0.1:{port}"})
         sink = RecordingSink()
-        task = asyncio.create_task(robot.run(sink))
-        while sink.link != LinkState.CONNECTED or sink.last_pose is None:
-            await asyncio.sleep(0.05)
-        await robot.takeoff(1.0)
-        sink.record = True
-        sent0 = robot.stats["pcmd_sent"]
         ages: list[float] = []
-        cpu, wall = await follow_circle(
-            robot, seconds, x0=-1.0, each=lambda now: ages.append(now - sink.last_pose.t)
+        cpu, wall, sent, stats = await fly_session(
+            robot,
+            sink,
+            seconds,
+            "pcmd_sent",
+            x0=-1.0,
+            each=lambda now: ages.append(now - sink.last_pose.t),
         )
-        sink.record = False
-        sent = robot.stats["pcmd_sent"] - sent0
-        await robot.land()
-        stats = robot.stats
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
     finally:
         peer.terminate()
         out, _ = peer.communicate(timeout=10)

@@ -19,9 +19,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from benchmarks._robotbench import RecordingSink, follow_circle, gaps, ms_summary, pct
+from benchmarks._robotbench import RecordingSink, fly_session, gaps, ms_summary, pct
 from drivers.mavlink import create_robot
-from pointd.types import LinkState
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -47,19 +46,7 @@ async def bench(seconds: float, autopilot: str) -> dict:
             {"name": "bench", "kind": "mavlink", "uri": f"udpout:127.0.0.1:{port}"}
         )
         sink = RecordingSink()
-        task = asyncio.create_task(robot.run(sink))
-        while robot.link_state != LinkState.CONNECTED or robot.pose is None:
-            await asyncio.sleep(0.05)
-        await robot.takeoff(1.0)
-        sink.record = True
-        sent0 = robot.stats["setpoints_sent"]
-        cpu, wall = await follow_circle(robot, seconds)
-        sink.record = False
-        sent = robot.stats["setpoints_sent"] - sent0
-        await robot.land()
-        stats = robot.stats
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
+        cpu, wall, sent, stats = await fly_session(robot, sink, seconds, "setpoints_sent")
     finally:
         peer.terminate()
         out, _ = peer.communicate(timeout=10)
