@@ -34,20 +34,39 @@ from benchmarks.lfm_cases import (
     thesis_localize,
     timed,
 )
-from pointd.localization import localize, localize_lagged, warm_up
+from pointd.localization import PointingNoise, identify_lagged, localize, localize_lagged, warm_up
 
 log = logging.getLogger(__name__)
 
 #: Each method maps (rays, robot) to an estimate. "pointd" and "thesis" minimise the same
 #: objective on the same pairs (robot positions at the ray times); "pointd+lag" also estimates
-#: the arm's lag behind the robot (pointd.localization.localize_lagged) from the raw odometry.
+#: the arm's lag behind the robot (pointd.localization.localize_lagged) from the raw odometry;
+#: "pointd+noise" also refines every lag's fit under the correlated pointing-noise model and
+#: ranks robots by that whitened score (identify_lagged with a PointingNoise).
+NOISE = PointingNoise()
+
+
+def _noise_fit(rays, rob):
+    ranked = identify_lagged(
+        rays.t, rays.origins, rays.directions, {"r": (rob.vo_t, rob.vo)}, noise=NOISE
+    )
+    return ranked[0][1]
+
+
 METHODS = {
     "pointd": lambda rays, rob: localize(rays.origins, rays.directions, rob.points),
     "thesis": lambda rays, rob: thesis_localize(rays.origins, rays.directions, rob.points),
     "pointd+lag": lambda rays, rob: localize_lagged(
         rays.t, rays.origins, rays.directions, rob.vo_t, rob.vo
     )[0],
+    "pointd+noise": _noise_fit,
 }
+
+
+def _id_key(est) -> float:
+    """What identification compares: the whitened score where a method has one, else residual."""
+    score = getattr(est, "score", math.nan)
+    return score if math.isfinite(score) else est.residual
 
 
 def run_cell(rng: np.random.Generator, duration: float, replicas: int, sigmas=SIGMAS) -> dict:
@@ -71,7 +90,7 @@ def run_cell(rng: np.random.Generator, duration: float, replicas: int, sigmas=SI
                 est_decoy = fn(rays, decoy)
                 r[f"{name}_err"].append(head_error(est.transform(robot.head)))
                 r[f"{name}_time"].append(dt)
-                r[f"{name}_id"].append(bool(est.residual < est_decoy.residual))
+                r[f"{name}_id"].append(bool(_id_key(est) < _id_key(est_decoy)))
                 r[f"{name}_residual"].append(est.residual)
                 if name == "pointd":
                     r["pointd_uncertainty"].append(est.uncertainty)
@@ -105,10 +124,11 @@ def summarize(rec: dict) -> dict:
 
 def markdown_table(results: dict) -> str:
     """One row per (sigma, duration): errors, identification and times of each method."""
+    names = " | ".join(METHODS)
     lines = [
-        "| sigma | T [s] | head err med / p90 [m]: pointd | thesis | pointd+lag "
-        "| id: pointd | thesis | +lag | solve [ms]: pointd | thesis | speedup |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        f"| sigma | T [s] | head err med / p90 [m]: {names} | id: {names} "
+        "| solve [ms]: pointd | thesis | speedup |",
+        "|---|---|" + "---|" * (2 * len(METHODS)) + "---|---|---|",
     ]
     for key, row in results["cells"].items():
         sigma, dur = key.split("@")
@@ -125,7 +145,7 @@ def verdicts(results: dict) -> list[str]:
     """Checks of the issue's targets, as sentences."""
     cells = results["cells"]
     out = []
-    for m in ("pointd", "pointd+lag"):
+    for m in ("pointd", "pointd+lag", "pointd+noise"):
         worse = [
             k
             for k, r in cells.items()
@@ -156,7 +176,7 @@ def verdicts(results: dict) -> list[str]:
         key = f"0.005@{dur:g}"
         if key in cells:
             rates = ", ".join(f"{m} {100 * cells[key][f'{m}_id_rate']:.0f}%" for m in METHODS)
-            best = max(cells[key][f"{m}_id_rate"] for m in METHODS)
+            best = max(cells[key][f"{m}_id_rate"] for m in METHODS if m != "thesis")
             ok = "ok" if best >= target else "MISSED"
             out.append(
                 f"identification sigma=0.005, {dur:g} s: {rates} (target {100 * target:.0f}%) {ok}"
@@ -196,9 +216,11 @@ def main(argv: list[str] | None = None) -> int:
             c = cells[key]
             print(
                 f"  T={dur:>4g}s sigma={sigma:<5g} err med pointd {c['pointd_median_m']:.3f} "
-                f"thesis {c['thesis_median_m']:.3f} +lag {c['pointd+lag_median_m']:.3f} m | "
+                f"thesis {c['thesis_median_m']:.3f} +lag {c['pointd+lag_median_m']:.3f} "
+                f"+noise {c['pointd+noise_median_m']:.3f} m | "
                 f"id {100 * c['pointd_id_rate']:.0f}/{100 * c['thesis_id_rate']:.0f}/"
-                f"{100 * c['pointd+lag_id_rate']:.0f}% | {c['pointd_time_ms']:.2f} / "
+                f"{100 * c['pointd+lag_id_rate']:.0f}/{100 * c['pointd+noise_id_rate']:.0f}% | "
+                f"{c['pointd_time_ms']:.2f} / "
                 f"{c['thesis_time_ms']:.1f} ms  [{time.monotonic() - t_start:.0f} s]",
                 flush=True,
             )

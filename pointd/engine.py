@@ -169,6 +169,7 @@ class InteractionConfig:
     loc_min_duration_s: float = 3.0
     loc_max_duration_s: float = 25.0
     loc_check_period_s: float = 0.5
+    loc_noise_model: bool = False
     pattern_radius: float = 0.6
     pattern_period_s: float = 7.0
 

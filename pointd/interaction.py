@@ -65,7 +65,7 @@ from pointd.actions import (
 )
 from pointd.geometry import angle_between, rot_z
 from pointd.gestures import Countdown, StillnessDetector
-from pointd.localization import MultiLocalizer
+from pointd.localization import MultiLocalizer, PointingNoise
 from pointd.pointing import PointingModel, Ray
 from pointd.safety import SafetyFilter, SafetyLimits, limit_step, project_safe, with_margin
 from pointd.surfaces import SwitchResult, WorkspaceSwitcher
@@ -463,6 +463,7 @@ class Interaction:
             residual_threshold=math.radians(ic.loc_residual_deg),
             uncertainty_bound=ic.loc_uncertainty_m,
             min_duration=ic.loc_min_duration_s,
+            noise=PointingNoise() if ic.loc_noise_model else None,
         )
         u.loc_report = {}
         u.loc_poses = {}
@@ -1010,6 +1011,7 @@ class Interaction:
             residual_deg=math.degrees(best.residual),
             others=others,
             duration_s=elapsed,
+            noise_refined=math.isfinite(best.score),
         )
         self.set_mode(fx, r, RobotMode.AUTONOMOUS, t)
         self.engage(fx, u, r, t, how="localized")

@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
+from scipy.linalg import solve_triangular as _solve_triangular
 from scipy.linalg.lapack import dposv as _dposv
 
 log = logging.getLogger(__name__)
@@ -46,12 +47,14 @@ __all__ = [
     "Identification",
     "MultiLocalizer",
     "OnlineLocalizer",
+    "PointingNoise",
     "identify",
     "identify_lagged",
     "localize",
     "localize_lagged",
     "mean_angle",
     "pair_by_time",
+    "refine_correlated",
     "warm_up",
 ]
 
@@ -94,7 +97,8 @@ class Estimate:
     (arm lag and tremor make neighbouring samples far from independent), so it covers the random
     part only: a systematic bias (pointing-model error, uncompensated lag) adds to it (in the
     benchmark the error is within 2 sigma in about 30-70% of windows). It is `inf` when the
-    geometry does not constrain the transform (`degenerate`).
+    geometry does not constrain the transform (`degenerate`). `score` is the mean whitened squared
+    residual under a PointingNoise model (refine_correlated), NaN when not computed.
     """
 
     yaw: float
@@ -104,6 +108,7 @@ class Estimate:
     n: int = 0
     degenerate: bool = False
     iterations: int = 0
+    score: float = math.nan
 
     @property
     def rotation(self) -> NDArray[np.float64]:
@@ -693,8 +698,8 @@ def identify(
     an uncertainty (evidence) term, an acceleration-profile correlation and plausibility gates
     (fitted path under the ground, nearer than 0.5 m or farther than 15 m) each moved the rate by
     at most 1-2 points or lowered it. Short-window misses come from the slow pointing wobble
-    (without it, 2 s identification is 93% instead of 81-84%); with timestamps, identify_lagged
-    does better from 2.5 s on.
+    (without it, 2 s identification is 93% instead of 81-84%). With timestamps,
+    identify_lagged(..., noise=PointingNoise()) models that wobble and does better (see there).
     """
     if not candidates:
         raise ValueError("no candidate robots")
@@ -710,32 +715,65 @@ def identify_lagged(
     candidates: Mapping[str, tuple[ArrayLike, ArrayLike]],
     lags: Iterable[float] = DEFAULT_LAGS,
     max_gap: float = 0.5,
-    min_duration: float = MIN_LAG_WINDOW,
+    min_duration: float | None = None,
+    noise: PointingNoise | None = None,
 ) -> list[tuple[str, Estimate, float]]:
-    """identify() from raw odometry, estimating each candidate's arm lag (localize_lagged).
+    """identify() from timestamped rays and raw odometry, estimating each candidate's arm lag.
 
     `candidates` maps a name to (pose_times, positions) in that robot's frame. Returns
-    (name, estimate, lag) sorted by residual, smallest first. Why: the arm trails the followed
-    robot, and at triangle corners that lag costs the right candidate more residual than shape
-    mismatch costs the wrong one; on the benchmark (sigma 0.005, 5 s windows) pairing with the
-    lagged position raises identification from ~96% to ~99%. Windows shorter than
-    `min_duration` use the smallest lag only, as in localize_lagged, so this then equals identify.
+    (name, estimate, lag) sorted best first. Why lags: the arm trails the followed robot, and at
+    triangle corners that lag costs the right candidate more residual than shape mismatch costs
+    the wrong one.
+
+    With `noise` (a PointingNoise), every (candidate, lag) fit is refined by refine_correlated and
+    candidates are ranked by its `score`, the whitened residual; the lag is searched at any window
+    length unless `min_duration` says otherwise. On the benchmark (sigma 0.005, 400 replicas)
+    this raises identification at 2 s from 77% (mean angle) to 85%, at 5 s from 98% to 99%.
+    Without `noise`, candidates are ranked by mean angle (localize_lagged) and windows shorter
+    than `min_duration` (default MIN_LAG_WINDOW: the mean angle overfits the lag there) use the
+    smallest lag only, so this then equals identify.
     """
     if not candidates:
         raise ValueError("no candidate robots")
-    lags = tuple(lags)
-    return sorted(
-        (
+    lags = tuple(sorted(float(x) for x in lags))
+    if noise is None:
+        floor = MIN_LAG_WINDOW if min_duration is None else min_duration
+        return sorted(
             (
-                name,
-                *localize_lagged(
-                    ray_times, origins, directions, *poses, lags, max_gap, None, min_duration
-                ),
+                (
+                    name,
+                    *localize_lagged(
+                        ray_times, origins, directions, *poses, lags, max_gap, None, floor
+                    ),
+                )
+                for name, poses in candidates.items()
+            ),
+            key=lambda item: item[1].residual,
+        )
+    tr = np.asarray(ray_times, dtype=float)
+    if min_duration is not None and len(tr) and tr.max() - tr.min() < min_duration:
+        lags = lags[:1]
+    o, d = np.asarray(origins, dtype=float), np.asarray(directions, dtype=float)
+    factors: dict[bytes, NDArray[np.float64]] = {}
+    ranked = []
+    for name, (pose_times, positions) in candidates.items():
+        common, points = _lagged_pairs(tr, pose_times, positions, lags, max_gap)
+        key = np.packbits(common).tobytes()
+        if key not in factors:
+            factors[key] = noise.cholesky(tr[common])
+        best: tuple[Estimate, float] | None = None
+        guess = None
+        for lag, pts in zip(lags, points, strict=True):
+            guess = localize(o[common], d[common], pts, initial=guess)
+            est = refine_correlated(
+                tr[common], o[common], d[common], pts, guess, noise, chol=factors[key]
             )
-            for name, poses in candidates.items()
-        ),
-        key=lambda item: item[1].residual,
-    )
+            if best is None or est.score < best[0].score:
+                best = (est, lag)
+        assert best is not None
+        ranked.append((name, *best))
+    ranked.sort(key=lambda item: item[1].score)
+    return ranked
 
 
 def pair_by_time(
@@ -771,6 +809,24 @@ def pair_by_time(
     return valid, out
 
 
+def _lagged_pairs(
+    ray_times: NDArray[np.float64],
+    pose_times: ArrayLike,
+    positions: ArrayLike,
+    lags: tuple[float, ...] | list[float],
+    max_gap: float,
+) -> tuple[NDArray[np.bool_], list[NDArray[np.float64]]]:
+    """The rays pairable at every lag (mask) and, per lag, the robot positions for those rays:
+    residuals at different lags then compare like with like."""
+    masks, points = [], []
+    for lag in lags:
+        valid, pts = pair_by_time(ray_times, pose_times, positions, lag, max_gap)
+        masks.append(valid)
+        points.append(pts)
+    common = np.logical_and.reduce(masks)
+    return common, [pts[common[valid]] for valid, pts in zip(masks, points, strict=True)]
+
+
 def localize_lagged(
     ray_times: ArrayLike,
     origins: ArrayLike,
@@ -797,22 +853,180 @@ def localize_lagged(
     if len(tr) and tr.max() - tr.min() < min_duration:
         lags = lags[:1]
     o, d = np.asarray(origins, dtype=float), np.asarray(directions, dtype=float)
-    masks, points = [], []
-    for lag in lags:
-        valid, pts = pair_by_time(tr, pose_times, positions, lag, max_gap)
-        masks.append(valid)
-        points.append(pts)
-    common = np.logical_and.reduce(masks)
+    common, points = _lagged_pairs(tr, pose_times, positions, lags, max_gap)
     best: tuple[Estimate, float] | None = None
     guess = initial
-    for lag, valid, pts in zip(lags, masks, points, strict=True):
-        keep = common[valid]
-        est = localize(o[common], d[common], pts[keep], initial=guess)
+    for lag, pts in zip(lags, points, strict=True):
+        est = localize(o[common], d[common], pts, initial=guess)
         guess = est
         if best is None or est.residual < best[0].residual:
             best = (est, lag)
     assert best is not None
     return best
+
+
+# ------------------------------------------------------------------------------------------------
+# Correlated pointing noise
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PointingNoise:
+    """How a person's pointing direction wanders about the true one: a sum of AR(1) processes.
+
+    Each is a small rotation about the eyes with a standard deviation (radians) and a correlation
+    time (s): a slow wobble (the arm drifting off and being corrected) and a fast tremor, plus a
+    white floor for the sensor. Why it matters: the slow wobble is correlated over ~a second, so
+    over a 2 s window it looks like a shape; a decoy robot's path can bend to fit it as well as
+    the followed robot's path fits it. Weighting residuals by this covariance (generalised least
+    squares) discounts what the wobble explains and keeps what only a shape mismatch explains.
+    The defaults are the benchmark simulator's person (benchmarks/lfm_cases.py), whose thesis-
+    method results match the thesis's (4.4.4 accuracy after removing systematic bias, 5.2
+    identification ~80% at 2 s).
+    """
+
+    wobble: float = math.radians(0.8)
+    wobble_tau: float = 0.5
+    tremor: float = math.radians(0.3)
+    tremor_tau: float = 0.05
+    white: float = math.radians(0.05)
+
+    def __post_init__(self) -> None:
+        for name in ("wobble", "wobble_tau", "tremor", "tremor_tau", "white"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name}: must be a finite number >= 0, got {value!r}")
+        if self.white <= 0.0 and self.tremor <= 0.0 and self.wobble <= 0.0:
+            raise ValueError("PointingNoise: at least one noise term must be > 0")
+
+    def covariance(self, times: ArrayLike) -> NDArray[np.float64]:
+        """Covariance (N,N), radians^2, of one tangent component of the pointing error."""
+        t = np.asarray(times, dtype=float).reshape(-1)
+        if not np.all(np.isfinite(t)):
+            raise ValueError("times contains non-finite values")
+        dt = np.abs(t[:, None] - t[None, :])
+        k = np.diag(np.full(len(t), self.white**2))
+        for std, tau in ((self.wobble, self.wobble_tau), (self.tremor, self.tremor_tau)):
+            if std > 0.0:
+                k += std**2 * (np.exp(-dt / tau) if tau > 0.0 else (dt == 0.0))
+        return k
+
+    def cholesky(self, times: ArrayLike) -> NDArray[np.float64]:
+        """Lower Cholesky factor of covariance(times), for refine_correlated."""
+        k = self.covariance(times)
+        # Rays closer in time than the resolution make K singular without a white floor.
+        k[np.diag_indices_from(k)] += 1e-12
+        return np.linalg.cholesky(k)
+
+
+def _tangent_basis(d: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(horizontal, up) unit vectors perpendicular to each ray: smooth along a pointing sequence,
+    unlike _perpendicular_basis, so correlated errors stay correlated component by component."""
+    up = np.array([0.0, 0.0, 1.0])
+    e1 = np.cross(up, d)
+    norm = np.linalg.norm(e1, axis=1)
+    vertical = norm < 1e-6  # pointing straight up or down: any horizontal axis will do
+    e1[vertical] = np.cross(np.array([1.0, 0.0, 0.0]), d[vertical])
+    e1 /= np.linalg.norm(e1, axis=1)[:, None]
+    return e1, np.cross(d, e1)
+
+
+def refine_correlated(
+    times: ArrayLike,
+    origins: ArrayLike,
+    directions: ArrayLike,
+    points: ArrayLike,
+    start: Estimate,
+    noise: PointingNoise | None = None,
+    *,
+    chol: NDArray[np.float64] | None = None,
+    max_iter: int = 30,
+) -> Estimate:
+    """Refine T_hr by generalised least squares under correlated pointing noise.
+
+    Minimises r^T K^-1 r over [tx, ty, tz, yaw], where r stacks the two gnomonic (tangent)
+    components of each ray-point error and K is one component's covariance over the rays'
+    `times` under `noise` (default PointingNoise()); `chol` may pass K's Cholesky factor
+    (PointingNoise.cholesky) when several fits share the times. Levenberg-Marquardt with the
+    analytic Jacobian, from `start` (a localize() result: the right basin). Returns the refined
+    estimate with `residual` its mean angle, the start's uncertainty, and `score` =
+    (r^T K^-1 r / 2 + log det K) / N, the negative log-likelihood per sample and component (up to
+    a constant; smaller is better), so fits over different ray sets still compare. Used to rank
+    candidate robots (identify_lagged): see PointingNoise for why.
+    """
+    noise = PointingNoise() if noise is None else noise
+    o, d, p = _validate(origins, directions, points)
+    n = len(o)
+    t = np.asarray(times, dtype=float).reshape(-1)
+    if len(t) != n:
+        raise ValueError(f"times has {len(t)} entries for {n} rays")
+    if chol is None:
+        chol = noise.cholesky(t)
+    chol = np.asarray(chol, dtype=float)
+    if chol.shape != (n, n):
+        raise ValueError(f"chol must be ({n}, {n}) for {n} rays, got {chol.shape}")
+    log_det = 2.0 * float(np.sum(np.log(np.diag(chol))))
+    e1, e2 = _tangent_basis(d)
+
+    def evaluate(x: NDArray[np.float64], jac: bool) -> tuple[float, NDArray, NDArray | None]:
+        c, s = math.cos(x[3]), math.sin(x[3])
+        rp = np.column_stack([c * p[:, 0] - s * p[:, 1], s * p[:, 0] + c * p[:, 1], p[:, 2]])
+        q = rp + x[:3] - o
+        depth = np.einsum("ij,ij->i", q, d)
+        if np.any(depth <= 1e-9):
+            return math.inf, np.zeros(0), None  # a point behind the eyes: not this basin
+        a = np.einsum("ij,ij->i", q, e1) / depth
+        b = np.einsum("ij,ij->i", q, e2) / depth
+        cols = [a, b]
+        if jac:
+            dq_dyaw = np.column_stack([-rp[:, 1], rp[:, 0], np.zeros(n)])
+            for comp, e in ((a, e1), (b, e2)):
+                g = (e - comp[:, None] * d) / depth[:, None]  # d comp / d q, (n,3)
+                cols.extend([g[:, 0], g[:, 1], g[:, 2], np.einsum("ij,ij->i", g, dq_dyaw)])
+        w = _solve_lower(chol, np.column_stack(cols))
+        r = np.concatenate([w[:, 0], w[:, 1]])
+        jmat = np.vstack([w[:, 2:6], w[:, 6:10]]) if jac else None
+        return float(r @ r), r, jmat
+
+    x = np.array(start.params, dtype=float)
+    f, r, jmat = evaluate(x, True)
+    if not math.isfinite(f):
+        raise ValueError("start has robot positions behind the eyes: not a localize() result")
+    lam, it = 1e-3, 0
+    while it < max_iter:
+        it += 1
+        assert jmat is not None
+        h, g = jmat.T @ jmat, jmat.T @ r
+        improved = converged = False
+        while lam < 1e10:
+            step = np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-12), -g)
+            f_new, r_new, j_new = evaluate(x + step, True)
+            if f_new < f:
+                improved = True
+                converged = f - f_new <= 1e-12 * max(f, 1e-300) or np.max(np.abs(step)) < 1e-10
+                x, f, r, jmat = x + step, f_new, r_new, j_new
+                lam = max(lam / 10.0, 1e-9)
+                break
+            lam *= 10.0
+        if not improved or converged:
+            break
+    x[3] = _wrap(float(x[3]))
+    residual = mean_angle(o, d, p @ _rz(x[3]).T + x[:3])
+    return Estimate(
+        float(x[3]),
+        x[:3].copy(),
+        residual,
+        start.uncertainty,
+        n,
+        start.degenerate,
+        start.iterations + it,
+        (f / 2.0 + log_det) / n,
+    )
+
+
+def _solve_lower(chol: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """L^-1 b for a lower-triangular L (LAPACK trtrs via scipy)."""
+    return _solve_triangular(chol, b, lower=True, check_finite=False)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -1020,6 +1234,12 @@ class MultiLocalizer:
     arm's lag too, which separates candidates better offline (see identify_lagged); it is not
     the default because in the simulated landing scenario the lagged frames brought the
     diagonal passes ~0.1 m closer to the user.
+
+    With `noise` (a PointingNoise), the chosen robot's estimate is refined once, when it is
+    chosen, by refine_correlated on its buffered pairs (one fit, milliseconds, so it can run in
+    the 50 Hz loop; ranking every candidate that way at every check would not). Off by default
+    in the engine (loc_noise_model): on the simulated identify scenario (10 seeds) the median
+    head error is 0.23 m with or without it, as that person's noise is not the benchmark's.
     """
 
     def __init__(
@@ -1028,10 +1248,12 @@ class MultiLocalizer:
         *,
         separation: float = 1.5,
         min_margin: float = math.radians(0.5),
+        noise: PointingNoise | None = None,
         **online_kwargs: object,
     ) -> None:
         self.separation = float(separation)
         self.min_margin = float(min_margin)
+        self.noise = noise
         self._kwargs = online_kwargs
         self._robots: dict[str, OnlineLocalizer] = {}
         for name in names:
@@ -1083,7 +1305,21 @@ class MultiLocalizer:
             runner = ranking[1][1].residual
             if runner < self.separation * best.residual or runner - best.residual < self.min_margin:
                 return Identification(ranking, None, "candidates not clearly separated")
+        if self.noise is not None:
+            ranking[0] = (name, self._refine(self._robots[name], best))
         return Identification(ranking, name, "ok")
+
+    def _refine(self, loc: OnlineLocalizer, est: Estimate) -> Estimate:
+        """The chosen estimate refined under the pointing-noise model (unchanged if it fails)."""
+        assert self.noise is not None
+        tr, o, d, p = loc.pairs(loc.lag)
+        if len(tr) < 3:
+            return est
+        try:
+            return refine_correlated(tr, o, d, p, est, self.noise)
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            log.warning("correlated refinement skipped: %s", exc)
+            return est
 
     def reset(self) -> None:
         """Reset every candidate's buffer."""

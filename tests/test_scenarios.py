@@ -7,6 +7,7 @@ one flow and checks what the robots physically did.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -88,6 +89,20 @@ def test_identification_picks_the_followed_robot(follow):
     assert res["head_error_m"] < 0.6
     assert res["others_hovering"]
     assert res["steering_error_m"] < 0.3  # control continues in the robot's frame
+
+
+def test_identification_with_the_noise_model_refines_the_chosen_frame():
+    base = scenarios.identify()
+    sc = with_overrides(
+        base, interaction=dataclasses.replace(base.interaction, loc_noise_model=True)
+    )
+    seen: list = []
+    res = run_scenario("identify", scenario=sc, seed=3, on_step=lambda w: seen.append(w.events))
+    assert res["identified"] == "cf2" and res["correct"]
+    identified = [e for e in seen[-1] if e.kind == "identified"]
+    assert len(identified) == 1 and identified[0].data["noise_refined"] is True
+    assert res["head_error_m"] < 0.6
+    assert res["steering_error_m"] < 0.3
 
 
 def test_cli_json_output(capsys):
