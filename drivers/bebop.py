@@ -41,7 +41,7 @@ from dataclasses import dataclass, fields, replace
 from typing import Any
 
 from drivers import arsdk
-from pointd.devices import DeviceError, DeviceTimeout, RobotSink
+from pointd.devices import DeviceError, DeviceTimeout, RobotSink, honour_cancellation
 from pointd.types import (
     Battery,
     FlightState,
@@ -434,6 +434,7 @@ class BebopDriver:
         self._sink = sink
         backoff = 0.2
         while True:
+            honour_cancellation()
             self._set_link(LinkState.CONNECTING)
             detail = ""
             connects = self._counters["connects"]

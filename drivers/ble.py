@@ -29,7 +29,7 @@ from bleak.backends.device import BLEDevice
 from bleak.exc import BleakError
 from bleak_retry_connector import calculate_backoff_time, establish_connection
 
-from pointd.devices import DeviceError, DeviceTimeout, ImuSink
+from pointd.devices import DeviceError, DeviceTimeout, ImuSink, honour_cancellation
 from pointd.types import Battery, ButtonEvent, LinkState, LinkStatus, Sample
 
 logger = logging.getLogger(__name__)
@@ -419,6 +419,7 @@ class BleImuSource:
         poll: asyncio.Task | None = None
         try:
             while not self._lost.is_set():
+                honour_cancellation()
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(self._lost.wait(), self.stale_after_s / 2)
                 last = self._last_sample_t
@@ -439,6 +440,7 @@ class BleImuSource:
         attempt = 0
         try:
             while True:
+                honour_cancellation()
                 self._lost.clear()
                 sink.on_link(LinkStatus(LinkState.CONNECTING, detail=self._where()))
                 try:

@@ -60,7 +60,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Any
 
-from pointd.devices import DeviceError, DeviceTimeout, RobotSink
+from pointd.devices import DeviceError, DeviceTimeout, RobotSink, honour_cancellation
 from pointd.types import Battery, FlightState, Led, LedMode, LinkState, LinkStatus, Pose, Setpoint
 
 logger = logging.getLogger(__name__)
@@ -409,6 +409,7 @@ class CrazyflieRobot:
         backoff = self.options.backoff_initial_s
         try:
             while True:
+                honour_cancellation()
                 self._set_link(LinkState.CONNECTING, f"connecting to {self.uri}")
                 reason = await self._connect_once()
                 if reason is None:

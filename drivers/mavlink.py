@@ -75,7 +75,7 @@ from typing import Any
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from pointd.devices import DeviceError, DeviceTimeout, RobotSink
+from pointd.devices import DeviceError, DeviceTimeout, RobotSink, honour_cancellation
 from pointd.types import (
     Battery,
     FlightState,
@@ -710,6 +710,7 @@ class MavlinkRobot:
         self._sink = sink
         backoff = 0.25
         while True:
+            honour_cancellation()
             self._emit_link(LinkState.CONNECTING, self.options.uri)
             detail = "closed"
             try:

@@ -9,6 +9,7 @@ loop for long; a refused command raises `DeviceError` with a reason.
 
 from __future__ import annotations
 
+import asyncio
 from typing import Protocol, runtime_checkable
 
 from pointd.types import (
@@ -26,6 +27,18 @@ from pointd.types import (
 
 class DeviceError(Exception):
     """A device refused or failed a command; the message says why."""
+
+
+def honour_cancellation() -> None:
+    """Raise CancelledError if the running task has been asked to stop.
+
+    Python 3.11's asyncio.wait_for can swallow a cancellation that arrives just as its
+    awaitable completes (fixed in 3.12); the task still counts the request. Reconnect loops
+    call this once per round so that `run()` really returns when cancelled instead of
+    reconnecting forever."""
+    task = asyncio.current_task()
+    if task is not None and task.cancelling():
+        raise asyncio.CancelledError
 
 
 class DeviceTimeout(DeviceError):
