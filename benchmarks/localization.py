@@ -34,24 +34,16 @@ from benchmarks.lfm_cases import (
     thesis_localize,
     timed,
 )
-from pointd.localization import PointingNoise, identify_lagged, localize, localize_lagged, warm_up
+from pointd.localization import PointingNoise, localize, localize_lagged, warm_up
 
 log = logging.getLogger(__name__)
 
 #: Each method maps (rays, robot) to an estimate. "pointd" and "thesis" minimise the same
 #: objective on the same pairs (robot positions at the ray times); "pointd+lag" also estimates
 #: the arm's lag behind the robot (pointd.localization.localize_lagged) from the raw odometry;
-#: "pointd+noise" also refines every lag's fit under the correlated pointing-noise model and
-#: ranks robots by that whitened score (identify_lagged with a PointingNoise).
+#: "pointd+noise" also refines every lag's fit under the correlated pointing-noise model, at
+#: any window length, and ranks robots by that score (identify_lagged with a PointingNoise).
 NOISE = PointingNoise()
-
-
-def _noise_fit(rays, rob):
-    ranked = identify_lagged(
-        rays.t, rays.origins, rays.directions, {"r": (rob.vo_t, rob.vo)}, noise=NOISE
-    )
-    return ranked[0][1]
-
 
 METHODS = {
     "pointd": lambda rays, rob: localize(rays.origins, rays.directions, rob.points),
@@ -59,7 +51,9 @@ METHODS = {
     "pointd+lag": lambda rays, rob: localize_lagged(
         rays.t, rays.origins, rays.directions, rob.vo_t, rob.vo
     )[0],
-    "pointd+noise": _noise_fit,
+    "pointd+noise": lambda rays, rob: localize_lagged(
+        rays.t, rays.origins, rays.directions, rob.vo_t, rob.vo, min_duration=0.0, noise=NOISE
+    )[0],
 }
 
 

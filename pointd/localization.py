@@ -97,8 +97,9 @@ class Estimate:
     (arm lag and tremor make neighbouring samples far from independent), so it covers the random
     part only: a systematic bias (pointing-model error, uncompensated lag) adds to it (in the
     benchmark the error is within 2 sigma in about 30-70% of windows). It is `inf` when the
-    geometry does not constrain the transform (`degenerate`). `score` is the mean whitened squared
-    residual under a PointingNoise model (refine_correlated), NaN when not computed.
+    geometry does not constrain the transform (`degenerate`). `score` is the negative
+    log-likelihood per sample under a PointingNoise model (refine_correlated), NaN when not
+    computed.
     """
 
     yaw: float
@@ -735,44 +736,19 @@ def identify_lagged(
     """
     if not candidates:
         raise ValueError("no candidate robots")
-    lags = tuple(sorted(float(x) for x in lags))
-    if noise is None:
-        floor = MIN_LAG_WINDOW if min_duration is None else min_duration
-        return sorted(
-            (
-                (
-                    name,
-                    *localize_lagged(
-                        ray_times, origins, directions, *poses, lags, max_gap, None, floor
-                    ),
-                )
-                for name, poses in candidates.items()
+    lags = tuple(lags)
+    if min_duration is None:
+        min_duration = MIN_LAG_WINDOW if noise is None else 0.0
+    ranked = [
+        (
+            name,
+            *localize_lagged(
+                ray_times, origins, directions, *poses, lags, max_gap, None, min_duration, noise
             ),
-            key=lambda item: item[1].residual,
         )
-    tr = np.asarray(ray_times, dtype=float)
-    if min_duration is not None and len(tr) and tr.max() - tr.min() < min_duration:
-        lags = lags[:1]
-    o, d = np.asarray(origins, dtype=float), np.asarray(directions, dtype=float)
-    factors: dict[bytes, NDArray[np.float64]] = {}
-    ranked = []
-    for name, (pose_times, positions) in candidates.items():
-        common, points = _lagged_pairs(tr, pose_times, positions, lags, max_gap)
-        key = np.packbits(common).tobytes()
-        if key not in factors:
-            factors[key] = noise.cholesky(tr[common])
-        best: tuple[Estimate, float] | None = None
-        guess = None
-        for lag, pts in zip(lags, points, strict=True):
-            guess = localize(o[common], d[common], pts, initial=guess)
-            est = refine_correlated(
-                tr[common], o[common], d[common], pts, guess, noise, chol=factors[key]
-            )
-            if best is None or est.score < best[0].score:
-                best = (est, lag)
-        assert best is not None
-        ranked.append((name, *best))
-    ranked.sort(key=lambda item: item[1].score)
+        for name, poses in candidates.items()
+    ]
+    ranked.sort(key=lambda item: _rank_key(item[1], noise))
     return ranked
 
 
@@ -837,6 +813,7 @@ def localize_lagged(
     max_gap: float = 0.5,
     initial: Estimate | None = None,
     min_duration: float = MIN_LAG_WINDOW,
+    noise: PointingNoise | None = None,
 ) -> tuple[Estimate, float]:
     """Localize while also estimating how far (s) the arm lags the robot.
 
@@ -845,7 +822,8 @@ def localize_lagged(
     are pairable at all of them (so residuals compare like with like), warm-starting each solve
     from the previous one; returns the estimate with the smallest residual and its lag. Windows
     shorter than `min_duration` seconds cannot tell a lag from a shift of the path, so only the
-    smallest lag is used there."""
+    smallest lag is used there. With `noise`, each lag's solve is refined by refine_correlated
+    and the smallest `score` wins instead."""
     lags = sorted(float(x) for x in lags)
     if not lags:
         raise ValueError("no lags to try")
@@ -854,15 +832,22 @@ def localize_lagged(
         lags = lags[:1]
     o, d = np.asarray(origins, dtype=float), np.asarray(directions, dtype=float)
     common, points = _lagged_pairs(tr, pose_times, positions, lags, max_gap)
+    chol = None if noise is None else noise.cholesky(tr[common])
     best: tuple[Estimate, float] | None = None
     guess = initial
     for lag, pts in zip(lags, points, strict=True):
-        est = localize(o[common], d[common], pts, initial=guess)
-        guess = est
-        if best is None or est.residual < best[0].residual:
+        est = guess = localize(o[common], d[common], pts, initial=guess)
+        if noise is not None:
+            est = refine_correlated(tr[common], o[common], d[common], pts, guess, noise, chol=chol)
+        if best is None or _rank_key(est, noise) < _rank_key(best[0], noise):
             best = (est, lag)
     assert best is not None
     return best
+
+
+def _rank_key(est: Estimate, noise: PointingNoise | None) -> float:
+    """What lags and candidates are compared by: the mean angle, or the score under `noise`."""
+    return est.residual if noise is None else est.score
 
 
 # ------------------------------------------------------------------------------------------------
@@ -983,7 +968,7 @@ def refine_correlated(
             for comp, e in ((a, e1), (b, e2)):
                 g = (e - comp[:, None] * d) / depth[:, None]  # d comp / d q, (n,3)
                 cols.extend([g[:, 0], g[:, 1], g[:, 2], np.einsum("ij,ij->i", g, dq_dyaw)])
-        w = _solve_lower(chol, np.column_stack(cols))
+        w = _solve_triangular(chol, np.column_stack(cols), lower=True, check_finite=False)
         r = np.concatenate([w[:, 0], w[:, 1]])
         jmat = np.vstack([w[:, 2:6], w[:, 6:10]]) if jac else None
         return float(r @ r), r, jmat
@@ -1022,11 +1007,6 @@ def refine_correlated(
         start.iterations + it,
         (f / 2.0 + log_det) / n,
     )
-
-
-def _solve_lower(chol: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
-    """L^-1 b for a lower-triangular L (LAPACK trtrs via scipy)."""
-    return _solve_triangular(chol, b, lower=True, check_finite=False)
 
 
 # ------------------------------------------------------------------------------------------------
