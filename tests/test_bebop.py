@@ -15,6 +15,7 @@ from drivers import bebop
 from drivers.bebop import BebopConfig, ControlParams, Odometry, position_control
 from pointd.devices import DeviceError, DeviceTimeout, Robot
 from pointd.types import FlightState, Led, LinkState, Pose, Setpoint
+from tests.peers import wait_until
 from tests.peers.bebop_peer import FakeBebop, VehicleModel
 
 P = ControlParams()
@@ -158,14 +159,6 @@ class Sink:
         self.batteries.append(battery)
 
 
-async def _until(cond, timeout=5.0, what="condition"):
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        await asyncio.sleep(0.02)
-
-
 @contextlib.asynccontextmanager
 async def flying_rig(pose_source=None, **peer_kw):
     peer = FakeBebop(**peer_kw)
@@ -190,7 +183,7 @@ async def flying_rig(pose_source=None, **peer_kw):
     sink = Sink()
     task = asyncio.create_task(robot.run(sink))
     try:
-        await _until(
+        await wait_until(
             lambda: sink.links and sink.links[-1].state == LinkState.CONNECTED, what="connect"
         )
         yield peer, robot, sink
@@ -210,7 +203,7 @@ async def test_connect_handshake_settings_and_states():
         assert peer.settings["NoFlyOverMaxDistance"] == 1
         assert peer.settings["ReturnHomeDelay"] == 30
         assert peer.received["Common.AllStates"] == 1 and peer.received["Settings.AllSettings"] == 1
-        await _until(
+        await wait_until(
             lambda: "ReturnHomeDelay" in robot.settings and sink.batteries and sink.states,
             what="echoed states",
         )
@@ -286,16 +279,18 @@ async def test_link_loss_reported_then_recovered():
     async with flying_rig() as (peer, robot, sink):
         await robot.takeoff(1.0)
         peer.silent = True
-        await _until(lambda: sink.links[-1].state == LinkState.STALE, 1.5, "stale")
+        await wait_until(lambda: sink.links[-1].state == LinkState.STALE, 1.5, "stale")
         sent_when_stale = robot.stats["pcmd_sent"]
         await asyncio.sleep(0.3)
         assert robot.stats["pcmd_sent"] == sent_when_stale  # no streaming into a dead link
         with pytest.raises(DeviceError, match="not connected"):
             await robot.land()
-        await _until(lambda: sink.links[-1].state == LinkState.DISCONNECTED, 2.0, "disconnected")
+        await wait_until(
+            lambda: sink.links[-1].state == LinkState.DISCONNECTED, 2.0, "disconnected"
+        )
         assert "link lost" in sink.links[-1].detail
         peer.silent = False
-        await _until(lambda: sink.links[-1].state == LinkState.CONNECTED, 4.0, "reconnect")
+        await wait_until(lambda: sink.links[-1].state == LinkState.CONNECTED, 4.0, "reconnect")
         assert robot.stats["connects"] == 2 and len(peer.handshakes) == 2
         await robot.land()
         assert peer.vehicle.state == "landed"
@@ -305,7 +300,7 @@ async def test_drone_power_off_is_reported_at_once():
     async with flying_rig() as (peer, robot, sink):
         t0 = time.monotonic()
         peer.power_off()
-        await _until(lambda: sink.links[-1].state == LinkState.DISCONNECTED, 0.5, "disconnect")
+        await wait_until(lambda: sink.links[-1].state == LinkState.DISCONNECTED, 0.5, "disconnect")
         assert "off_button" in sink.links[-1].detail and time.monotonic() - t0 < 0.4
 
 
@@ -352,9 +347,9 @@ async def test_lossy_link_emergency_and_move_by():
         peer.drop_fraction = 0.0
         x0 = peer.vehicle.position[0]
         await robot.move_by(0.5, 0.0, 0.0)  # forward; the drone faces east (+x) in the model
-        await _until(lambda: peer.vehicle.position[0] - x0 > 0.45, 3.0, "moveBy")
+        await wait_until(lambda: peer.vehicle.position[0] - x0 > 0.45, 3.0, "moveBy")
         await robot.emergency_stop()
-        await _until(lambda: FlightState.EMERGENCY in sink.states, 1.0, "emergency state")
+        await wait_until(lambda: FlightState.EMERGENCY in sink.states, 1.0, "emergency state")
         assert peer.vehicle.position[2] == 0.0 and peer.received["Piloting.Emergency"] == 1
 
 

@@ -23,6 +23,7 @@ from drivers.metawear import MetaWearDecoder
 from drivers.metawear import create_imu as create_metawear
 from drivers.myo import MyoDecoder
 from drivers.myo import create_imu as create_myo
+from tests.peers import wait_until
 from tests.peers.ble_link import (
     RecordingSink,
     count_losses,
@@ -31,7 +32,6 @@ from tests.peers.ble_link import (
     running,
     seq_quaternion,
     stop_peers_after_test,  # noqa: F401
-    wait_until,
 )
 from tests.peers.metawear_peer import MetaWearPeer
 from tests.peers.myo_peer import MyoPeer

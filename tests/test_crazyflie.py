@@ -25,6 +25,7 @@ from drivers.crazyflie import (
 )
 from pointd.devices import DeviceError, DeviceTimeout, Robot
 from pointd.types import FlightState, Led, LedMode, LinkState, Setpoint
+from tests.peers import wait_until
 from tests.peers.crazyflie_peer import FakeCrazyflie
 
 REPO = Path(__file__).resolve().parents[1]
@@ -63,14 +64,6 @@ class Sink:
         return [s.state for _, s in self.links]
 
 
-async def until(cond, timeout: float = 3.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        await asyncio.sleep(0.02)
-
-
 @contextlib.asynccontextmanager
 async def flying_setup(peer: FakeCrazyflie, **opts):
     cfg = {"name": "cf1", "kind": "crazyflie", "uri": peer.uri, **FAST, **opts}
@@ -78,8 +71,8 @@ async def flying_setup(peer: FakeCrazyflie, **opts):
     sink = Sink()
     task = asyncio.create_task(robot.run(sink))
     try:
-        await until(lambda: robot.link_state is LinkState.CONNECTED, 5.0, "connect")
-        await until(lambda: robot.flight_state is FlightState.LANDED, 2.0, "first pose")
+        await wait_until(lambda: robot.link_state is LinkState.CONNECTED, 5.0, "connect")
+        await wait_until(lambda: robot.flight_state is FlightState.LANDED, 2.0, "first pose")
         yield robot, sink
     finally:
         task.cancel()
@@ -122,7 +115,7 @@ async def test_connect_pose_rate_battery_link(peer):
         assert max(ages) < 0.1
         assert sink.battery and 0.7 < sink.battery[-1].fraction < 0.85
         assert sink.battery[-1].volts == pytest.approx(3.95, abs=0.01)
-        await until(
+        await wait_until(
             lambda: None not in (sink.links[-1][1].latency_ms, sink.links[-1][1].quality),
             2.5,
             "latency and quality report",
@@ -202,7 +195,7 @@ async def test_flight_follow_jump_led_land(peer):
         # hand-over to the high-level commander: notify-setpoint-stop first
         await robot.hover()
         assert not robot.following
-        await until(lambda: peer.counts["notify_stops"] == 1, 1.0, "notify-setpoint-stop")
+        await wait_until(lambda: peer.counts["notify_stops"] == 1, 1.0, "notify-setpoint-stop")
         await asyncio.sleep(0.7)
         assert peer.mode == "hl"  # the go_to after the notify was accepted
         assert peer.counts["watchdog_level"] == 0  # the HL commander holds it, no gap alarm
@@ -248,7 +241,7 @@ async def test_link_loss_midflight_then_reconnect_and_locked_refusal(peer):
         t_silent = time.monotonic()
         await follow(robot, peer, 0.6)
         assert robot.link_state is LinkState.STALE
-        await until(lambda: robot.link_state is LinkState.DISCONNECTED, 2.0, "disconnect")
+        await wait_until(lambda: robot.link_state is LinkState.DISCONNECTED, 2.0, "disconnect")
         assert time.monotonic() - t_silent < 1.6
         with pytest.raises(DeviceError):
             await robot.land()
@@ -261,15 +254,15 @@ async def test_link_loss_midflight_then_reconnect_and_locked_refusal(peer):
         assert snap["locked"] and snap["pos"][2] == 0.0  # firmware cut the motors after 2 s
         assert peer.counts["watchdog_level"] == 1 and peer.counts["watchdog_cutoff"] == 1
         peer.silent = False
-        await until(lambda: robot.link_state is LinkState.CONNECTED, 4.0, "reconnect")
+        await wait_until(lambda: robot.link_state is LinkState.CONNECTED, 4.0, "reconnect")
         assert robot.stats["connects"] == 2 and robot.stats["link_losses"] == 1
         states = sink.states()
         assert states.index(LinkState.STALE) < states.index(LinkState.DISCONNECTED)
-        await until(lambda: robot.flight_state is FlightState.EMERGENCY, 2.0, "locked state")
+        await wait_until(lambda: robot.flight_state is FlightState.EMERGENCY, 2.0, "locked state")
         with pytest.raises(DeviceError, match="locked"):
             await robot.takeoff(0.5)
         peer.reset()
-        await until(lambda: robot.flight_state is FlightState.LANDED, 2.0, "reboot seen")
+        await wait_until(lambda: robot.flight_state is FlightState.LANDED, 2.0, "reboot seen")
         await robot.takeoff(0.3)
         assert robot.stats["malformed_frames"] == 0  # old log blocks at reconnect are not faults
 
@@ -297,7 +290,7 @@ async def test_refused_commands(peer):
         robot.send_setpoint(Setpoint(t=0.0, position=(math.nan, 0.0, 1.0)))
         assert robot.stats["setpoints_ignored"] == ignored + 1 and not robot.following
         await robot.emergency_stop()
-        await until(lambda: peer.counts["emergency_stops"] == 1, 1.0, "emergency stop at peer")
+        await wait_until(lambda: peer.counts["emergency_stops"] == 1, 1.0, "emergency stop at peer")
         assert not peer.snapshot()["motors_on"]
         assert robot.flight_state is FlightState.EMERGENCY
         with pytest.raises(DeviceError, match="locked"):
@@ -312,7 +305,9 @@ async def test_malformed_frames_dropped_and_counted(peer):
     async with flying_setup(peer) as (robot, sink):
         n_pose = len(sink.poses)
         expected = peer.send_malformed()
-        await until(lambda: robot.stats["malformed_frames"] >= expected, 2.0, "malformed count")
+        await wait_until(
+            lambda: robot.stats["malformed_frames"] >= expected, 2.0, "malformed count"
+        )
         await asyncio.sleep(0.3)
         assert robot.stats["malformed_frames"] == expected
         assert len(robot.malformed_reasons) == expected  # each fault recognised for what it is

@@ -16,13 +16,13 @@ from bumble.link import LocalLink
 from drivers.bumble_backend import client_backend
 from drivers.metawear import create_imu, haptic_command, led_commands
 from pointd.types import Battery, Haptic, Led, LedMode
+from tests.peers import wait_until
 from tests.peers.ble_link import (
     RecordingSink,
     count_losses,
     decode_seq,
     running,
     stop_peers_after_test,  # noqa: F401
-    wait_until,
 )
 from tests.peers.metawear_peer import MetaWearPeer
 

@@ -11,13 +11,13 @@ from bumble.link import LocalLink
 from drivers.bumble_backend import client_backend
 from drivers.myo import create_imu, vibrate_command
 from pointd.types import Battery, Haptic, Led, LedMode
+from tests.peers import wait_until
 from tests.peers.ble_link import (
     RecordingSink,
     count_losses,
     decode_seq,
     running,
     stop_peers_after_test,  # noqa: F401
-    wait_until,
 )
 from tests.peers.myo_peer import MyoPeer
 

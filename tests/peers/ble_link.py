@@ -240,15 +240,6 @@ async def stop_peers_after_test() -> Any:
         await _live.pop().stop()
 
 
-async def wait_until(predicate: Any, timeout: float = 5.0, what: str = "condition") -> None:
-    """Poll `predicate()` every 10 ms; AssertionError naming `what` on timeout."""
-    deadline = asyncio.get_running_loop().time() + timeout
-    while not predicate():
-        if asyncio.get_running_loop().time() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        await asyncio.sleep(0.01)
-
-
 @contextlib.asynccontextmanager
 async def running(source: Any, sink: Any) -> Any:
     """Run `source.run(sink)` as a task for the duration of the block, then cancel it."""
