@@ -18,25 +18,17 @@ import argparse
 import asyncio
 import json
 import statistics
-import subprocess
-import sys
 from pathlib import Path
 
 from benchmarks._robotbench import RecordingSink, fly_session, gaps, ms_summary, pct
 from drivers.bebop import create_robot
+from tests.peers.bebop_peer import peer_process
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 async def bench(seconds: float) -> dict:
-    peer = subprocess.Popen(
-        [sys.executable, "-m", "tests.peers.bebop_peer", "--port", "0", "--json"],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        port = json.loads(peer.stdout.readline())["port"]
+    with peer_process(timeout=10) as (port, delivered):
         robot = create_robot({"name": "bench", "kind": "bebop", "uri": f"127.0.0.1:{port}"})
         sink = RecordingSink()
         ages: list[float] = []
@@ -48,10 +40,6 @@ async def bench(seconds: float) -> dict:
             x0=-1.0,
             each=lambda now: ages.append(now - sink.last_pose.t),
         )
-    finally:
-        peer.terminate()
-        out, _ = peer.communicate(timeout=10)
-    delivered = json.loads(out.strip().splitlines()[-1])
     pose_gaps = gaps(sink.pose_rx)
     return {
         "kind": "bebop",

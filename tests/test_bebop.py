@@ -388,32 +388,19 @@ def test_study3d_with_the_simulated_person_on_the_bebop(tmp_path):
     takes off with the button, engages by pointing (vibration + jump), and steers the Bebop to
     the first target; at the time limit the daemon stops and lands it (on_stop = "land").
     """
-    import json
-    import subprocess
-    import sys
     from pathlib import Path
 
     from pointd.sim.runner import run_with_config
+    from tests.peers.bebop_peer import peer_process
 
     repo = Path(__file__).resolve().parents[1]
-    peer = subprocess.Popen(
-        [sys.executable, "-m", "tests.peers.bebop_peer", "--port", "0", "--json"],
-        cwd=repo,
-        stdout=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        port = json.loads(peer.stdout.readline())["port"]
+    with peer_process(timeout=15) as (port, drone):
         text = (repo / "config" / "bebop.toml").read_text()
         assert "discovery_port = 44444" in text
         config = tmp_path / "bebop.toml"
         config.write_text(text.replace("discovery_port = 44444", f"discovery_port = {port}"))
         lines: list[str] = []
         res = run_with_config("study3d", str(config), 0, lines.append, time_limit_s=40.0)
-    finally:
-        peer.terminate()
-        out, _ = peer.communicate(timeout=15)
-    drone = json.loads(out.strip().splitlines()[-1])
     log = "\n".join(lines)
     assert res["engaged_at_s"] is not None, log
     assert res["targets_cleared"] >= 1, log

@@ -20,8 +20,12 @@ import json
 import logging
 import math
 import random
+import subprocess
+import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from drivers import arsdk
 
@@ -516,6 +520,29 @@ async def _serve(port: int, as_json: bool) -> None:
             "received": peer.received,
         }
         print(json.dumps(summary), flush=True)
+
+
+@contextlib.contextmanager
+def peer_process(timeout: float = 15.0) -> Iterator[tuple[int, dict]]:
+    """Run the fake drone in its own process on a free port (`--port 0 --json`).
+
+    Yields (discovery port, summary); after the block the process is stopped and `summary` is
+    filled with what it reports on exit (PCMDs delivered, rate, state, max height, received)."""
+    repo = Path(__file__).resolve().parents[2]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tests.peers.bebop_peer", "--port", "0", "--json"],
+        cwd=repo,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    summary: dict = {}
+    try:
+        assert proc.stdout is not None
+        yield json.loads(proc.stdout.readline())["port"], summary
+    finally:
+        proc.terminate()
+        out, _ = proc.communicate(timeout=timeout)
+    summary.update(json.loads(out.strip().splitlines()[-1]))
 
 
 def main() -> None:
