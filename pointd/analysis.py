@@ -448,8 +448,10 @@ def recorded_clears(data: SessionData) -> list[tuple[str, float]]:
     ]
     if ev:
         return ev
-    cleared = (data.result or {}).get("cleared") or []
-    return [(str(c["target"]), float(c["t"])) for c in cleared if "target" in c and "t" in c]
+    result = data.result or {}
+    t0 = float(result.get("clock_start_s") or 0.0)  # result times count from the run's start
+    cleared = result.get("cleared") or []
+    return [(str(c["target"]), t0 + float(c["t"])) for c in cleared if "target" in c and "t" in c]
 
 
 def landing_segments(

@@ -433,6 +433,20 @@ def test_simulated_study3d_matches_the_simulator(sim_study3d):
         assert t <= c["t"] + 1e-9
 
 
+def test_recorded_clears_put_result_times_back_on_the_recording_clock():
+    """A run on configured devices records on the monotonic clock; its result counts from the
+    run's start and says where that start was (clock_start_s)."""
+    result = {
+        "clock_start_s": 1234.5,
+        "cleared": [{"target": "T1", "t": 5.0}, {"target": "T2", "t": 9.5}],
+    }
+    data = SessionData("x.mcap", {}, {}, [], result=result)
+    assert analysis.recorded_clears(data) == [("T1", 1239.5), ("T2", 1244.0)]
+    # a pure simulation starts at 0 and older results have no clock_start_s
+    data = SessionData("x.mcap", {}, {}, [], result={"cleared": [{"target": "T1", "t": 5.0}]})
+    assert analysis.recorded_clears(data) == [("T1", 5.0)]
+
+
 def test_pointd_analyze_on_simulated_recordings(sim_landing, sim_study3d, tmp_path):
     out = tmp_path / "report"
     r = CliRunner().invoke(

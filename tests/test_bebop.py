@@ -402,8 +402,10 @@ def test_study3d_with_the_simulated_person_on_the_bebop(tmp_path):
         lines: list[str] = []
         res = run_with_config("study3d", str(config), 0, lines.append, time_limit_s=40.0)
     log = "\n".join(lines)
-    assert res["engaged_at_s"] is not None, log
+    assert res["engaged_at_s"] is not None and 0.0 < res["engaged_at_s"] < 40.0, log
     assert res["targets_cleared"] >= 1, log
+    # Times count from the run's start, not from the system clock's origin.
+    assert 0.0 < res["cleared"][0]["t"] < 40.0 and res["clock_start_s"] > 0.0, res["cleared"]
     assert drone["received"].get("Piloting.TakeOff") == 1 and drone["max_height"] > 0.8
     assert drone["rate_hz"] == pytest.approx(20.0, abs=1.0)  # PCMD stream while following
     assert drone["state"] == "landed" and drone["received"].get("Piloting.Landing", 0) >= 1

@@ -382,6 +382,7 @@ def test_daemon_flies_the_crazyflie_through_study3d(peer, tmp_path):
     res = run_with_config("study3d", str(cfg), 0, lambda line: None, time_limit_s=10.0)
     snap = peer.snapshot()
     assert res["engaged_at_s"] is not None and res["refusals"] == 0
+    assert 0.0 < res["engaged_at_s"] < 10.0  # seconds since the run's start
     assert snap["counts"]["position_setpoints"] > 150  # it followed the pointing
     assert snap["counts"]["param_writes"] >= 4  # LED ring set on engagement
     assert snap["counts"]["hl_ignored"] == 0 and snap["counts"]["watchdog_level"] == 0

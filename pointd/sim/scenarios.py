@@ -523,8 +523,11 @@ class Study3DParticipant(Participant):
         return {
             "targets_cleared": len(self.cleared),
             "targets_total": len(sc.order),
-            "cleared": [{"target": n, "t": t} for n, t in self.cleared],
-            "engaged_at_s": self.engaged_t,
+            # Seconds since the run started; a run on configured devices is on the system's
+            # monotonic clock, which clock_start_s gives (to match a recording's times).
+            "clock_start_s": w.t0,
+            "cleared": [{"target": n, "t": t - w.t0} for n, t in self.cleared],
+            "engaged_at_s": None if self.engaged_t is None else self.engaged_t - w.t0,
             "segments": [s.to_dict() for s in segments],
             "summary": metrics.summarize_segments(segments),
             "landing": landing,
