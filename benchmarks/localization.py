@@ -5,6 +5,9 @@ Reproduces the thesis's evaluation (4.4.4 accuracy, 5.2 identification) on simul
 one pointing segment and two robots (the followed one and a decoy flying the other shape, both
 with VO noise and random frames), then runs both solvers on the same data and records the head
 position error, whether the smaller residual picks the followed robot, and the solve times.
+The accuracy verdicts list the cells where a method's median or p90 is above the thesis
+method's, and which of those are beyond sampling noise: the paired bootstrap 90% interval of
+the difference (same windows, resampled together) lies above zero.
 
     python -m benchmarks.localization            # full run (~100 replicas per cell)
     python -m benchmarks.localization --quick    # a few replicas, < 1 minute
@@ -91,15 +94,36 @@ def run_cell(rng: np.random.Generator, duration: float, replicas: int, sigmas=SI
     return rec
 
 
+BOOTSTRAP = 2000  # resamples for the paired confidence intervals
+
+
+def paired_ci(a: np.ndarray, b: np.ndarray, q: float, level: float = 0.9) -> list[float]:
+    """Confidence interval of percentile_q(a) - percentile_q(b) over the same cases.
+
+    A paired bootstrap: both methods ran on the same windows, so cases are resampled together
+    and the interval reflects only how the methods differ, not how hard the cases were. With a
+    fixed seed, so a rerun on the same results gives the same interval."""
+    rng = np.random.default_rng(0)
+    idx = rng.integers(0, len(a), (BOOTSTRAP, len(a)))
+    diff = np.percentile(a[idx], q, axis=1) - np.percentile(b[idx], q, axis=1)
+    tail = 100 * (1 - level) / 2
+    return [float(np.percentile(diff, tail)), float(np.percentile(diff, 100 - tail))]
+
+
 def summarize(rec: dict) -> dict:
-    """Median / p90 errors, identification rate, median times for one (duration, sigma)."""
+    """Median / p90 errors, identification rate, median times for one (duration, sigma), and
+    the paired 90% intervals of each method's median and p90 minus the thesis method's."""
     out = {"n": len(rec["pointd_err"])}
+    thesis_err = np.asarray(rec["thesis_err"])
     for m in METHODS:
         err = np.asarray(rec[f"{m}_err"])
         out[f"{m}_median_m"] = float(np.median(err))
         out[f"{m}_p90_m"] = float(np.percentile(err, 90))
         out[f"{m}_id_rate"] = float(np.mean(rec[f"{m}_id"]))
         out[f"{m}_time_ms"] = float(np.median(rec[f"{m}_time"]) * 1e3)
+        if m != "thesis":
+            out[f"{m}_median_diff_ci_m"] = paired_ci(err, thesis_err, 50)
+            out[f"{m}_p90_diff_ci_m"] = paired_ci(err, thesis_err, 90)
     ratio = np.asarray(rec["thesis_time"]) / np.asarray(rec["pointd_time"])
     out["speedup_median"] = float(np.median(ratio))
     out["speedup_of_medians"] = out["thesis_time_ms"] / out["pointd_time_ms"]
@@ -139,27 +163,35 @@ def verdicts(results: dict) -> list[str]:
     """Checks of the issue's targets, as sentences."""
     cells = results["cells"]
     out = []
+    in_range = {k: r for k, r in cells.items() if 1.0 <= float(k.split("@")[1]) <= 10.0}
     for m in ("pointd", "pointd+lag", "pointd+noise"):
         worse = [
             k
-            for k, r in cells.items()
-            if 1.0 <= float(k.split("@")[1]) <= 10.0
-            and (
-                r[f"{m}_median_m"] > r["thesis_median_m"] + 1e-3
-                or r[f"{m}_p90_m"] > r["thesis_p90_m"] + 1e-3
-            )
+            for k, r in in_range.items()
+            if r[f"{m}_median_m"] > r["thesis_median_m"] + 1e-3
+            or r[f"{m}_p90_m"] > r["thesis_p90_m"] + 1e-3
+        ]
+        # Worse beyond sampling noise: the paired 90% interval of the difference is above 0.
+        significant = [
+            k
+            for k, r in in_range.items()
+            if r[f"{m}_median_diff_ci_m"][0] > 0.0 or r[f"{m}_p90_diff_ci_m"][0] > 0.0
         ]
         ratios = [
             r[f"{m}_median_m"] / r["thesis_median_m"]
-            for k, r in cells.items()
-            if 1.0 <= float(k.split("@")[1]) <= 10.0 and r["thesis_median_m"] > 0
+            for r in in_range.values()
+            if r["thesis_median_m"] > 0
         ]
         gain = f"median error {100 * (1 - float(np.mean(ratios))):.0f}% lower on average"
-        out.append(
-            f"accuracy {m} vs thesis (1-10 s): "
-            + ("median and p90 <= thesis in every cell" if not worse else f"worse in {worse}")
-            + f"; {gain}"
-        )
+        if not worse:
+            verdict = "median and p90 <= thesis in every cell"
+        else:
+            verdict = f"higher in {worse}, " + (
+                f"significantly (paired 90% CI above 0) in {significant}"
+                if significant
+                else "none significantly (every paired 90% CI includes 0)"
+            )
+        out.append(f"accuracy {m} vs thesis (1-10 s): {verdict}; {gain}")
     not_worse = float(np.mean([r["pointd_residual_not_worse"] for r in cells.values()]))
     out.append(f"pointd residual <= thesis residual in {100 * not_worse:.1f}% of all solves")
     three = [r for k, r in cells.items() if float(k.split("@")[1]) == 3.0]
