@@ -151,7 +151,8 @@ def markdown_table(results: dict) -> str:
     for key, row in results["cells"].items():
         sigma, dur = key.split("@")
         errs = " | ".join(f"{row[f'{m}_median_m']:.3f} / {row[f'{m}_p90_m']:.3f}" for m in METHODS)
-        ids = " | ".join(f"{100 * row[f'{m}_id_rate']:.0f}%" for m in METHODS)
+        # One decimal: 199 of 200 must not read as 100%.
+        ids = " | ".join(f"{100 * row[f'{m}_id_rate']:.1f}%" for m in METHODS)
         lines.append(
             f"| {sigma} | {dur} | {errs} | {ids} | {row['pointd_time_ms']:.2f} "
             f"| {row['thesis_time_ms']:.1f} | {row['speedup_median']:.0f}x |"
@@ -201,7 +202,7 @@ def verdicts(results: dict) -> list[str]:
     for dur, target in ((2.0, 0.9), (5.0, 1.0)):
         key = f"0.005@{dur:g}"
         if key in cells:
-            rates = ", ".join(f"{m} {100 * cells[key][f'{m}_id_rate']:.0f}%" for m in METHODS)
+            rates = ", ".join(f"{m} {100 * cells[key][f'{m}_id_rate']:.1f}%" for m in METHODS)
             best = max(cells[key][f"{m}_id_rate"] for m in METHODS if m != "thesis")
             ok = "ok" if best >= target else "MISSED"
             out.append(
@@ -244,8 +245,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"  T={dur:>4g}s sigma={sigma:<5g} err med pointd {c['pointd_median_m']:.3f} "
                 f"thesis {c['thesis_median_m']:.3f} +lag {c['pointd+lag_median_m']:.3f} "
                 f"+noise {c['pointd+noise_median_m']:.3f} m | "
-                f"id {100 * c['pointd_id_rate']:.0f}/{100 * c['thesis_id_rate']:.0f}/"
-                f"{100 * c['pointd+lag_id_rate']:.0f}/{100 * c['pointd+noise_id_rate']:.0f}% | "
+                f"id {100 * c['pointd_id_rate']:.1f}/{100 * c['thesis_id_rate']:.1f}/"
+                f"{100 * c['pointd+lag_id_rate']:.1f}/{100 * c['pointd+noise_id_rate']:.1f}% | "
                 f"{c['pointd_time_ms']:.2f} / "
                 f"{c['thesis_time_ms']:.1f} ms  [{time.monotonic() - t_start:.0f} s]",
                 flush=True,
