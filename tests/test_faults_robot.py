@@ -25,11 +25,11 @@ from pointd.daemon import Supervisor
 from pointd.engine import SafetyConfig
 from pointd.sdnotify import Notifier
 from pointd.types import FlightState, LinkState, LinkStatus
+from tests.peers import wait_until
 from tests.peers.mavlink_vehicle import MavlinkVehicle
 from tests.test_daemon import FakeImu
 from tests.test_interaction import FRAME, World, engaged_world
 from tests.test_mavlink import FAST
-from tests.test_mavlink import wait_for as _until
 
 AIM = (2.5, 0.5, 1.2)
 
@@ -231,12 +231,12 @@ class Flight:
 
     async def __aenter__(self) -> Flight:
         self.task = asyncio.create_task(self.sup.run(self.stop))
-        await _until(lambda: self.snapshot()["robots"]["m1"]["link"] is not None, 3, "link")
-        await _until(lambda: self.snapshot()["robots"]["m1"]["pose"] is not None, 3, "pose")
+        await wait_until(lambda: self.snapshot()["robots"]["m1"]["link"] is not None, 3, "link")
+        await wait_until(lambda: self.snapshot()["robots"]["m1"]["pose"] is not None, 3, "pose")
         self.sup.command("takeoff", {"robot": "m1"})
-        await _until(lambda: self.state() == "autonomous", 6, "airborne")
+        await wait_until(lambda: self.state() == "autonomous", 6, "airborne")
         self.sup.command("engage", {"user": "alice", "robot": "m1"})
-        await _until(lambda: self.state() == "following", 2, "following")
+        await wait_until(lambda: self.state() == "following", 2, "following")
         return self
 
     async def __aexit__(self, *exc: object) -> None:
@@ -261,32 +261,32 @@ async def test_peer_silence_is_reported_streaming_stops_and_hover_resumes():
         await asyncio.sleep(0.3)
         takeoffs = f.takeoffs()
         f.vehicle.go_silent(True)
-        await _until(lambda: f.state() == "lost", 3, "lost")
+        await wait_until(lambda: f.state() == "lost", 3, "lost")
         lost_at = f.sup.clock()
         assert "robot_lost" in f.obs.kinds() and "released" in f.obs.kinds()
         await asyncio.sleep(0.6)
         assert _setpoints_after(f.obs, lost_at + 0.05) == []  # nothing for a dead link
         f.vehicle.go_silent(False)
-        await _until(lambda: f.state() == "autonomous", 6, "link back")
+        await wait_until(lambda: f.state() == "autonomous", 6, "link back")
         assert any(e.kind == "link_restored" and e.data["policy"] == "hover" for e in f.obs.events)
         await asyncio.sleep(0.8)
         assert not [e for e in f.obs.events if e.kind == "action_failed"]
         assert f.takeoffs() == takeoffs  # taken back at its altitude, no takeoff climb
         assert f.vehicle.armed and -f.vehicle.position[2] > 0.7 and f.vehicle.mode == "GUIDED"
         f.sup.command("engage", {"user": "alice", "robot": "m1"})  # control only on re-engage
-        await _until(lambda: f.state() == "following", 2, "re-engaged")
+        await wait_until(lambda: f.state() == "following", 2, "re-engaged")
 
 
 @pytest.mark.timeout(40)
 async def test_vehicle_failsafe_takes_over_and_the_daemon_leaves_it_landed():
     async with Flight(MavlinkVehicle("ardupilot", gcs_timeout=1.5).start()) as f:
         f.vehicle.go_silent(True)
-        await _until(lambda: f.state() == "lost", 3, "lost")
-        await _until(lambda: f.vehicle.failsafe == "gcs loss", 3, "vehicle failsafe")
-        await _until(lambda: -f.vehicle.position[2] < 0.05, 6, "vehicle landed itself")
+        await wait_until(lambda: f.state() == "lost", 3, "lost")
+        await wait_until(lambda: f.vehicle.failsafe == "gcs loss", 3, "vehicle failsafe")
+        await wait_until(lambda: -f.vehicle.position[2] < 0.05, 6, "vehicle landed itself")
         mark = f.sup.clock()
         f.vehicle.go_silent(False)
-        await _until(lambda: f.state() in ("landed", "landing"), 6, "link back")
+        await wait_until(lambda: f.state() in ("landed", "landing"), 6, "link back")
         await asyncio.sleep(0.5)
         sent = [a for ta, a in f.obs.acts if ta > mark and isinstance(a, Hover | Takeoff)]
         assert sent == []  # neither hover nor takeoff for a vehicle its failsafe put down
@@ -296,10 +296,10 @@ async def test_vehicle_failsafe_takes_over_and_the_daemon_leaves_it_landed():
 async def test_land_policy_lands_when_the_link_returns():
     async with Flight(MavlinkVehicle("ardupilot", gcs_timeout=10.0).start(), "land") as f:
         f.vehicle.go_silent(True)
-        await _until(lambda: f.state() == "lost", 3, "lost")
+        await wait_until(lambda: f.state() == "lost", 3, "lost")
         f.vehicle.go_silent(False)
-        await _until(lambda: f.state() in ("landing", "landed"), 6, "policy")
-        await _until(lambda: -f.vehicle.position[2] < 0.05, 8, "landed")
+        await wait_until(lambda: f.state() in ("landing", "landed"), 6, "policy")
+        await wait_until(lambda: -f.vehicle.position[2] < 0.05, 8, "landed")
         assert f.vehicle.mode == "LAND"
 
 
@@ -320,7 +320,7 @@ async def test_packet_loss_is_reported_and_the_robot_keeps_following():
             for s in reported
         ), reported
         assert rate > 15.0  # most of the 50 Hz stream still arrives
-        await _until(lambda: f.state() in ("following", "autonomous"), 8, "recovered")
+        await wait_until(lambda: f.state() in ("following", "autonomous"), 8, "recovered")
         assert vehicle.armed and -vehicle.position[2] > 0.7
 
 
@@ -346,8 +346,8 @@ async def test_peer_restart_is_survived_in_hover():
         await asyncio.sleep(0.3)
         assert f.takeoffs() == 1
         f.vehicle = await _restarted(f.vehicle)
-        await _until(lambda: "robot_lost" in f.obs.kinds(), 4, "lost")
-        await _until(lambda: f.state() == "autonomous", 8, "link back")
+        await wait_until(lambda: "robot_lost" in f.obs.kinds(), 4, "lost")
+        await wait_until(lambda: f.state() == "autonomous", 8, "link back")
         await asyncio.sleep(0.5)
         assert f.takeoffs() == 0  # the restarted peer never saw a takeoff
         assert f.vehicle.armed and -f.vehicle.position[2] > 0.7 and f.vehicle.mode == "GUIDED"

@@ -27,6 +27,7 @@ from drivers.mavlink import (
 )
 from pointd.devices import DeviceError, DeviceTimeout, Robot
 from pointd.types import FlightState, Led, LedMode, LinkState, Setpoint
+from tests.peers import wait_until
 from tests.peers.mavlink_vehicle import MavlinkVehicle
 
 FAST = {
@@ -70,14 +71,6 @@ class Recorder:
         return [s.state for s in self.links]
 
 
-async def wait_for(cond, timeout: float = 3.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        await asyncio.sleep(0.01)
-
-
 class Flight:
     """A started vehicle, a driver running against it, and the recorder."""
 
@@ -94,7 +87,7 @@ async def start(autopilot: str = "ardupilot", cfg_autopilot: str = "auto", **veh
     sink = Recorder()
     task = asyncio.create_task(robot.run(sink))
     flight = Flight(vehicle, robot, sink, task)
-    await wait_for(
+    await wait_until(
         lambda: robot.link_state == LinkState.CONNECTED and robot.pose is not None, 3.0, "connect"
     )
     return flight
@@ -106,8 +99,8 @@ async def running(uri: str, vehicle: MavlinkVehicle):
     robot = create_robot({"name": "m", "kind": "mavlink", "uri": uri, **FAST})
     task = asyncio.create_task(robot.run(Recorder()))
     try:
-        await wait_for(lambda: robot.link_state == LinkState.CONNECTED, 3.0, "connect")
-        await wait_for(lambda: robot.pose is not None, 2.0, "first pose")
+        await wait_until(lambda: robot.link_state == LinkState.CONNECTED, 3.0, "connect")
+        await wait_until(lambda: robot.pose is not None, 2.0, "first pose")
         yield robot
     finally:
         task.cancel()
@@ -268,7 +261,7 @@ async def test_takeoff_follow_jump_led_land(autopilot, caplog):
         assert sum("no LED" in rec.message for rec in caplog.records) == 1
         await r.land()
         assert not v.armed and vehicle_enu(v)[2] == 0.0
-        await wait_for(lambda: r.flight_state == FlightState.LANDED, 1.0, "landed state")
+        await wait_until(lambda: r.flight_state == FlightState.LANDED, 1.0, "landed state")
         assert FlightState.FLYING in f.sink.states and FlightState.LANDING in f.sink.states
     finally:
         await stop(f)
@@ -325,22 +318,24 @@ async def test_link_loss_is_a_state_then_failsafe_and_reconnect(autopilot, fails
         r.send_setpoint(Setpoint(0.0, (0.5, 0.0, 1.0)))
         await asyncio.sleep(0.3)
         v.go_silent()
-        await wait_for(lambda: LinkState.STALE in f.sink.link_states(), 1.0, "stale")
-        await wait_for(lambda: r.link_state == LinkState.DISCONNECTED, 2.0, "disconnected")
+        await wait_until(lambda: LinkState.STALE in f.sink.link_states(), 1.0, "stale")
+        await wait_until(lambda: r.link_state == LinkState.DISCONNECTED, 2.0, "disconnected")
         sent = r.stats["setpoints_sent"]
-        await wait_for(lambda: v.failsafe == "gcs loss", 2.0, "vehicle GCS failsafe")
+        await wait_until(lambda: v.failsafe == "gcs loss", 2.0, "vehicle GCS failsafe")
         assert r.stats["setpoints_sent"] == sent  # nothing streamed to a dead link
         assert v.mode in failsafe_modes
         with pytest.raises(DeviceError, match="not connected"):
             await r.land()
         v.go_silent(False)
-        await wait_for(lambda: r.link_state == LinkState.CONNECTED, 3.0, "reconnected")
+        await wait_until(lambda: r.link_state == LinkState.CONNECTED, 3.0, "reconnected")
         assert r.stats["reconnects"] >= 1
-        await wait_for(
+        await wait_until(
             lambda: r.flight_state in (FlightState.LANDING, FlightState.LANDED), 2.0, "landing seen"
         )
         assert r.mode in failsafe_modes
-        await wait_for(lambda: r.flight_state == FlightState.LANDED, 3.0, "landed by the failsafe")
+        await wait_until(
+            lambda: r.flight_state == FlightState.LANDED, 3.0, "landed by the failsafe"
+        )
         r.send_setpoint(Setpoint(0.0, (3.0, 3.0, 2.0)))  # old control is gone after the loss
         assert r.stats["setpoints_ignored"] >= 1
     finally:
@@ -369,7 +364,7 @@ async def test_emergency_stop_force_disarms_in_the_air():
         assert not f.vehicle.armed
         assert f.robot.flight_state == FlightState.EMERGENCY
         assert FlightState.EMERGENCY in f.sink.states
-        await wait_for(lambda: vehicle_enu(f.vehicle)[2] == 0.0, 1.0, "vehicle down")
+        await wait_until(lambda: vehicle_enu(f.vehicle)[2] == 0.0, 1.0, "vehicle down")
     finally:
         await stop(f)
 
@@ -385,17 +380,19 @@ async def test_signing_vehicle_refuses_unsigned_and_accepts_signed(tmp_path):
     sinks = [Recorder(), Recorder()]
     tasks = [asyncio.create_task(unsigned.run(sinks[0]))]
     try:
-        await wait_for(lambda: unsigned.link_state == LinkState.CONNECTED, 3.0, "unsigned connect")
+        await wait_until(
+            lambda: unsigned.link_state == LinkState.CONNECTED, 3.0, "unsigned connect"
+        )
         with pytest.raises(DeviceTimeout, match="MAV_CMD_DO_SET_MODE"):
             await unsigned.set_mode("GUIDED")
         assert v.rejected_unsigned >= 3 and v.mode == "STABILIZE"
         tasks[0].cancel()
         tasks.append(asyncio.create_task(signed.run(sinks[1])))
-        await wait_for(lambda: signed.link_state == LinkState.CONNECTED, 3.0, "signed connect")
+        await wait_until(lambda: signed.link_state == LinkState.CONNECTED, 3.0, "signed connect")
         rejected = v.rejected_unsigned
         await signed.set_mode("GUIDED")
         assert v.mode == "GUIDED"
-        await wait_for(lambda: signed.pose is not None, 2.0, "signed pose")
+        await wait_until(lambda: signed.pose is not None, 2.0, "signed pose")
         assert v.rejected_unsigned == rejected
         assert signed.stats["bad_signature"] == 0
     finally:
@@ -413,7 +410,7 @@ async def test_no_vehicle_reports_disconnected_and_retries():
     sink = Recorder()
     task = asyncio.create_task(robot.run(sink))
     try:
-        await wait_for(
+        await wait_until(
             lambda: sink.link_states().count(LinkState.DISCONNECTED) >= 2, 3.0, "retries"
         )
         lost = [s for s in sink.links if s.state == LinkState.DISCONNECTED]
@@ -444,16 +441,16 @@ async def test_short_link_loss_vehicle_holds_and_takeoff_takes_control_back():
     try:
         await r.takeoff(1.0)
         v.go_silent()
-        await wait_for(lambda: r.link_state == LinkState.DISCONNECTED, 2.5, "disconnected")
+        await wait_until(lambda: r.link_state == LinkState.DISCONNECTED, 2.5, "disconnected")
         v.go_silent(False)
-        await wait_for(lambda: r.link_state == LinkState.CONNECTED, 3.0, "reconnected")
-        await wait_for(lambda: r.flight_state == FlightState.FLYING, 1.0, "flying seen")
+        await wait_until(lambda: r.link_state == LinkState.CONNECTED, 3.0, "reconnected")
+        await wait_until(lambda: r.flight_state == FlightState.FLYING, 1.0, "flying seen")
         assert v.mode == "GUIDED" and not v.failsafe  # the vehicle held its last target
         r.send_setpoint(Setpoint(0.0, (1.0, 1.0, 1.0)))
         assert r.stats["setpoints_ignored"] == 1  # not in control until asked
         await r.takeoff(1.0)
         r.send_setpoint(Setpoint(0.0, (1.0, 1.0, 1.0)))
-        await wait_for(
+        await wait_until(
             lambda: math.dist(vehicle_enu(v), (1.0, 1.0, 1.0)) < 0.05, 2.0, "moved to target"
         )
     finally:
