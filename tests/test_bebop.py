@@ -15,7 +15,7 @@ from drivers import bebop
 from drivers.bebop import BebopConfig, ControlParams, Odometry, position_control
 from pointd.devices import DeviceError, DeviceTimeout, Robot
 from pointd.types import FlightState, Led, LinkState, Pose, Setpoint
-from tests.peers import wait_until
+from tests.peers import RobotRecorder, wait_until
 from tests.peers.bebop_peer import FakeBebop, VehicleModel
 
 P = ControlParams()
@@ -142,23 +142,6 @@ def test_config_validation():
 # --- against the fake Bebop -----------------------------------------------------------------------
 
 
-class Sink:
-    def __init__(self):
-        self.poses, self.links, self.states, self.batteries = [], [], [], []
-
-    def on_pose(self, pose):
-        self.poses.append((time.monotonic(), pose))
-
-    def on_flight_state(self, state):
-        self.states.append(state)
-
-    def on_link(self, status):
-        self.links.append(status)
-
-    def on_battery(self, battery):
-        self.batteries.append(battery)
-
-
 @contextlib.asynccontextmanager
 async def flying_rig(pose_source=None, **peer_kw):
     peer = FakeBebop(**peer_kw)
@@ -180,7 +163,7 @@ async def flying_rig(pose_source=None, **peer_kw):
             "reconnect_max_s": 0.5,
         },
     )
-    sink = Sink()
+    sink = RobotRecorder()
     task = asyncio.create_task(robot.run(sink))
     try:
         await wait_until(
@@ -368,9 +351,7 @@ async def test_external_pose_source_drives_the_controller():
             robot.send_setpoint(Setpoint(time.monotonic(), (0.0, 0.0, 1.0)))
             await asyncio.sleep(0.05)
         assert peer.vehicle.position[0] == pytest.approx(-1.0, abs=0.12)
-        assert sink.poses[-1][1].position[0] == pytest.approx(
-            peer.vehicle.position[0] + 1.0, abs=0.2
-        )
+        assert sink.poses[-1].position[0] == pytest.approx(peer.vehicle.position[0] + 1.0, abs=0.2)
 
 
 @settings(deadline=None)

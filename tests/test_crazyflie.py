@@ -25,7 +25,7 @@ from drivers.crazyflie import (
 )
 from pointd.devices import DeviceError, DeviceTimeout, Robot
 from pointd.types import FlightState, Led, LedMode, LinkState, Setpoint
-from tests.peers import wait_until
+from tests.peers import RobotRecorder, wait_until
 from tests.peers.crazyflie_peer import FakeCrazyflie
 
 REPO = Path(__file__).resolve().parents[1]
@@ -39,36 +39,11 @@ FAST = {
 }
 
 
-class Sink:
-    """Records everything the driver delivers, with arrival times."""
-
-    def __init__(self) -> None:
-        self.poses: list = []
-        self.links: list = []
-        self.flight: list = []
-        self.battery: list = []
-
-    def on_pose(self, pose) -> None:
-        self.poses.append((time.monotonic(), pose))
-
-    def on_link(self, status) -> None:
-        self.links.append((time.monotonic(), status))
-
-    def on_flight_state(self, state) -> None:
-        self.flight.append(state)
-
-    def on_battery(self, battery) -> None:
-        self.battery.append(battery)
-
-    def states(self) -> list[LinkState]:
-        return [s.state for _, s in self.links]
-
-
 @contextlib.asynccontextmanager
 async def flying_setup(peer: FakeCrazyflie, **opts):
     cfg = {"name": "cf1", "kind": "crazyflie", "uri": peer.uri, **FAST, **opts}
     robot = create_robot(cfg)
-    sink = Sink()
+    sink = RobotRecorder()
     task = asyncio.create_task(robot.run(sink))
     try:
         await wait_until(lambda: robot.link_state is LinkState.CONNECTED, 5.0, "connect")
@@ -111,20 +86,20 @@ async def test_connect_pose_rate_battery_link(peer):
         await asyncio.sleep(1.0)
         rate = len(sink.poses) - n0
         assert 40 <= rate <= 55, rate  # 50 Hz log block
-        ages = [(t - p.t) for t, p in sink.poses[-40:]]
+        ages = [rx - p.t for p, rx in zip(sink.poses[-40:], sink.pose_rx[-40:], strict=True)]
         assert max(ages) < 0.1
-        assert sink.battery and 0.7 < sink.battery[-1].fraction < 0.85
-        assert sink.battery[-1].volts == pytest.approx(3.95, abs=0.01)
+        assert sink.batteries and 0.7 < sink.batteries[-1].fraction < 0.85
+        assert sink.batteries[-1].volts == pytest.approx(3.95, abs=0.01)
         await wait_until(
-            lambda: None not in (sink.links[-1][1].latency_ms, sink.links[-1][1].quality),
+            lambda: None not in (sink.links[-1].latency_ms, sink.links[-1].quality),
             2.5,
             "latency and quality report",
         )
-        status = sink.links[-1][1]
+        status = sink.links[-1]
         assert status.state is LinkState.CONNECTED
         assert 0 < status.latency_ms < 50
         assert status.quality is not None and status.quality > 0.8
-        assert sink.states()[:2] == [LinkState.CONNECTING, LinkState.CONNECTED]
+        assert sink.link_states()[:2] == [LinkState.CONNECTING, LinkState.CONNECTED]
         assert robot.stats["malformed_frames"] == 0
 
 
@@ -144,7 +119,7 @@ async def test_flight_follow_jump_led_land(peer):
         await robot.takeoff(0.6)
         assert robot.flight_state is FlightState.FLYING
         assert peer.snapshot()["pos"][2] == pytest.approx(0.6, abs=0.06)
-        assert FlightState.TAKING_OFF in sink.flight
+        assert FlightState.TAKING_OFF in sink.states
 
         errors: list[float] = []
         peer.setpoint_times.clear()
@@ -256,7 +231,7 @@ async def test_link_loss_midflight_then_reconnect_and_locked_refusal(peer):
         peer.silent = False
         await wait_until(lambda: robot.link_state is LinkState.CONNECTED, 4.0, "reconnect")
         assert robot.stats["connects"] == 2 and robot.stats["link_losses"] == 1
-        states = sink.states()
+        states = sink.link_states()
         assert states.index(LinkState.STALE) < states.index(LinkState.DISCONNECTED)
         await wait_until(lambda: robot.flight_state is FlightState.EMERGENCY, 2.0, "locked state")
         with pytest.raises(DeviceError, match="locked"):
@@ -312,7 +287,7 @@ async def test_malformed_frames_dropped_and_counted(peer):
         assert robot.stats["malformed_frames"] == expected
         assert len(robot.malformed_reasons) == expected  # each fault recognised for what it is
         assert "non-finite pose" in robot.malformed_reasons
-        assert all(math.isfinite(p.position[0]) for _, p in sink.poses)
+        assert all(math.isfinite(p.position[0]) for p in sink.poses)
         assert len(sink.poses) > n_pose + 10  # the stream goes on
         assert robot.link_state is LinkState.CONNECTED
 

@@ -34,8 +34,9 @@ from pointd.pointing import BodyModel
 from pointd.sim.person import true_arm_quaternion
 from pointd.sim.scenarios import identify
 from pointd.types import ButtonEvent, FlightState, Pose, Sample
+from tests.peers import RobotRecorder
 from tests.test_fuzz_config import CONFIG_DIR
-from tests.test_fuzz_radio import SIGNING_KEY, Sink, _mavlink_setup, _signer, _vehicle
+from tests.test_fuzz_radio import SIGNING_KEY, _mavlink_setup, _signer, _vehicle
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -113,7 +114,7 @@ def test_bebop_nan_speed_does_not_poison_odometry():
     """SpeedChanged with a NaN component is integrated: the odometry position is NaN
     from then on, for every later pose (until a reconnect)."""
     driver = BebopDriver(BebopConfig.from_table({"name": "b", "kind": "bebop", "uri": "127.0.0.1"}))
-    sink = Sink()
+    sink = RobotRecorder()
     driver._sink = sink
     speed = "PilotingState.SpeedChanged"
     driver._on_command(
@@ -181,7 +182,7 @@ def test_mavlink_signed_link_survives_a_corrupted_signature(tmp_path):
         {"name": "m", "kind": "mavlink", "uri": "udpout:127.0.0.1:9"}
         | {"signing_key_file": str(key_file)}
     )
-    robot, sink = MavlinkRobot(opts, clock=lambda: 100.0), Sink()
+    robot, sink = MavlinkRobot(opts, clock=lambda: 100.0), RobotRecorder()
     robot._sink = sink
     robot._update_signing_time()
     vehicle = _signer(SIGNING_KEY)

@@ -38,39 +38,14 @@ from drivers import arsdk
 from drivers.bebop import BebopConfig, BebopDriver
 from drivers.crazyflie import PORT_LOG, PORT_SUPERVISOR, CrazyflieRobot, classify_packet
 from drivers.mavlink import MavlinkOptions, MavlinkRobot, mav2
-from pointd.types import Battery, FlightState, LinkStatus, Pose
+from pointd.types import FlightState
+from tests.peers import RobotRecorder
 
 N_INPUTS = 10_000
 N_EXAMPLES = 1_000
 PROBE_EVERY = 50
 
 pytestmark = pytest.mark.timeout(60)
-
-
-class Sink:
-    """A RobotSink that records what a driver delivers."""
-
-    def __init__(self) -> None:
-        self.poses: list[Pose] = []
-        self.states: list[FlightState] = []
-        self.links: list[LinkStatus] = []
-        self.batteries: list[Battery] = []
-
-    def on_pose(self, pose: Pose) -> None:
-        self.poses.append(pose)
-
-    def on_flight_state(self, state: FlightState) -> None:
-        self.states.append(state)
-
-    def on_link(self, status: LinkStatus) -> None:
-        self.links.append(status)
-
-    def on_battery(self, battery: Battery) -> None:
-        self.batteries.append(battery)
-
-    def nonfinite_poses(self) -> int:
-        """Poses whose position or yaw is NaN or infinite."""
-        return sum(not all(math.isfinite(v) for v in (*p.position, p.yaw, p.t)) for p in self.poses)
 
 
 class ErrorCounter(logging.Handler):
@@ -114,9 +89,9 @@ POSE_BLOCK, BATTERY_BLOCK = 1, 2
 POSE_FMT, BATTERY_FMT = "<ffffH", "<fb"  # stateEstimate x, y, z, yaw + supervisor.info; vbat, state
 
 
-def _crtp_setup() -> tuple[CrazyflieRobot, Log, Sink]:
+def _crtp_setup() -> tuple[CrazyflieRobot, Log, RobotRecorder]:
     robot = CrazyflieRobot("cf", "radio://0/80/2M/E7E7E7E7E7")
-    sink = Sink()
+    sink = RobotRecorder()
     robot._loop = _ImmediateLoop()  # type: ignore[assignment]
     robot._sink = sink
     robot._connected = True
@@ -252,12 +227,12 @@ def _mav_messages(rng: random.Random, f: Callable[[], float]) -> list[Any]:
     ]
 
 
-def _mavlink_setup() -> tuple[MavlinkRobot, Sink]:
+def _mavlink_setup() -> tuple[MavlinkRobot, RobotRecorder]:
     opts = MavlinkOptions.from_config(
         {"name": "mav", "kind": "mavlink", "uri": "udpout:127.0.0.1:9"}
     )
     robot = MavlinkRobot(opts, clock=lambda: 100.0)
-    sink = Sink()
+    sink = RobotRecorder()
     robot._sink = sink
     return robot, sink
 
@@ -339,7 +314,7 @@ def fuzz_mavlink_signed(n: int, seed: int) -> dict:
             {"name": "mav", "kind": "mavlink", "uri": "udpout:127.0.0.1:9"}
             | {"signing_key_file": str(key_file)}
         )
-        robot, sink = MavlinkRobot(opts, clock=lambda: 100.0), Sink()  # reads the key
+        robot, sink = MavlinkRobot(opts, clock=lambda: 100.0), RobotRecorder()  # reads the key
     robot._sink = sink
     robot._update_signing_time()  # both ends on the real signing clock (10 us since 2015)
     # the forger signs on its own link id: on the vehicle's it would lock the vehicle out
@@ -431,11 +406,11 @@ def _arsdk_datagram(rng: random.Random, payloads: list[bytes]) -> bytes:
     return b"".join(frames)
 
 
-def _bebop_setup() -> tuple[arsdk.ArsdkLink, BebopDriver, Sink, list[arsdk.Command]]:
+def _bebop_setup() -> tuple[arsdk.ArsdkLink, BebopDriver, RobotRecorder, list[arsdk.Command]]:
     driver = BebopDriver(
         BebopConfig.from_table({"name": "bebop", "kind": "bebop", "uri": "127.0.0.1"})
     )
-    sink = Sink()
+    sink = RobotRecorder()
     driver._sink = sink
     got: list[arsdk.Command] = []
 

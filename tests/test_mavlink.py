@@ -27,7 +27,7 @@ from drivers.mavlink import (
 )
 from pointd.devices import DeviceError, DeviceTimeout, Robot
 from pointd.types import FlightState, Led, LedMode, LinkState, Setpoint
-from tests.peers import wait_until
+from tests.peers import RobotRecorder, wait_until
 from tests.peers.mavlink_vehicle import MavlinkVehicle
 
 FAST = {
@@ -44,38 +44,11 @@ FAST = {
 }
 
 
-class Recorder:
-    """A RobotSink that keeps everything, with receive times."""
-
-    def __init__(self) -> None:
-        self.poses: list = []
-        self.pose_rx: list[float] = []
-        self.states: list[FlightState] = []
-        self.links: list = []
-        self.batteries: list = []
-
-    def on_pose(self, pose) -> None:
-        self.poses.append(pose)
-        self.pose_rx.append(time.monotonic())
-
-    def on_flight_state(self, state) -> None:
-        self.states.append(state)
-
-    def on_link(self, status) -> None:
-        self.links.append(status)
-
-    def on_battery(self, battery) -> None:
-        self.batteries.append(battery)
-
-    def link_states(self) -> list[LinkState]:
-        return [s.state for s in self.links]
-
-
 class Flight:
     """A started vehicle, a driver running against it, and the recorder."""
 
     def __init__(
-        self, vehicle: MavlinkVehicle, robot: MavlinkRobot, sink: Recorder, task: asyncio.Task
+        self, vehicle: MavlinkVehicle, robot: MavlinkRobot, sink: RobotRecorder, task: asyncio.Task
     ) -> None:
         self.vehicle, self.robot, self.sink, self.task = vehicle, robot, sink, task
 
@@ -84,7 +57,7 @@ async def start(autopilot: str = "ardupilot", cfg_autopilot: str = "auto", **veh
     vehicle = MavlinkVehicle(autopilot, **vehicle_kw).start()
     cfg = {"name": "m1", "kind": "mavlink", "uri": vehicle.uri, "autopilot": cfg_autopilot, **FAST}
     robot = create_robot(cfg)
-    sink = Recorder()
+    sink = RobotRecorder()
     task = asyncio.create_task(robot.run(sink))
     flight = Flight(vehicle, robot, sink, task)
     await wait_until(
@@ -97,7 +70,7 @@ async def start(autopilot: str = "ardupilot", cfg_autopilot: str = "auto", **veh
 async def running(uri: str, vehicle: MavlinkVehicle):
     """A connected driver on `uri` for the block; stops it and the vehicle after."""
     robot = create_robot({"name": "m", "kind": "mavlink", "uri": uri, **FAST})
-    task = asyncio.create_task(robot.run(Recorder()))
+    task = asyncio.create_task(robot.run(RobotRecorder()))
     try:
         await wait_until(lambda: robot.link_state == LinkState.CONNECTED, 3.0, "connect")
         await wait_until(lambda: robot.pose is not None, 2.0, "first pose")
@@ -377,7 +350,7 @@ async def test_signing_vehicle_refuses_unsigned_and_accepts_signed(tmp_path):
     base = {"kind": "mavlink", "uri": v.uri, **FAST}
     unsigned = create_robot({**base, "name": "unsigned"})
     signed = create_robot({**base, "name": "signed", "signing_key_file": str(key_file)})
-    sinks = [Recorder(), Recorder()]
+    sinks = [RobotRecorder(), RobotRecorder()]
     tasks = [asyncio.create_task(unsigned.run(sinks[0]))]
     try:
         await wait_until(
@@ -407,7 +380,7 @@ async def test_no_vehicle_reports_disconnected_and_retries():
     robot = create_robot(
         {"name": "m", "kind": "mavlink", "uri": v.uri, **FAST, "connect_timeout": 0.3}
     )
-    sink = Recorder()
+    sink = RobotRecorder()
     task = asyncio.create_task(robot.run(sink))
     try:
         await wait_until(

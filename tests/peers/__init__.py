@@ -6,7 +6,11 @@ Drivers never import these; tests and benchmarks do.
 from __future__ import annotations
 
 import asyncio
+import math
+import time
 from collections.abc import Callable
+
+from pointd.types import Battery, FlightState, LinkState, LinkStatus, Pose
 
 
 async def wait_until(
@@ -18,3 +22,36 @@ async def wait_until(
         if asyncio.get_running_loop().time() > deadline:
             raise AssertionError(f"timed out after {timeout} s waiting for {what}")
         await asyncio.sleep(0.01)
+
+
+class RobotRecorder:
+    """A RobotSink that keeps everything a driver delivers, in order, and each pose's arrival
+    time (time.monotonic) for rate and age checks."""
+
+    def __init__(self) -> None:
+        self.poses: list[Pose] = []
+        self.pose_rx: list[float] = []
+        self.states: list[FlightState] = []
+        self.links: list[LinkStatus] = []
+        self.batteries: list[Battery] = []
+
+    def on_pose(self, pose: Pose) -> None:
+        self.poses.append(pose)
+        self.pose_rx.append(time.monotonic())
+
+    def on_flight_state(self, state: FlightState) -> None:
+        self.states.append(state)
+
+    def on_link(self, status: LinkStatus) -> None:
+        self.links.append(status)
+
+    def on_battery(self, battery: Battery) -> None:
+        self.batteries.append(battery)
+
+    def link_states(self) -> list[LinkState]:
+        """The link states delivered, in order."""
+        return [s.state for s in self.links]
+
+    def nonfinite_poses(self) -> int:
+        """Poses whose position, yaw or time is NaN or infinite."""
+        return sum(not all(math.isfinite(v) for v in (*p.position, p.yaw, p.t)) for p in self.poses)
