@@ -10,6 +10,9 @@ heading drifts; rays come from the thesis model (shoulder offset 0) through
 10 m of the operator and whose yaw is anywhere in (-pi, pi]; robot positions are interpolated to
 the 50 Hz ray times, as the online localizer does.
 
+Also the same operator and odometry on the daemon's own localization patterns (PatternCase):
+there pointd chooses what the robots fly, and identification is measured on that.
+
 Also here: the thesis's solver (scipy BFGS, default options, numeric gradient, zero guess, on
 the mean-angle objective) and the head-position error metric of 4.4.4.
 """
@@ -18,12 +21,14 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import minimize
 
+from pointd.interaction import pattern_offset, session_patterns
 from pointd.localization import mean_angle
 from pointd.pointing import BodyModel, PointingModel
 from pointd.sim.person import true_arm_quaternion
@@ -130,13 +135,19 @@ class Rays:
     phase0: float
 
 
-def make_rays(rng: np.random.Generator, session: Session, duration: float) -> Rays:
-    """Operator follows a random segment of the session's trajectory for `duration` seconds."""
-    n = max(int(round(duration * RAY_HZ)), 3)
-    t = np.arange(n) / RAY_HZ
-    phase0 = float(rng.uniform())
+def follow(
+    rng: np.random.Generator,
+    target: Callable[[NDArray[np.float64]], NDArray[np.float64]],
+    t: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Rays (origins, directions) of the operator following target(times) -> (N,3) in {H}.
+
+    The true arm puts the fingertip on the eye-target line from the offset shoulder, lags the
+    target, trembles and wobbles about it, and the IMU heading drifts from the calibration at
+    t[0]; the rays come from the model the system uses (the thesis model, offset 0)."""
+    n = len(t)
     lag = float(rng.uniform(LAG[0], LAG[1]))  # the arm trails the drone
-    target = trajectory(session, t - lag, phase0)
+    aim = target(t - lag)
     # Tremor (fast) and pointing wobble (slow) as small rotation vectors about the eyes.
     wobble = _ar1(rng, n, 1 / RAY_HZ, 0.05, TREMOR) + _ar1(rng, n, 1 / RAY_HZ, 0.5, WOBBLE)
     drift_rate = float(rng.uniform(-DRIFT, DRIFT))  # IMU heading drift, rad/s
@@ -144,11 +155,19 @@ def make_rays(rng: np.random.Generator, session: Session, duration: float) -> Ra
     qs = np.empty((n, 4))
     eyes = TRUE_BODY.eyes
     for i in range(n):
-        v = target[i] - eyes
+        v = aim[i] - eyes
         v = v + np.cross(wobble[i], v)
-        qs[i] = true_arm_quaternion(TRUE_BODY, eyes + v, None, drift0 + drift_rate * t[i])
+        qs[i] = true_arm_quaternion(TRUE_BODY, eyes + v, None, drift0 + drift_rate * (t[i] - t[0]))
     # The system calibrates heading once at the start: undo the initial drift only.
-    origins, dirs = MODEL.with_yaw_offset(-drift0).rays(qs)
+    return MODEL.with_yaw_offset(-drift0).rays(qs)
+
+
+def make_rays(rng: np.random.Generator, session: Session, duration: float) -> Rays:
+    """Operator follows a random segment of the session's trajectory for `duration` seconds."""
+    n = max(int(round(duration * RAY_HZ)), 3)
+    t = np.arange(n) / RAY_HZ
+    phase0 = float(rng.uniform())
+    origins, dirs = follow(rng, lambda tt: trajectory(session, tt, phase0), t)
     return Rays(session, t, origins, dirs, phase0)
 
 
@@ -177,6 +196,22 @@ def random_frame(rng: np.random.Generator) -> tuple[float, NDArray[np.float64]]:
     return yaw, t
 
 
+def odometry(
+    rng: np.random.Generator,
+    path_r: Callable[[NDArray[np.float64]], NDArray[np.float64]],
+    ray_t: NDArray[np.float64],
+    sigma: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """(vo_t, vo, points): the 4.4.3 odometry of path_r(times) -> (M,3) in {R}, at 30 Hz from
+    0.4 s before the first ray (for lags), and its positions interpolated at the ray times."""
+    t_vo = np.arange(ray_t[0] - 0.4, ray_t[-1] + 2.0 / VO_HZ, 1.0 / VO_HZ)
+    gt_r = path_r(t_vo)
+    steps = np.diff(gt_r, axis=0) + (rng.normal(0.0, sigma, (len(t_vo) - 1, 3)) if sigma else 0)
+    vo = np.vstack([gt_r[:1], gt_r[:1] + np.cumsum(steps, axis=0)])
+    points = np.column_stack([np.interp(ray_t, t_vo, vo[:, k]) for k in range(3)])
+    return t_vo, vo, points
+
+
 def make_robot(
     rng: np.random.Generator,
     session: Session,
@@ -186,12 +221,73 @@ def make_robot(
 ) -> Robot:
     """The drone's odometry for the segment: 30 Hz VO random walk, interpolated at ray times."""
     yaw, trans = random_frame(rng)
-    t_vo = np.arange(-0.4, ray_t[-1] + 2.0 / VO_HZ, 1.0 / VO_HZ)  # from before the rays: lags
-    gt_r = (trajectory(session, t_vo, phase0) - trans) @ _rz(yaw)
-    steps = np.diff(gt_r, axis=0) + (rng.normal(0.0, sigma, (len(t_vo) - 1, 3)) if sigma else 0)
-    vo = np.vstack([gt_r[:1], gt_r[:1] + np.cumsum(steps, axis=0)])
-    points = np.column_stack([np.interp(ray_t, t_vo, vo[:, k]) for k in range(3)])
+    t_vo, vo, points = odometry(
+        rng, lambda tt: (trajectory(session, tt, phase0) - trans) @ _rz(yaw), ray_t, sigma
+    )
     return Robot(points, yaw, trans, t_vo, vo)
+
+
+#: Runtime-pattern cases: the operator stands as in the sessions (1.2-4 m from the followed
+#: drone, which hovers 1.0-1.5 m up) at any bearing; windows start anywhere in the patterns'
+#: first 10 s (the engine's loc_window_s); pattern size and period are the engine's defaults.
+PATTERN_DISTANCE = (1.2, 4.0)
+PATTERN_ALTITUDE = (1.0, 1.5)
+PATTERN_WINDOW_START = 10.0
+PATTERN_RADIUS = 0.6
+PATTERN_PERIOD = 7.0
+
+
+@dataclass
+class PatternCase:
+    """One localization session as the daemon flies it: every robot flies its session pattern
+    (pointd.interaction.pattern_offset) from its hover pose, all started together at t = 0, and
+    the operator follows robot `followed` over the window `t`."""
+
+    t: NDArray[np.float64]
+    origins: NDArray[np.float64]
+    directions: NDArray[np.float64]
+    followed: int
+    frames: list[tuple[float, NDArray[np.float64]]]  # per robot: T_hr (yaw, translation)
+    starts_r: list[NDArray[np.float64]]  # per robot: hover pose in {R}
+    patterns: list[tuple[str, float]]  # per robot: (shape, vertical phase)
+
+    def path_r(self, k: int, t: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Robot k's true positions in its own frame at times t (hovering before t = 0)."""
+        shape, phase = self.patterns[k]
+        off = [
+            pattern_offset(shape, max(float(x), 0.0), PATTERN_RADIUS, PATTERN_PERIOD, phase)
+            for x in t
+        ]
+        return self.starts_r[k] + np.array(off)
+
+    def robot(self, rng: np.random.Generator, k: int, sigma: float) -> Robot:
+        """Robot k's odometry over the window, with VO noise sigma."""
+        yaw, trans = self.frames[k]
+        t_vo, vo, points = odometry(rng, lambda tt: self.path_r(k, tt), self.t, sigma)
+        return Robot(points, yaw, trans, t_vo, vo)
+
+
+def make_pattern_case(rng: np.random.Generator, n_robots: int, duration: float) -> PatternCase:
+    """A session of n_robots flying the daemon's patterns; the operator follows a random one."""
+    patterns = session_patterns(n_robots)
+    followed = int(rng.integers(n_robots))
+    frames, starts = [], []
+    for _ in range(n_robots):
+        yaw, trans = random_frame(rng)
+        dist = float(rng.uniform(*PATTERN_DISTANCE))
+        bearing = float(rng.uniform(-math.pi, math.pi))
+        hover_h = np.array(
+            [dist * math.cos(bearing), dist * math.sin(bearing), rng.uniform(*PATTERN_ALTITUDE)]
+        )
+        frames.append((yaw, trans))
+        starts.append((hover_h - trans) @ _rz(yaw))
+    t0 = float(rng.uniform(0.0, PATTERN_WINDOW_START))
+    t = t0 + np.arange(max(int(round(duration * RAY_HZ)), 3)) / RAY_HZ
+    case = PatternCase(t, np.empty(0), np.empty(0), followed, frames, starts, patterns)
+    yaw, trans = frames[followed]
+    origins, dirs = follow(rng, lambda tt: case.path_r(followed, tt) @ _rz(yaw).T + trans, t)
+    case.origins, case.directions = origins, dirs
+    return case
 
 
 def head_error(transform_head: NDArray[np.float64]) -> float:

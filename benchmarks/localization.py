@@ -9,6 +9,10 @@ The accuracy verdicts list the cells where a method's median or p90 is above the
 method's, and which of those are beyond sampling noise: the paired bootstrap 90% interval of
 the difference (same windows, resampled together) lies above zero.
 
+A second section measures identification where pointd chooses the paths: the same operator and
+odometry models on the localization patterns the daemon flies (pointd.interaction), two robots
+with every method and four robots with pointd; windows start anywhere in the first 10 s.
+
     python -m benchmarks.localization            # full run (~100 replicas per cell)
     python -m benchmarks.localization --quick    # a few replicas, < 1 minute
 """
@@ -31,6 +35,7 @@ from benchmarks.lfm_cases import (
     SESSIONS,
     SIGMAS,
     head_error,
+    make_pattern_case,
     make_rays,
     make_robot,
     other_session,
@@ -92,6 +97,69 @@ def run_cell(rng: np.random.Generator, duration: float, replicas: int, sigmas=SI
                 if name == "pointd":
                     r["pointd_uncertainty"].append(est.uncertainty)
     return rec
+
+
+PATTERN_DURATIONS = (1.0, 2.0, 3.0, 5.0, 10.0)
+
+
+def run_pattern_cell(
+    rng: np.random.Generator, duration: float, replicas: int, sigmas=SIGMAS
+) -> dict:
+    """Identification on the daemon's own patterns (lfm_cases.PatternCase), every sigma.
+
+    Two-robot sessions run every method, as run_cell does on the thesis's sessions; four-robot
+    sessions run pointd alone (correct when the followed robot ranks first among four)."""
+    rec = {
+        s: {f"{m}_id": [] for m in METHODS} | {"pointd_err": [], "pointd_id4": []} for s in sigmas
+    }
+    for _ in range(replicas):
+        two = make_pattern_case(rng, 2, duration)
+        four = make_pattern_case(rng, 4, duration)
+        for sigma in sigmas:
+            r = rec[sigma]
+            robots = [two.robot(rng, k, sigma) for k in range(2)]
+            for name, fn in METHODS.items():
+                ests = [fn(two, rob) for rob in robots]
+                keys = [_id_key(e) for e in ests]
+                r[f"{name}_id"].append(bool(np.argmin(keys) == two.followed))
+                if name == "pointd":
+                    rob = robots[two.followed]
+                    r["pointd_err"].append(head_error(ests[two.followed].transform(rob.head)))
+            res4 = [
+                localize(four.origins, four.directions, four.robot(rng, k, sigma).points).residual
+                for k in range(4)
+            ]
+            r["pointd_id4"].append(bool(np.argmin(res4) == four.followed))
+    return rec
+
+
+def summarize_patterns(rec: dict) -> dict:
+    """Identification rates (two and four robots) and pointd's head error on the patterns."""
+    out = {"n": len(rec["pointd_id"])}
+    for m in METHODS:
+        out[f"{m}_id_rate"] = float(np.mean(rec[f"{m}_id"]))
+    out["pointd_id4_rate"] = float(np.mean(rec["pointd_id4"]))
+    out["pointd_median_m"] = float(np.median(rec["pointd_err"]))
+    out["pointd_p90_m"] = float(np.percentile(rec["pointd_err"], 90))
+    return out
+
+
+def pattern_table(cells: dict) -> str:
+    """One row per (sigma, duration) of the patterns section."""
+    names = " | ".join(METHODS)
+    lines = [
+        f"| sigma | T [s] | id, 2 robots: {names} | id, 4 robots: pointd "
+        "| head err med / p90 [m]: pointd |",
+        "|---|---|" + "---|" * len(METHODS) + "---|---|",
+    ]
+    for key, row in cells.items():
+        sigma, dur = key.split("@")
+        ids = " | ".join(f"{100 * row[f'{m}_id_rate']:.1f}%" for m in METHODS)
+        lines.append(
+            f"| {sigma} | {dur} | {ids} | {100 * row['pointd_id4_rate']:.1f}% "
+            f"| {row['pointd_median_m']:.3f} / {row['pointd_p90_m']:.3f} |"
+        )
+    return "\n".join(lines)
 
 
 BOOTSTRAP = 2000  # resamples for the paired confidence intervals
@@ -165,7 +233,7 @@ def verdicts(results: dict) -> list[str]:
     cells = results["cells"]
     out = []
     in_range = {k: r for k, r in cells.items() if 1.0 <= float(k.split("@")[1]) <= 10.0}
-    for m in ("pointd", "pointd+lag", "pointd+noise"):
+    for m in ("pointd", "pointd+lag", "pointd+noise") if in_range else ():
         worse = [
             k
             for k, r in in_range.items()
@@ -193,22 +261,35 @@ def verdicts(results: dict) -> list[str]:
                 else "none significantly (every paired 90% CI includes 0)"
             )
         out.append(f"accuracy {m} vs thesis (1-10 s): {verdict}; {gain}")
-    not_worse = float(np.mean([r["pointd_residual_not_worse"] for r in cells.values()]))
-    out.append(f"pointd residual <= thesis residual in {100 * not_worse:.1f}% of all solves")
+    if cells:
+        not_worse = float(np.mean([r["pointd_residual_not_worse"] for r in cells.values()]))
+        out.append(f"pointd residual <= thesis residual in {100 * not_worse:.1f}% of all solves")
     three = [r for k, r in cells.items() if float(k.split("@")[1]) == 3.0]
     if three:
         sp = float(np.median([r["speedup_median"] for r in three]))
         out.append(f"speed at 150 pairs (3 s): median speedup {sp:.0f}x (target >= 30x)")
-    for dur, target in ((2.0, 0.9), (5.0, 1.0)):
-        key = f"0.005@{dur:g}"
-        if key in cells:
-            rates = ", ".join(f"{m} {100 * cells[key][f'{m}_id_rate']:.1f}%" for m in METHODS)
-            best = max(cells[key][f"{m}_id_rate"] for m in METHODS if m != "thesis")
-            ok = "ok" if best >= target else "MISSED"
+    for where, group in (
+        ("thesis sessions", cells),
+        ("daemon patterns", results.get("patterns", {})),
+    ):
+        for dur, target in ((2.0, 0.9), (5.0, 1.0)):
+            key = f"0.005@{dur:g}"
+            if key not in group:
+                continue
+            row = group[key]
+            rates = ", ".join(f"{m} {100 * row[f'{m}_id_rate']:.1f}%" for m in METHODS)
+            ok = "ok" if row["pointd_id_rate"] >= target else "MISSED"
             out.append(
-                f"identification sigma=0.005, {dur:g} s: {rates} (target {100 * target:.0f}%) {ok}"
+                f"identification, {where}, sigma=0.005, {dur:g} s: {rates} "
+                f"(target {100 * target:.0f}% for pointd) {ok}"
             )
     return out
+
+
+def _cell_order(item: tuple[str, dict]) -> tuple[float, float]:
+    """Sort key of a "sigma@duration" cell: by sigma, then duration."""
+    sigma, dur = item[0].split("@")
+    return float(sigma), float(dur)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -220,6 +301,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("results") / "localization.json")
     ap.add_argument(
         "--durations", type=float, nargs="*", default=list(DURATIONS), help="window lengths, s"
+    )
+    ap.add_argument(
+        "--pattern-durations",
+        type=float,
+        nargs="*",
+        default=list(PATTERN_DURATIONS),
+        help="window lengths of the daemon-patterns section, s (none: skip it)",
     )
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -251,24 +339,47 @@ def main(argv: list[str] | None = None) -> int:
                 f"{c['thesis_time_ms']:.1f} ms  [{time.monotonic() - t_start:.0f} s]",
                 flush=True,
             )
-    # Sort rows by sigma then duration for the table.
-    cells = dict(sorted(cells.items(), key=lambda kv: tuple(map(float, kv[0].split("@")))))
+    print(
+        f"daemon patterns: {replicas} replicas x {len(args.pattern_durations)} windows", flush=True
+    )
+    patterns: dict[str, dict] = {}
+    for dur in args.pattern_durations:
+        rec = run_pattern_cell(rng, dur, replicas)
+        for sigma in SIGMAS:
+            key = f"{sigma:g}@{dur:g}"
+            patterns[key] = c = summarize_patterns(rec[sigma])
+            raw[f"patterns/{key}"] = rec[sigma]
+            ids = "/".join(f"{100 * c[f'{m}_id_rate']:.1f}" for m in METHODS)
+            print(
+                f"  T={dur:>4g}s sigma={sigma:<5g} id 2 robots {ids}% | 4 robots pointd "
+                f"{100 * c['pointd_id4_rate']:.1f}%  [{time.monotonic() - t_start:.0f} s]",
+                flush=True,
+            )
+    # Sort rows by sigma then duration for the tables.
+    cells = dict(sorted(cells.items(), key=_cell_order))
+    patterns = dict(sorted(patterns.items(), key=_cell_order))
     results = {
         "config": {
             "replicas": replicas,
             "seed": args.seed,
             "durations_s": args.durations,
+            "pattern_durations_s": args.pattern_durations,
             "sigmas": list(SIGMAS),
             "sessions": [s.__dict__ for s in SESSIONS],
             "python": platform.python_version(),
             "elapsed_s": time.monotonic() - t_start,
         },
         "cells": cells,
+        "patterns": patterns,
     }
     results["verdicts"] = verdicts(results)
     table = markdown_table(results)
     print()
     print(table)
+    if patterns:
+        print()
+        print("Identification on the daemon's own patterns (pointd.interaction.session_patterns):")
+        print(pattern_table(patterns))
     print()
     for v in results["verdicts"]:
         print(v)

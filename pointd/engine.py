@@ -166,7 +166,10 @@ class InteractionConfig:
     loc_uncertainty_m: float = 0.3
     loc_separation: float = 1.5
     loc_window_s: float = 10.0
-    loc_min_duration_s: float = 3.0
+    # Not before 4 s: the session patterns tell robots apart from 2 s (benchmarks/localization),
+    # but on the simulated identify scenario a frame taken at 3.5 s had head errors up to
+    # 0.46 m (8 runs), one taken at 4.5 s up to 0.36 m.
+    loc_min_duration_s: float = 4.0
     loc_max_duration_s: float = 25.0
     loc_check_period_s: float = 0.5
     loc_noise_model: bool = False

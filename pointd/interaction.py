@@ -78,11 +78,21 @@ log = logging.getLogger(__name__)
 
 Frame = tuple[float, float, float, float]  # T_hr as (x, y, z, yaw): p_H = Rz(yaw) p_R + t
 
-#: Pattern shapes flown for localization, one per robot in this order, and each one's
-#: period relative to `pattern_period_s` (different rates make the shapes distinct in
-#: time as well as in space, which is what the residual test sees).
+#: Pattern shapes flown for localization: the k-th robot of a localization session flies
+#: PATTERNS[k % 4], with a period of `pattern_period_s` times its rate (different rates make
+#: the shapes distinct in time as well as in space, which is what the residual test sees).
 PATTERNS = ("circle", "triangle", "eight", "arc")
 PATTERN_RATES = {"circle": 1.0, "triangle": 0.7, "eight": 1.3, "arc": 0.85}
+
+#: The vertical signature every pattern carries on top of its shape: a sine of amplitude
+#: VERTICAL_AMPLITUDE x radius and period VERTICAL_RATE x pattern_period_s, with the robots of
+#: one session spread evenly in phase (two robots: opposite). Why: a horizontal shape seen from
+#: about its own height is edge-on, and then any other shape explains the same rays (on the
+#: thesis's sessions 2 s identification stops near 80%); vertical motion is seen the same from
+#: every bearing, and a yaw turn of the robot frame cannot flip or shift it, so opposite
+#: signatures cannot be confused. Measured by benchmarks/localization.py (patterns section).
+VERTICAL_AMPLITUDE = 0.25
+VERTICAL_RATE = 0.35
 
 
 class UserPhase(enum.StrEnum):
@@ -160,29 +170,40 @@ def _polygon(vertices: np.ndarray, s: float) -> np.ndarray:
     return vertices[i] * (1.0 - f) + vertices[(i + 1) % n] * f
 
 
-def pattern_offset(shape: str, s: float, radius: float) -> np.ndarray:
-    """Offset (m) of a closed localization pattern at phase `s` (cycles), zero at s=0.
+def pattern_offset(
+    shape: str, tau: float, radius: float, period: float, phase: float = 0.0
+) -> np.ndarray:
+    """Offset (m) of a localization pattern `tau` seconds after it started; zero at tau = 0.
 
-    Shapes are distinct so the localizer can tell robots apart by residual
-    (ch. 5.2): a circle, a triangle and a figure eight in the horizontal plane
-    with a gentle vertical wave for elevation diversity, and an arc: a small
-    circle in the vertical plane.
+    Shapes are distinct so the localizer can tell robots apart by residual (ch. 5.2): a circle,
+    a triangle and a figure eight in the horizontal plane, and an arc, a small circle in the
+    vertical plane; each loops every `period` x PATTERN_RATES[shape] seconds. On top comes the
+    vertical signature (see VERTICAL_AMPLITUDE) at `phase` radians, which repeats every
+    VERTICAL_RATE x `period` seconds.
     """
-    a = 2.0 * math.pi * s
+    if shape not in PATTERN_RATES:
+        raise ValueError(f"unknown pattern shape {shape!r} (known: {', '.join(PATTERNS)})")
+    if not (period > 0.0 and math.isfinite(period)):
+        raise ValueError(f"pattern period must be a positive number of seconds, got {period!r}")
+    a = 2.0 * math.pi * tau / (period * PATTERN_RATES[shape])
     if shape == "arc":
-        return np.array([0.0, math.sin(a), 1.0 - math.cos(a)]) * 0.6 * radius
-    if shape == "circle":
+        p = np.array([0.0, math.sin(a), 1.0 - math.cos(a)]) * 0.6 * radius
+    elif shape == "circle":
         p = np.array([math.cos(a) - 1.0, math.sin(a), 0.0]) * radius
     elif shape == "eight":
         p = np.array([math.sin(a), math.sin(a) * math.cos(a), 0.0]) * radius
-    elif shape == "triangle":
+    else:
         angles = [2.0 * math.pi * k / 3 for k in range(3)]
         verts = np.array([[math.cos(b) - 1.0, math.sin(b), 0.0] for b in angles]) * radius
-        p = _polygon(verts, s)
-    else:
-        raise ValueError(f"unknown pattern shape {shape!r} (known: {', '.join(PATTERNS)})")
-    p[2] = 0.1 * radius * math.sin(2.0 * a)
+        p = _polygon(verts, a / (2.0 * math.pi))
+    v = 2.0 * math.pi * tau / (period * VERTICAL_RATE) + phase
+    p[2] += VERTICAL_AMPLITUDE * radius * (math.sin(v) - math.sin(phase))
     return p
+
+
+def session_patterns(n: int) -> list[tuple[str, float]]:
+    """(shape, vertical phase) for the n robots of one localization session, in order."""
+    return [(PATTERNS[k % len(PATTERNS)], 2.0 * math.pi * k / n) for k in range(n)]
 
 
 # --------------------------------------------------------------------------- records
@@ -218,6 +239,7 @@ class RobotTrack:
     owner: str | None = None
     frames: dict[str, Frame] = field(default_factory=dict)
     pattern: str | None = None
+    pattern_phase: float = 0.0  # rad, of the vertical signature
     pattern_start: np.ndarray | None = None
     pattern_t0: float = 0.0
     landing_spot_h: np.ndarray | None = None
@@ -321,9 +343,8 @@ class Interaction:
         s = config.safety
         limits = SafetyLimits(s.geofence_min, s.geofence_max, s.keep_out_radius, s.max_speed)
         self.robots: dict[str, RobotTrack] = {}
-        for i, spec in enumerate(config.robots):
+        for spec in config.robots:
             track = RobotTrack(spec, limits)
-            track.pattern = PATTERNS[i % len(PATTERNS)]
             if spec.frame is not None:
                 for u in config.users:
                     track.frames[u.name] = tuple(float(v) for v in spec.frame)
@@ -469,10 +490,9 @@ class Interaction:
         u.loc_poses = {}
         u.loc_t0 = t
         u.loc_checked = t
-        for r in robots:
-            p = r.position_r()
-            if p is None:
-                continue
+        ready = [(r, p) for r in robots if (p := r.position_r()) is not None]
+        for (r, p), (shape, phase) in zip(ready, session_patterns(len(ready)), strict=True):
+            r.pattern, r.pattern_phase = shape, phase
             r.pattern_start = p.copy()
             r.pattern_t0 = t
             r.owner = u.name
@@ -796,7 +816,9 @@ class Interaction:
         assert p is not None and r.home_r is not None
         r.return_sp = p.copy()
         dist = math.hypot(p[0] - r.home_r[0], p[1] - r.home_r[1])
-        r.return_deadline = t + self.ic.land_approach_timeout_s + dist / self.config.safety.max_speed
+        r.return_deadline = (
+            t + self.ic.land_approach_timeout_s + dist / self.config.safety.max_speed
+        )
         frame_user = next(iter(r.frames), None)
         r.filter.reset(None if frame_user is None else r.position_h(frame_user), t)
         self.set_mode(fx, r, RobotMode.RETURNING, t)
@@ -1113,8 +1135,10 @@ class Interaction:
 
     def _robot_motion(self, fx: Effects, r: RobotTrack, t: float) -> None:
         if r.mode == RobotMode.LOCALIZING and r.pattern_start is not None and r.pattern:
-            s = (t - r.pattern_t0) / (self.ic.pattern_period_s * PATTERN_RATES[r.pattern])
-            p = r.pattern_start + pattern_offset(r.pattern, s, self.ic.pattern_radius)
+            ic = self.ic
+            p = r.pattern_start + pattern_offset(
+                r.pattern, t - r.pattern_t0, ic.pattern_radius, ic.pattern_period_s, r.pattern_phase
+            )
             frame_user = self._frame_user(r)
             if frame_user is not None:  # a known frame: filtered like any other setpoint
                 self._send(fx, r, frame_user, to_h(r.frames[frame_user], p), t)

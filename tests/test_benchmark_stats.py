@@ -55,8 +55,16 @@ def test_verdict_separates_noise_from_a_real_loss():
 
 def test_quick_run_writes_the_intervals(tmp_path):
     out = tmp_path / "loc.json"
-    assert bench.main(["--replicas", "4", "--durations", "1", "--out", str(out)]) == 0
+    argv = ["--replicas", "4", "--durations", "1", "--pattern-durations", "2", "--out", str(out)]
+    assert bench.main(argv) == 0
     res = json.loads(out.read_text())
+    pat = res["patterns"]["0.005@2"]
+    assert pat["n"] == 4 and all(0.0 <= pat[f"{m}_id_rate"] <= 1.0 for m in bench.METHODS)
+    assert 0.0 <= pat["pointd_id4_rate"] <= 1.0 and np.isfinite(pat["pointd_median_m"])
+    assert len(res["raw"]["patterns/0.005@2"]["pointd_id4"]) == 4
+    assert any(
+        v.startswith("identification, daemon patterns, sigma=0.005, 2 s") for v in res["verdicts"]
+    )
     cell = res["cells"]["0.005@1"]
     for m in ("pointd", "pointd+lag", "pointd+noise"):
         for stat in ("median", "p90"):

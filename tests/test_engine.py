@@ -137,6 +137,36 @@ def test_localize_command_starts_patterns():
     assert len(sps) > 10 and np.ptp(np.array(sps)[:, 1]) > 0.1  # it flies the pattern
 
 
+def test_two_robots_localize_with_opposite_vertical_waves():
+    w = World({"cf1": FRAME, "cf2": (0.0, 2.5, 0.0, 1.0)}, known=False)
+    w.click()
+    w.run(2.0, (3.0, 0.0, 1.0))
+    assert w.engine.command("localize", {}, w.t)["robots"] == ["cf1", "cf2"]
+    n0 = len(w.actions)
+    w.run(1.0, lambda w: w.robot_h("cf1"))
+    snap = w.state()["robots"]
+    assert (snap["cf1"]["pattern"], snap["cf2"]["pattern"]) == ("circle", "triangle")
+    w.run(2.8, lambda w: w.robot_h("cf1"))  # more than a wave, less than loc_min_duration_s
+    assert w.state()["robots"]["cf1"]["state"] == "localizing"
+    z = {
+        name: np.array(
+            [
+                a.setpoint.position[2]
+                for a in w.actions[n0:]
+                if isinstance(a, SendSetpoint) and a.robot == name
+            ]
+        )
+        for name in ("cf1", "cf2")
+    }
+    n = min(len(z["cf1"]), len(z["cf2"]))
+    assert n > 100
+    # Each robot's height wave is 0.15 m (0.25 x the 0.6 m radius) and the two move opposite.
+    for name in z:
+        assert np.ptp(z[name][:n]) == pytest.approx(0.3, abs=0.02)
+    a, b = z["cf1"][:n] - z["cf1"][:n].mean(), z["cf2"][:n] - z["cf2"][:n].mean()
+    assert float(np.corrcoef(a, b)[0, 1]) < -0.95
+
+
 def test_shutdown_hovers_or_lands():
     w = engaged_world()
     acts = w.engine.shutdown(w.t)

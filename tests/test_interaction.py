@@ -18,6 +18,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from benchmarks import lfm_cases
 from pointd.actions import (
     EmergencyStop,
     Hover,
@@ -39,7 +40,17 @@ from pointd.engine import (
     UserSpec,
 )
 from pointd.geometry import rot_z
-from pointd.interaction import PATTERN_RATES, PATTERNS, pattern_offset, to_h, to_r
+from pointd.interaction import (
+    PATTERN_RATES,
+    PATTERNS,
+    VERTICAL_AMPLITUDE,
+    VERTICAL_RATE,
+    pattern_offset,
+    session_patterns,
+    to_h,
+    to_r,
+)
+from pointd.localization import identify
 from pointd.pointing import BodyModel
 from pointd.sim.person import true_arm_quaternion
 from pointd.types import ButtonEvent, FlightState, LinkState, LinkStatus, Pose, Sample
@@ -166,18 +177,64 @@ def test_frame_round_trip():
 
 
 @pytest.mark.parametrize("shape", PATTERNS)
-def test_patterns_start_at_zero_and_close(shape):
-    np.testing.assert_allclose(pattern_offset(shape, 0.0, 0.5), 0.0, atol=1e-12)
-    np.testing.assert_allclose(pattern_offset(shape, 1.0, 0.5), 0.0, atol=1e-9)
-    pts = np.array([pattern_offset(shape, s, 0.5) for s in np.linspace(0, 1, 200)])
+@pytest.mark.parametrize("phase", [0.0, 1.0, math.pi])
+def test_patterns_start_at_zero_and_loop(shape, phase):
+    period, radius = 7.0, 0.5
+    np.testing.assert_allclose(pattern_offset(shape, 0.0, radius, period, phase), 0.0, atol=1e-12)
+    # The shape loops every period x rate, the vertical signature every VERTICAL_RATE x period.
+    loop = period * PATTERN_RATES[shape]
+    np.testing.assert_allclose(pattern_offset(shape, loop, radius, period, phase)[:2], 0, atol=1e-9)
+    pts = np.array(
+        [pattern_offset(shape, x, radius, period, phase) for x in np.linspace(0, loop, 200)]
+    )
     assert np.ptp(pts[:, 0]) > 0.4 or np.ptp(pts[:, 1]) > 0.4  # it really moves
+    if shape != "arc":  # flat shapes: z is the signature alone, back to 0 after each period
+        z = pattern_offset(shape, 3 * VERTICAL_RATE * period, radius, period, phase)[2]
+        assert abs(z) < 1e-9
+
+
+def test_vertical_signature_of_a_session():
+    """Two robots of one session carry opposite vertical signatures of the stated size."""
+    period, radius = 7.0, 0.6
+    (s0, p0), (s1, p1) = session_patterns(2)
+    assert (s0, s1) == ("circle", "triangle") and (p0, p1) == (0.0, math.pi)
+    tau = np.linspace(0.0, 20.0, 1001)
+    z0 = np.array([pattern_offset(s0, x, radius, period, p0)[2] for x in tau])
+    z1 = np.array([pattern_offset(s1, x, radius, period, p1)[2] for x in tau])
+    amp = VERTICAL_AMPLITUDE * radius
+    np.testing.assert_allclose(np.ptp(z0), 2 * amp, rtol=1e-3)
+    np.testing.assert_allclose(z0 - z0.mean(), -(z1 - z1.mean()), atol=1e-2 * amp)
+    # Every pair of a four-robot session differs in phase by at least a quarter turn.
+    phases = [p for _, p in session_patterns(4)]
+    assert [s for s, _ in session_patterns(4)] == list(PATTERNS)
+    gaps = [abs(a - b) for a in phases for b in phases if a != b]
+    assert min(gaps) == pytest.approx(math.pi / 2)
+
+
+def test_session_patterns_are_identifiable_from_two_seconds():
+    """The benchmark's operator follows one of two robots flying their session patterns: from
+    2 s windows (sigma 0.005) identify() picks the followed one in at least 19 of 20 sessions
+    (the benchmark measures the rate; on the thesis's flat sessions it is about 80%)."""
+    rng = np.random.default_rng(7)
+    hits = 0
+    for _ in range(20):
+        case = lfm_cases.make_pattern_case(rng, 2, 2.0)
+        cands = {k: case.robot(rng, k, 0.005).points for k in range(2)}
+        hits += identify(case.origins, case.directions, cands)[0][0] == case.followed
+    assert hits >= 19
+
+
+def test_pattern_rejects_bad_input():
+    with pytest.raises(ValueError, match="unknown pattern shape"):
+        pattern_offset("square", 0.0, 0.5, 7.0)
+    for bad in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="period"):
+            pattern_offset("circle", 1.0, 0.5, bad)
 
 
 def test_patterns_are_distinct():
-    s = np.linspace(0, 1, 100)
-    shapes = {
-        n: np.array([pattern_offset(n, x * PATTERN_RATES[n], 0.5) for x in s]) for n in PATTERNS
-    }
+    tau = np.linspace(0, 7.0, 100)
+    shapes = {n: np.array([pattern_offset(n, x, 0.5, 7.0) for x in tau]) for n in PATTERNS}
     for a in PATTERNS:
         for b in PATTERNS:
             if a < b:
