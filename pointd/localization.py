@@ -701,6 +701,10 @@ def identify(
     at most 1-2 points or lowered it. Short-window misses come from the slow pointing wobble
     (without it, 2 s identification is 93% instead of 81-84%). With timestamps,
     identify_lagged(..., noise=PointingNoise()) models that wobble and does better (see there).
+    Where pointd chooses the paths it does not need to: the daemon's session patterns
+    (pointd.interaction.session_patterns) carry opposite vertical waves, and on them this ranking
+    picks the followed robot from 2 s windows in every benchmark replica (see
+    benchmarks/localization.py).
     """
     if not candidates:
         raise ValueError("no candidate robots")
