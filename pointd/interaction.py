@@ -179,7 +179,9 @@ def pattern_offset(
     a triangle and a figure eight in the horizontal plane, and an arc, a small circle in the
     vertical plane; each loops every `period` x PATTERN_RATES[shape] seconds. On top comes the
     vertical signature (see VERTICAL_AMPLITUDE) at `phase` radians, which repeats every
-    VERTICAL_RATE x `period` seconds.
+    VERTICAL_RATE x `period` seconds; its amplitude ramps up over the first half wave, so the
+    pattern starts where the robot hovers and never leaves that height by more than the
+    amplitude, whatever the phase.
     """
     if shape not in PATTERN_RATES:
         raise ValueError(f"unknown pattern shape {shape!r} (known: {', '.join(PATTERNS)})")
@@ -196,8 +198,9 @@ def pattern_offset(
         angles = [2.0 * math.pi * k / 3 for k in range(3)]
         verts = np.array([[math.cos(b) - 1.0, math.sin(b), 0.0] for b in angles]) * radius
         p = _polygon(verts, a / (2.0 * math.pi))
-    v = 2.0 * math.pi * tau / (period * VERTICAL_RATE) + phase
-    p[2] += VERTICAL_AMPLITUDE * radius * (math.sin(v) - math.sin(phase))
+    wave = period * VERTICAL_RATE
+    ramp = min(1.0, max(tau, 0.0) / (0.5 * wave))  # from 0, and never beyond +-amplitude
+    p[2] += VERTICAL_AMPLITUDE * radius * ramp * math.sin(2.0 * math.pi * tau / wave + phase)
     return p
 
 

@@ -188,9 +188,14 @@ def test_patterns_start_at_zero_and_loop(shape, phase):
         [pattern_offset(shape, x, radius, period, phase) for x in np.linspace(0, loop, 200)]
     )
     assert np.ptp(pts[:, 0]) > 0.4 or np.ptp(pts[:, 1]) > 0.4  # it really moves
-    if shape != "arc":  # flat shapes: z is the signature alone, back to 0 after each period
-        z = pattern_offset(shape, 3 * VERTICAL_RATE * period, radius, period, phase)[2]
-        assert abs(z) < 1e-9
+    if shape != "arc":  # flat shapes: z is the signature alone, within +-amplitude
+        wave = VERTICAL_RATE * period
+        tau = np.linspace(0.0, 4 * wave, 400)
+        z = np.array([pattern_offset(shape, x, radius, period, phase)[2] for x in tau])
+        assert np.max(np.abs(z)) <= VERTICAL_AMPLITUDE * radius + 1e-12
+        late = tau >= wave / 2  # after the ramp: a plain sine at the given phase
+        want = VERTICAL_AMPLITUDE * radius * np.sin(2 * math.pi * tau[late] / wave + phase)
+        np.testing.assert_allclose(z[late], want, atol=1e-12)
 
 
 def test_vertical_signature_of_a_session():
@@ -203,7 +208,7 @@ def test_vertical_signature_of_a_session():
     z1 = np.array([pattern_offset(s1, x, radius, period, p1)[2] for x in tau])
     amp = VERTICAL_AMPLITUDE * radius
     np.testing.assert_allclose(np.ptp(z0), 2 * amp, rtol=1e-3)
-    np.testing.assert_allclose(z0 - z0.mean(), -(z1 - z1.mean()), atol=1e-2 * amp)
+    np.testing.assert_allclose(z0, -z1, atol=1e-12)
     # Every pair of a four-robot session differs in phase by at least a quarter turn.
     phases = [p for _, p in session_patterns(4)]
     assert [s for s, _ in session_patterns(4)] == list(PATTERNS)
