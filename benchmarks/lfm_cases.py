@@ -19,6 +19,7 @@ the mean-angle objective) and the head-position error metric of 4.4.4.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -28,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import minimize
 
+from pointd.engine import InteractionConfig
 from pointd.interaction import pattern_offset, session_patterns
 from pointd.localization import mean_angle
 from pointd.pointing import BodyModel, PointingModel
@@ -162,10 +164,14 @@ def follow(
     return MODEL.with_yaw_offset(-drift0).rays(qs)
 
 
+def ray_times(duration: float, start: float = 0.0) -> NDArray[np.float64]:
+    """50 Hz ray times of a `duration`-second window from `start` (at least 3 rays)."""
+    return start + np.arange(max(int(round(duration * RAY_HZ)), 3)) / RAY_HZ
+
+
 def make_rays(rng: np.random.Generator, session: Session, duration: float) -> Rays:
     """Operator follows a random segment of the session's trajectory for `duration` seconds."""
-    n = max(int(round(duration * RAY_HZ)), 3)
-    t = np.arange(n) / RAY_HZ
+    t = ray_times(duration)
     phase0 = float(rng.uniform())
     origins, dirs = follow(rng, lambda tt: trajectory(session, tt, phase0), t)
     return Rays(session, t, origins, dirs, phase0)
@@ -229,12 +235,13 @@ def make_robot(
 
 #: Runtime-pattern cases: the operator stands as in the sessions (1.2-4 m from the followed
 #: drone, which hovers 1.0-1.5 m up) at any bearing; windows start anywhere in the patterns'
-#: first 10 s (the engine's loc_window_s); pattern size and period are the engine's defaults.
+#: first loc_window_s; pattern size and period are the engine's defaults.
 PATTERN_DISTANCE = (1.2, 4.0)
 PATTERN_ALTITUDE = (1.0, 1.5)
-PATTERN_WINDOW_START = 10.0
-PATTERN_RADIUS = 0.6
-PATTERN_PERIOD = 7.0
+_ENGINE = InteractionConfig()
+PATTERN_WINDOW_START = _ENGINE.loc_window_s
+PATTERN_RADIUS = _ENGINE.pattern_radius
+PATTERN_PERIOD = _ENGINE.pattern_period_s
 
 
 @dataclass
@@ -281,13 +288,11 @@ def make_pattern_case(rng: np.random.Generator, n_robots: int, duration: float) 
         )
         frames.append((yaw, trans))
         starts.append((hover_h - trans) @ _rz(yaw))
-    t0 = float(rng.uniform(0.0, PATTERN_WINDOW_START))
-    t = t0 + np.arange(max(int(round(duration * RAY_HZ)), 3)) / RAY_HZ
-    case = PatternCase(t, np.empty(0), np.empty(0), followed, frames, starts, patterns)
+    t = ray_times(duration, float(rng.uniform(0.0, PATTERN_WINDOW_START)))
+    case = PatternCase(t, np.empty((0, 3)), np.empty((0, 3)), followed, frames, starts, patterns)
     yaw, trans = frames[followed]
     origins, dirs = follow(rng, lambda tt: case.path_r(followed, tt) @ _rz(yaw).T + trans, t)
-    case.origins, case.directions = origins, dirs
-    return case
+    return dataclasses.replace(case, origins=origins, directions=dirs)
 
 
 def head_error(transform_head: NDArray[np.float64]) -> float:
