@@ -8,7 +8,7 @@ import statistics
 import time
 from collections.abc import Callable
 
-from pointd.types import Battery, FlightState, LinkState, LinkStatus, Pose, Setpoint
+from pointd.core.types import Battery, FlightState, LinkState, LinkStatus, Pose, Setpoint
 
 
 class RecordingSink:

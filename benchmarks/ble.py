@@ -23,8 +23,8 @@ from pathlib import Path
 
 from bumble.link import LocalLink
 
-from drivers.bumble_backend import client_backend, close_central
-from drivers.metawear import create_imu
+from drivers.ble.bumble_backend import client_backend, close_central
+from drivers.ble.metawear import create_imu
 from tests.peers.ble_link import (
     SEQ_MODULUS,
     RecordingSink,

@@ -5,7 +5,7 @@ A simulated operator stands 1.2-4 m from a drone flying a circle (loop ~12 s) or
 the five sessions). The operator's true arm puts the fingertip on the eye-target line from an
 offset shoulder (`pointd.sim.person.true_arm_quaternion`), lags the drone, trembles, and the IMU
 heading drifts; rays come from the thesis model (shoulder offset 0) through
-`pointd.pointing.PointingModel`. The drone's odometry follows the 4.4.3 error model at 30 Hz
+`pointd.core.pointing.PointingModel`. The drone's odometry follows the 4.4.3 error model at 30 Hz
 (P_vo_i = P_vo_{i-1} + dP_gt + N(0, sigma^2 I)) in a robot frame whose origin is anywhere within
 10 m of the operator and whose yaw is anywhere in (-pi, pi]; robot positions are interpolated to
 the 50 Hz ray times, as the online localizer does.
@@ -29,10 +29,10 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import minimize
 
-from pointd.engine import InteractionConfig
-from pointd.interaction import pattern_offset, session_patterns
-from pointd.localization import mean_angle
-from pointd.pointing import BodyModel, PointingModel
+from pointd.core.engine import InteractionConfig
+from pointd.core.interaction import pattern_offset, session_patterns
+from pointd.core.localization import mean_angle
+from pointd.core.pointing import BodyModel, PointingModel
 from pointd.sim.person import true_arm_quaternion
 
 RAY_HZ = 50.0
@@ -247,7 +247,7 @@ PATTERN_PERIOD = _ENGINE.pattern_period_s
 @dataclass
 class PatternCase:
     """One localization session as the daemon flies it: every robot flies its session pattern
-    (pointd.interaction.pattern_offset) from its hover pose, all started together at t = 0, and
+    (pointd.core.interaction.pattern_offset) from its hover pose, all started together at t = 0, and
     the operator follows robot `followed` over the window `t`."""
 
     t: NDArray[np.float64]
@@ -302,7 +302,7 @@ def head_error(transform_head: NDArray[np.float64]) -> float:
 
 @dataclass
 class ThesisEstimate:
-    """Result of the thesis solver, shaped like pointd.localization.Estimate where it matters."""
+    """Result of the thesis solver, shaped like pointd.core.localization.Estimate where it matters."""
 
     yaw: float
     translation: NDArray[np.float64]

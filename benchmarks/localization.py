@@ -10,7 +10,7 @@ method's, and which of those are beyond sampling noise: the paired bootstrap 90%
 the difference (same windows, resampled together) lies above zero.
 
 A second section measures identification where pointd chooses the paths: the same operator and
-odometry models on the localization patterns the daemon flies (pointd.interaction), two robots
+odometry models on the localization patterns the daemon flies (pointd.core.interaction), two robots
 with every method and four robots with pointd; windows start anywhere in the first 10 s.
 
     python -m benchmarks.localization            # full run (~100 replicas per cell)
@@ -42,13 +42,13 @@ from benchmarks.lfm_cases import (
     thesis_localize,
     timed,
 )
-from pointd.localization import PointingNoise, localize, localize_lagged, warm_up
+from pointd.core.localization import PointingNoise, localize, localize_lagged, warm_up
 
 log = logging.getLogger(__name__)
 
 #: Each method maps (rays, robot) to an estimate. "pointd" and "thesis" minimise the same
 #: objective on the same pairs (robot positions at the ray times); "pointd+lag" also estimates
-#: the arm's lag behind the robot (pointd.localization.localize_lagged) from the raw odometry;
+#: the arm's lag behind the robot (pointd.core.localization.localize_lagged) from the raw odometry;
 #: "pointd+noise" also refines every lag's fit under the correlated pointing-noise model, at
 #: any window length, and ranks robots by that score (identify_lagged with a PointingNoise).
 NOISE = PointingNoise()
@@ -378,7 +378,7 @@ def main(argv: list[str] | None = None) -> int:
     print(table)
     if patterns:
         print()
-        print("Identification on the daemon's own patterns (pointd.interaction.session_patterns):")
+        print("Identification on the daemon's own patterns (pointd.core.interaction.session_patterns):")
         print(pattern_table(patterns))
     print()
     for v in results["verdicts"]:

@@ -32,11 +32,11 @@ from pathlib import Path
 
 import numpy as np
 
-from pointd.bus import Bus
-from pointd.config import parse_config
-from pointd.daemon import Supervisor
-from pointd.engine import Engine
-from pointd.sdnotify import Notifier
+from pointd.core.engine import Engine
+from pointd.runtime.bus import Bus
+from pointd.runtime.config import parse_config
+from pointd.runtime.daemon import Supervisor
+from pointd.runtime.sdnotify import Notifier
 
 
 class TimedEngine(Engine):

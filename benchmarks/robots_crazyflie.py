@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from drivers.crazyflie import create_robot  # noqa: E402
-from pointd.types import LinkState, Setpoint  # noqa: E402
+from pointd.core.types import LinkState, Setpoint  # noqa: E402
 
 
 class _Sink:

@@ -47,12 +47,12 @@ from pathlib import Path
 
 import numpy as np
 
-from pointd.actions import Hover, SendSetpoint, Takeoff
-from pointd.engine import Engine, Event
-from pointd.recorder import Recorder, TappedEngine
+from pointd.core.actions import Hover, SendSetpoint, Takeoff
+from pointd.core.engine import Engine, Event
+from pointd.core.types import LinkState, LinkStatus, Sample
+from pointd.record.recorder import Recorder, TappedEngine
 from pointd.sim import scenarios
 from pointd.sim.scenarios import USER, World
-from pointd.types import LinkState, LinkStatus, Sample
 from tests.test_recorder import _FullDisk  # a file that fails with ENOSPC when full
 
 log = logging.getLogger(__name__)

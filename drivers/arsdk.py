@@ -26,7 +26,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from pointd.devices import DeviceError, DeviceTimeout
+from pointd.runtime.devices import DeviceError, DeviceTimeout
 
 log = logging.getLogger(__name__)
 

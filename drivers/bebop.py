@@ -41,8 +41,7 @@ from dataclasses import dataclass, fields, replace
 from typing import Any
 
 from drivers import arsdk
-from pointd.devices import DeviceError, DeviceTimeout, RobotSink, honour_cancellation
-from pointd.types import (
+from pointd.core.types import (
     Battery,
     FlightState,
     Led,
@@ -52,6 +51,7 @@ from pointd.types import (
     Setpoint,
     Vec3,
 )
+from pointd.runtime.devices import DeviceError, DeviceTimeout, RobotSink, honour_cancellation
 
 log = logging.getLogger(__name__)
 GRAVITY = 9.81

@@ -1,4 +1,4 @@
-"""Crazyflie driver (cflib) implementing `pointd.devices.Robot`.
+"""Crazyflie driver (cflib) implementing `pointd.runtime.devices.Robot`.
 
 cflib is threaded and its radio send can block for seconds, so every cflib call
 runs on one worker thread (`_Worker`), which also streams the low-level position
@@ -28,7 +28,7 @@ firmware reports yaw in degrees, converted to radians here.
 
 `[[robots]]` keys (kind = "crazyflie"):
     name, kind, uri            required; uri is a cflib URI (radio://0/80/2M/E7E7E7E7E7, udp://...)
-    frame                      the runtime's user-robot transform (read by pointd.config, not here)
+    frame                      the runtime's user-robot transform (read by pointd.runtime.config, not here)
     takeoff_height = 0.5       m, used by callers that do not pass a height
     max_height = 2.5           m, takeoff / setpoint ceiling
     takeoff_speed = 0.5        m/s, sets the high-level takeoff/land durations
@@ -60,8 +60,17 @@ from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Any
 
-from pointd.devices import DeviceError, DeviceTimeout, RobotSink, honour_cancellation
-from pointd.types import Battery, FlightState, Led, LedMode, LinkState, LinkStatus, Pose, Setpoint
+from pointd.core.types import (
+    Battery,
+    FlightState,
+    Led,
+    LedMode,
+    LinkState,
+    LinkStatus,
+    Pose,
+    Setpoint,
+)
+from pointd.runtime.devices import DeviceError, DeviceTimeout, RobotSink, honour_cancellation
 
 logger = logging.getLogger(__name__)
 
@@ -89,7 +98,7 @@ POSE_VARS = ("stateEstimate.x", "stateEstimate.y", "stateEstimate.z", "stateEsti
 BATTERY_VARS = ("pm.vbat", "pm.state")
 JUMP_UP_S, JUMP_DOWN_S = 0.15, 0.5
 AIRBORNE = frozenset({FlightState.FLYING, FlightState.TAKING_OFF})
-RUNTIME_KEYS = frozenset({"name", "kind", "uri", "frame"})  # validated by pointd.config
+RUNTIME_KEYS = frozenset({"name", "kind", "uri", "frame"})  # validated by pointd.runtime.config
 
 
 @dataclass(frozen=True, slots=True)
@@ -326,7 +335,7 @@ def _set_exception(fut: asyncio.Future, exc: BaseException) -> None:
 
 # ---------------------------------------------------------------------- the robot
 class CrazyflieRobot:
-    """A Crazyflie driven through cflib, following `pointd.devices.Robot`."""
+    """A Crazyflie driven through cflib, following `pointd.runtime.devices.Robot`."""
 
     def __init__(self, name: str, uri: str, options: CrazyflieOptions | None = None) -> None:
         self.name = name

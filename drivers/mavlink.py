@@ -29,7 +29,7 @@ z up, yaw counter-clockwise from x); MAVLink's local frame is NED. The one
 conversion is `ned_to_enu` / `enu_to_ned` (and the yaw pair) below.
 
 Config (a ``[[robots]]`` table; unknown keys raise ValueError naming the key):
-  frame                          the runtime's T_hr (read by pointd.config, ignored here)
+  frame                          the runtime's T_hr (read by pointd.runtime.config, ignored here)
   name, kind ("mavlink"), uri    pymavlink-style: ``udpout:HOST:PORT`` (send to
                                  the vehicle), ``udpin:HOST:PORT`` / ``udp:``
                                  (listen; reply to the sender), ``tcp:HOST:PORT``,
@@ -75,8 +75,7 @@ from typing import Any
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from pointd.devices import DeviceError, DeviceTimeout, RobotSink, honour_cancellation
-from pointd.types import (
+from pointd.core.types import (
     Battery,
     FlightState,
     Led,
@@ -86,6 +85,7 @@ from pointd.types import (
     Setpoint,
     Vec3,
 )
+from pointd.runtime.devices import DeviceError, DeviceTimeout, RobotSink, honour_cancellation
 
 log = logging.getLogger(__name__)
 
@@ -96,7 +96,7 @@ MASK_POSITION_YAW = 2552
 MASK_VELOCITY_BITS = 0b111000  # cleared during the jump: velocity feed-forward
 FORCE_DISARM_MAGIC = 21196
 SIGNING_EPOCH = 1420070400  # MAVLink 2 signing timestamps count from 2015-01-01
-RUNTIME_KEYS = frozenset({"frame"})  # read by pointd.config, not by the driver
+RUNTIME_KEYS = frozenset({"frame"})  # read by pointd.runtime.config, not by the driver
 ARDUPILOT_MODES = {name: num for num, name in mavutil.mode_mapping_acm.items()}
 
 _LANDED_STATES = {

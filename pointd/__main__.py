@@ -1,6 +1,6 @@
 """`python -m pointd` is the `pointd` command."""
 
-from pointd.cli import main
+from pointd.cli.main import main
 
 if __name__ == "__main__":
     main()

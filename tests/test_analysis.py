@@ -14,8 +14,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from pointd import analysis
-from pointd.analysis import (
+from pointd.cli.main import cli
+from pointd.core import metrics
+from pointd.record import analysis
+from pointd.record.analysis import (
     SessionAnalysis,
     SessionData,
     analyze_recording,
@@ -27,10 +29,8 @@ from pointd.analysis import (
     meta_value,
     zone_clears,
 )
-from pointd.cli import cli
-from pointd.recorder import Recorder
-from pointd.report import PLOTS, ReadProgress, run_cli, write_report
-from pointd.sim import metrics
+from pointd.record.recorder import Recorder
+from pointd.record.report import PLOTS, ReadProgress, run_cli, write_report
 from pointd.sim.runner import run_scenario
 
 HZ = 50

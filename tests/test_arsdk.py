@@ -11,7 +11,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from drivers import arsdk
-from pointd.devices import DeviceError, DeviceTimeout
+from pointd.runtime.devices import DeviceError, DeviceTimeout
 
 # --- golden bytes, written by hand from the arsdk-xml ids and the ARNetworkAL header ----------
 

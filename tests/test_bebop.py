@@ -13,8 +13,8 @@ from hypothesis import strategies as st
 
 from drivers import bebop
 from drivers.bebop import BebopConfig, ControlParams, Odometry, position_control
-from pointd.devices import DeviceError, DeviceTimeout, Robot
-from pointd.types import FlightState, Led, LinkState, Pose, Setpoint
+from pointd.core.types import FlightState, Led, LinkState, Pose, Setpoint
+from pointd.runtime.devices import DeviceError, DeviceTimeout, Robot
 from tests.peers import RobotRecorder, wait_until
 from tests.peers.bebop_peer import FakeBebop, VehicleModel
 

@@ -17,12 +17,12 @@ from bumble.link import LocalLink
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.ble import METAWEAR_SERVICE, classify, parse_transport, scan
-from drivers.bumble_backend import client_backend, close_central
-from drivers.metawear import MetaWearDecoder
-from drivers.metawear import create_imu as create_metawear
-from drivers.myo import MyoDecoder
-from drivers.myo import create_imu as create_myo
+from drivers.ble.base import METAWEAR_SERVICE, classify, parse_transport, scan
+from drivers.ble.bumble_backend import client_backend, close_central
+from drivers.ble.metawear import MetaWearDecoder
+from drivers.ble.metawear import create_imu as create_metawear
+from drivers.ble.myo import MyoDecoder
+from drivers.ble.myo import create_imu as create_myo
 from tests.peers import wait_until
 from tests.peers.ble_link import (
     RecordingSink,
@@ -154,8 +154,8 @@ async def test_peer_in_other_process_over_tcp_virtual_controllers():
 def test_example_configs_build_real_drivers(filename, kind):
     import tomllib
 
-    from pointd.config import build_imus, parse_config
-    from pointd.devices import ImuSource
+    from pointd.runtime.config import build_imus, parse_config
+    from pointd.runtime.devices import ImuSource
 
     cfg = parse_config(tomllib.loads((REPO / "config" / filename).read_text()))
     (imu,) = build_imus(cfg).values()

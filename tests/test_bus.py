@@ -12,10 +12,10 @@ import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pointd.bus import Bus, dumps, key, parse_args, zenoh_config
-from pointd.daemon import Supervisor
-from pointd.engine import CommandError
-from pointd.sdnotify import Notifier
+from pointd.core.engine import CommandError
+from pointd.runtime.bus import Bus, dumps, key, parse_args, zenoh_config
+from pointd.runtime.daemon import Supervisor
+from pointd.runtime.sdnotify import Notifier
 from tests.test_daemon import FakeImu, FakeRobot, make_config
 
 
@@ -158,7 +158,7 @@ def test_parse_args_and_dumps():
 
 
 async def test_a_crashing_command_handler_is_an_error_reply_not_a_crash():
-    from pointd.engine import Engine
+    from pointd.core.engine import Engine
 
     class Buggy(Engine):
         def command(self, name, args, t):

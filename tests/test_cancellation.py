@@ -7,8 +7,8 @@ import asyncio
 
 import pytest
 
-from drivers.metawear import create_imu
-from pointd.devices import honour_cancellation
+from drivers.ble.metawear import create_imu
+from pointd.runtime.devices import honour_cancellation
 from tests.peers.ble_link import RecordingSink
 
 

@@ -10,14 +10,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pointd.config import (
+from pointd.core.engine import EngineConfig
+from pointd.runtime.config import (
     DEFAULT_ENDPOINT,
     ConfigError,
     build_devices,
     load_config,
     parse_config,
 )
-from pointd.engine import EngineConfig
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -177,7 +177,7 @@ def test_build_devices_names_the_table_of_a_missing_or_refusing_driver(monkeypat
     import sys
     import types
 
-    from pointd import config as config_mod
+    from pointd.runtime import config as config_mod
 
     cfg = parse_config({"robots": [{"name": "b", "kind": "bebop", "uri": "udp://127.0.0.1:1"}]})
     monkeypatch.setitem(config_mod.ROBOT_KINDS, "bebop", "drivers.no_such_driver_module")
@@ -235,7 +235,7 @@ def test_annotated_example_lists_every_engine_key():
     import dataclasses
     import tomllib
 
-    from pointd.engine import InteractionConfig, SafetyConfig
+    from pointd.core.engine import InteractionConfig, SafetyConfig
 
     text = (REPO / "config" / "pointd.toml").read_text()
     data = tomllib.loads(text)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from benchmarks import lfm_cases
-from pointd.localization import (
+from pointd.core.localization import (
     DEFAULT_LAGS,
     Estimate,
     MultiLocalizer,

@@ -23,8 +23,8 @@ from drivers.crazyflie import (
     jump_offset,
     step_toward,
 )
-from pointd.devices import DeviceError, DeviceTimeout, Robot
-from pointd.types import FlightState, Led, LedMode, LinkState, Setpoint
+from pointd.core.types import FlightState, Led, LedMode, LinkState, Setpoint
+from pointd.runtime.devices import DeviceError, DeviceTimeout, Robot
 from tests.peers import RobotRecorder, wait_until
 from tests.peers.crazyflie_peer import FakeCrazyflie
 

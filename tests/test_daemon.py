@@ -9,14 +9,9 @@ import time
 
 import pytest
 
-from pointd import daemon as daemon_mod
-from pointd.actions import Hover, Jump, Land, SendSetpoint, Takeoff, Vibrate
-from pointd.config import parse_config
-from pointd.daemon import Supervisor
-from pointd.devices import DeviceError, ImuSource, Robot
-from pointd.engine import Engine
-from pointd.sdnotify import Notifier
-from pointd.types import (
+from pointd.core.actions import Hover, Jump, Land, SendSetpoint, Takeoff, Vibrate
+from pointd.core.engine import Engine
+from pointd.core.types import (
     Battery,
     FlightState,
     Haptic,
@@ -27,6 +22,11 @@ from pointd.types import (
     Sample,
     Setpoint,
 )
+from pointd.runtime import daemon as daemon_mod
+from pointd.runtime.config import parse_config
+from pointd.runtime.daemon import Supervisor
+from pointd.runtime.devices import DeviceError, ImuSource, Robot
+from pointd.runtime.sdnotify import Notifier
 
 
 class FakeImu:

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from pointd.actions import Hover, Land, SendSetpoint, Takeoff
-from pointd.engine import (
+from pointd.core.actions import Hover, Land, SendSetpoint, Takeoff
+from pointd.core.engine import (
     COMMANDS,
     CommandError,
     Engine,
@@ -18,10 +18,10 @@ from pointd.engine import (
     RobotSpec,
     UserSpec,
 )
-from pointd.pointing import BodyModel
+from pointd.core.pointing import BodyModel
+from pointd.core.types import ButtonEvent, FlightState, Pose, Sample
 from pointd.sim.scenarios import World as SimWorld
 from pointd.sim.scenarios import study3d
-from pointd.types import ButtonEvent, FlightState, Pose, Sample
 from tests.test_interaction import BODY, FRAME, World, airborne_world, engaged_world
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from pointd.recorder import read_recording
+from pointd.record.recorder import read_recording
 from tests.peers.mavlink_vehicle import MavlinkVehicle
 
 REPO = Path(__file__).resolve().parents[1]

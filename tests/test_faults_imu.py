@@ -22,16 +22,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pointd.actions import Hover, SendSetpoint, UserLed, Vibrate
-from pointd.config import parse_config
-from pointd.daemon import Supervisor
-from pointd.engine import Engine, EngineConfig, SafetyConfig, UserSpec
-from pointd.engine import RobotSpec as Spec
-from pointd.pointing import BodyModel
-from pointd.sdnotify import Notifier
+from pointd.core.actions import Hover, SendSetpoint, UserLed, Vibrate
+from pointd.core.engine import Engine, EngineConfig, SafetyConfig, UserSpec
+from pointd.core.engine import RobotSpec as Spec
+from pointd.core.pointing import BodyModel
+from pointd.core.types import LinkState, LinkStatus, Sample
+from pointd.runtime.config import parse_config
+from pointd.runtime.daemon import Supervisor
+from pointd.runtime.sdnotify import Notifier
 from pointd.sim.devices import SimImu
 from pointd.sim.person import SimPerson, true_arm_quaternion
-from pointd.types import LinkState, LinkStatus, Sample
 from tests.test_daemon import FakeRobot
 from tests.test_interaction import BODY, DT, engaged_world
 

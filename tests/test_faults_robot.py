@@ -19,12 +19,12 @@ import time
 import numpy as np
 import pytest
 
-from pointd.actions import Hover, Land, RobotLed, SendSetpoint, Takeoff
-from pointd.config import parse_config
-from pointd.daemon import Supervisor
-from pointd.engine import SafetyConfig
-from pointd.sdnotify import Notifier
-from pointd.types import FlightState, LinkState, LinkStatus
+from pointd.core.actions import Hover, Land, RobotLed, SendSetpoint, Takeoff
+from pointd.core.engine import SafetyConfig
+from pointd.core.types import FlightState, LinkState, LinkStatus
+from pointd.runtime.config import parse_config
+from pointd.runtime.daemon import Supervisor
+from pointd.runtime.sdnotify import Notifier
 from tests.peers import wait_until
 from tests.peers.mavlink_vehicle import MavlinkVehicle
 from tests.test_daemon import FakeImu

@@ -18,10 +18,8 @@ import pytest
 from drivers import arsdk
 from drivers.bebop import BebopConfig, BebopDriver
 from drivers.mavlink import MavlinkOptions, MavlinkRobot, mav2
-from pointd.actions import SendSetpoint
-from pointd.bus import parse_args
-from pointd.config import ConfigError, load_config, parse_config
-from pointd.engine import (
+from pointd.core.actions import SendSetpoint
+from pointd.core.engine import (
     CommandError,
     Engine,
     EngineConfig,
@@ -30,10 +28,12 @@ from pointd.engine import (
     SafetyConfig,
     UserSpec,
 )
-from pointd.pointing import BodyModel
+from pointd.core.pointing import BodyModel
+from pointd.core.types import ButtonEvent, FlightState, Pose, Sample
+from pointd.runtime.bus import parse_args
+from pointd.runtime.config import ConfigError, load_config, parse_config
 from pointd.sim.person import true_arm_quaternion
 from pointd.sim.scenarios import identify
-from pointd.types import ButtonEvent, FlightState, Pose, Sample
 from tests.peers import RobotRecorder
 from tests.test_fuzz_config import CONFIG_DIR
 from tests.test_fuzz_radio import SIGNING_KEY, _mavlink_setup, _signer, _vehicle

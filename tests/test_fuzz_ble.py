@@ -19,9 +19,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from benchmarks.fuzz import Mutator
-from drivers.metawear import READ_BATTERY, MetaWearDecoder
-from drivers.myo import ACCEL_SCALE, GYRO_SCALE, ORIENTATION_SCALE, MyoDecoder
-from pointd.types import ButtonEvent, Sample
+from drivers.ble.metawear import READ_BATTERY, MetaWearDecoder
+from drivers.ble.myo import ACCEL_SCALE, GYRO_SCALE, ORIENTATION_SCALE, MyoDecoder
+from pointd.core.types import ButtonEvent, Sample
 
 N_INPUTS = 10_000
 #: Hypothesis examples per property (the seeded loops above carry the 10,000-input budget).

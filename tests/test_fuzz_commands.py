@@ -29,8 +29,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from benchmarks.fuzz import Mutator, quiet
-from pointd.bus import Bus, dumps, key, parse_args
-from pointd.engine import COMMANDS, CommandError, Engine
+from pointd.core.engine import COMMANDS, CommandError, Engine
+from pointd.runtime.bus import Bus, dumps, key, parse_args
 from tests.test_safety_invariants import ROBOT, USER, Session
 
 N_INPUTS = 10_000

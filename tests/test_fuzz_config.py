@@ -29,8 +29,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from benchmarks.fuzz import Mutator
-from pointd.config import Config, ConfigError, build_devices, load_config, parse_config
-from pointd.engine import Engine
+from pointd.core.engine import Engine
+from pointd.runtime.config import Config, ConfigError, build_devices, load_config, parse_config
 
 N_INPUTS = 10_000
 N_EXAMPLES = 1_000

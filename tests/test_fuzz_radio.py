@@ -38,7 +38,7 @@ from drivers import arsdk
 from drivers.bebop import BebopConfig, BebopDriver
 from drivers.crazyflie import PORT_LOG, PORT_SUPERVISOR, CrazyflieRobot, classify_packet
 from drivers.mavlink import MavlinkOptions, MavlinkRobot, mav2
-from pointd.types import FlightState
+from pointd.core.types import FlightState
 from tests.peers import RobotRecorder
 
 N_INPUTS = 10_000

@@ -1,4 +1,4 @@
-"""Tests for pointd.geometry: rotations, quaternions, angles."""
+"""Tests for pointd.core.geometry: rotations, quaternions, angles."""
 
 import math
 
@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from pointd.geometry import (
+from pointd.core.geometry import (
     angle_between,
     elevation,
     matrix_to_quat,

@@ -1,4 +1,4 @@
-"""Tests for pointd.gestures: stillness detection and the cancellable countdown."""
+"""Tests for pointd.core.gestures: stillness detection and the cancellable countdown."""
 
 import math
 
@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pointd.gestures import Countdown, CountdownEvent, StillnessDetector
+from pointd.core.gestures import Countdown, CountdownEvent, StillnessDetector
 
 RATE = 50.0
 

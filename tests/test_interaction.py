@@ -19,7 +19,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from benchmarks import lfm_cases
-from pointd.actions import (
+from pointd.core.actions import (
     EmergencyStop,
     Hover,
     Jump,
@@ -30,7 +30,7 @@ from pointd.actions import (
     UserLed,
     Vibrate,
 )
-from pointd.engine import (
+from pointd.core.engine import (
     CommandError,
     Engine,
     EngineConfig,
@@ -39,8 +39,8 @@ from pointd.engine import (
     SafetyConfig,
     UserSpec,
 )
-from pointd.geometry import rot_z
-from pointd.interaction import (
+from pointd.core.geometry import rot_z
+from pointd.core.interaction import (
     PATTERN_RATES,
     PATTERNS,
     VERTICAL_AMPLITUDE,
@@ -50,10 +50,10 @@ from pointd.interaction import (
     to_h,
     to_r,
 )
-from pointd.localization import identify
-from pointd.pointing import BodyModel
+from pointd.core.localization import identify
+from pointd.core.pointing import BodyModel
+from pointd.core.types import ButtonEvent, FlightState, LinkState, LinkStatus, Pose, Sample
 from pointd.sim.person import true_arm_quaternion
-from pointd.types import ButtonEvent, FlightState, LinkState, LinkStatus, Pose, Sample
 
 DT = 0.02
 BODY = BodyModel(shoulder_height=1.45, shoulder_to_eye=0.25, arm_length=0.69, shoulder_offset=0.18)

@@ -17,15 +17,11 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pointd.actions import Hover, SendSetpoint
-from pointd.config import parse_config
-from pointd.daemon import Supervisor, _ImuSink, _RobotSink
-from pointd.engine import InteractionConfig, SafetyConfig
-from pointd.interaction import to_h
-from pointd.safety import is_safe
-from pointd.sdnotify import Notifier
-from pointd.sim.person import true_arm_quaternion
-from pointd.types import (
+from pointd.core.actions import Hover, SendSetpoint
+from pointd.core.engine import InteractionConfig, SafetyConfig
+from pointd.core.interaction import to_h
+from pointd.core.safety import is_safe
+from pointd.core.types import (
     ButtonEvent,
     FlightState,
     LinkState,
@@ -34,6 +30,10 @@ from pointd.types import (
     Sample,
     Setpoint,
 )
+from pointd.runtime.config import parse_config
+from pointd.runtime.daemon import Supervisor, _ImuSink, _RobotSink
+from pointd.runtime.sdnotify import Notifier
+from pointd.sim.person import true_arm_quaternion
 from tests.test_interaction import BODY, DT, FRAME, airborne_world, engaged_world
 
 AIM = (2.5, 0.4, 1.1)

@@ -15,12 +15,10 @@ import websockets
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pointd.config import parse_config
-from pointd.daemon import Supervisor
-from pointd.interaction import to_h
-from pointd.live import LiveSettings, LiveView, live_observer
-from pointd.recorder import Recorder, read_recording
-from pointd.scene import (
+from pointd.core.interaction import to_h
+from pointd.record.live import LiveSettings, LiveView, live_observer
+from pointd.record.recorder import Recorder, read_recording
+from pointd.record.scene import (
     Cylinder,
     Line,
     SceneBuilder,
@@ -33,6 +31,8 @@ from pointd.scene import (
     surface_entity,
     to_scene_update,
 )
+from pointd.runtime.config import parse_config
+from pointd.runtime.daemon import Supervisor
 from tests.test_recorder import record_sim, sim_toml
 
 coord = st.floats(-5, 5, allow_nan=False)
@@ -116,7 +116,7 @@ def test_robot_is_drawn_where_the_frame_maps_its_pose(frame: tuple, pose: tuple)
 
 
 def test_scene_has_every_part_and_keeps_a_bounded_trail() -> None:
-    from pointd.engine import SafetyConfig
+    from pointd.core.engine import SafetyConfig
 
     builder = SceneBuilder(SafetyConfig(), trail_s=1.0)
     builder.set_markers({"T1": (2.0, 1.0, 0.7)})

@@ -1,4 +1,4 @@
-"""Tests for pointd.localization: localize, identify, OnlineLocalizer, MultiLocalizer."""
+"""Tests for pointd.core.localization: localize, identify, OnlineLocalizer, MultiLocalizer."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from pointd.localization import (
+from pointd.core.localization import (
     Estimate,
     MultiLocalizer,
     OnlineLocalizer,

@@ -25,8 +25,8 @@ from drivers.mavlink import (
     yaw_enu_to_ned,
     yaw_ned_to_enu,
 )
-from pointd.devices import DeviceError, DeviceTimeout, Robot
-from pointd.types import FlightState, Led, LedMode, LinkState, Setpoint
+from pointd.core.types import FlightState, Led, LedMode, LinkState, Setpoint
+from pointd.runtime.devices import DeviceError, DeviceTimeout, Robot
 from tests.peers import RobotRecorder, wait_until
 from tests.peers.mavlink_vehicle import MavlinkVehicle
 

@@ -13,9 +13,9 @@ import time
 import pytest
 from bumble.link import LocalLink
 
-from drivers.bumble_backend import client_backend
-from drivers.metawear import create_imu, haptic_command, led_commands
-from pointd.types import Battery, Haptic, Led, LedMode
+from drivers.ble.bumble_backend import client_backend
+from drivers.ble.metawear import create_imu, haptic_command, led_commands
+from pointd.core.types import Battery, Haptic, Led, LedMode
 from tests.peers import wait_until
 from tests.peers.ble_link import (
     RecordingSink,
@@ -219,9 +219,9 @@ async def test_quaternion_decoding_of_sdk_packet():
 
 async def test_daemon_with_emulated_metawear():
     """The daemon runs with an emulated MetaWear instead of the simulated person."""
-    from pointd.actions import UserLed, Vibrate
-    from pointd.config import parse_config
-    from pointd.daemon import Supervisor
+    from pointd.core.actions import UserLed, Vibrate
+    from pointd.runtime.config import parse_config
+    from pointd.runtime.daemon import Supervisor
 
     link = LocalLink()
     peer = await MetaWearPeer(link, model="MetaMotionS").start()

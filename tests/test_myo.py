@@ -8,9 +8,9 @@ import struct
 import pytest
 from bumble.link import LocalLink
 
-from drivers.bumble_backend import client_backend
-from drivers.myo import create_imu, vibrate_command
-from pointd.types import Battery, Haptic, Led, LedMode
+from drivers.ble.bumble_backend import client_backend
+from drivers.ble.myo import create_imu, vibrate_command
+from pointd.core.types import Battery, Haptic, Led, LedMode
 from tests.peers import wait_until
 from tests.peers.ble_link import (
     RecordingSink,

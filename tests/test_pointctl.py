@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from pointd.bus import key, zenoh_config
+from pointd.runtime.bus import key, zenoh_config
 from tests.test_bus import free_port, query
 
 REPO = Path(__file__).resolve().parents[1]
@@ -22,7 +22,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 def pointctl(*args: str, timeout: float = 20) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-c", "from pointd.pointctl import main; main()", *args],
+        [sys.executable, "-c", "from pointd.cli.pointctl import main; main()", *args],
         capture_output=True,
         text=True,
         timeout=timeout,
@@ -181,10 +181,10 @@ def test_sigterm_exit_0_last(daemon):
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(15) == 0
     assert pointctl("--connect", endpoint, "status").returncode == 3
-    # the run was recorded (pointd.recorder, attached by `pointd run` when [recording] is on)
+    # the run was recorded (pointd.record.recorder, attached by `pointd run` when [recording] is on)
     files = list(rec_dir.glob("pointd-simnode-*.mcap"))
     assert len(files) == 1 and files[0].stat().st_size > 1000
-    from pointd.recorder import read_recording
+    from pointd.record.recorder import read_recording
 
     topics = read_recording(str(files[0])).topics()
     assert topics.get("/tick", 0) > 100 and topics.get("/imu/alice/sample", 0) > 100
@@ -197,7 +197,7 @@ def test_sigterm_exit_0_last(daemon):
 def test_check_config_ok_and_bad(tmp_path):
     from click.testing import CliRunner
 
-    from pointd.cli import cli
+    from pointd.cli.main import cli
 
     runner = CliRunner()
     ok = runner.invoke(cli, ["check-config", str(REPO / "config" / "sim.toml")])
@@ -211,8 +211,8 @@ def test_check_config_ok_and_bad(tmp_path):
 def test_scan_prints_what_the_ble_scan_found(monkeypatch):
     from click.testing import CliRunner
 
-    import drivers.ble
-    from pointd.cli import cli
+    import drivers.ble.base
+    from pointd.cli.main import cli
 
     seen = {}
 
@@ -220,11 +220,11 @@ def test_scan_prints_what_the_ble_scan_found(monkeypatch):
         seen.update(timeout=timeout, backend=backend)
         on_progress(1.0, 2)
         return [
-            drivers.ble.ScanResult("MetaWear", "C8:4B:00:00:00:01", -60, "metawear"),
-            drivers.ble.ScanResult(None, "AA:BB:CC:DD:EE:FF", -90, None),
+            drivers.ble.base.ScanResult("MetaWear", "C8:4B:00:00:00:01", -60, "metawear"),
+            drivers.ble.base.ScanResult(None, "AA:BB:CC:DD:EE:FF", -90, None),
         ]
 
-    monkeypatch.setattr(drivers.ble, "scan", fake_scan)
+    monkeypatch.setattr(drivers.ble.base, "scan", fake_scan)
     r = CliRunner().invoke(cli, ["scan", "--timeout", "1.5", "--transport", "bumble:x"])
     assert r.exit_code == 0, r.output
     assert seen == {"timeout": 1.5, "backend": "bumble:x"}
@@ -240,7 +240,7 @@ def test_sim_passes_its_options_to_the_runner(monkeypatch):
 
     from click.testing import CliRunner
 
-    from pointd.cli import cli
+    from pointd.cli.main import cli
 
     calls = []
     fake = types.ModuleType("pointd.sim.runner")

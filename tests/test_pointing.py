@@ -1,4 +1,4 @@
-"""Tests for pointd.pointing: body model, mounts, eye-finger and shoulder-finger rays."""
+"""Tests for pointd.core.pointing: body model, mounts, eye-finger and shoulder-finger rays."""
 
 import math
 
@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pointd.geometry import angle_between, quat_to_matrix
-from pointd.pointing import BodyModel, PointingModel, Ray, mount_rotation
+from pointd.core.geometry import angle_between, quat_to_matrix
+from pointd.core.pointing import BodyModel, PointingModel, Ray, mount_rotation
 from pointd.sim.person import arm_quaternion, true_arm_quaternion
 
 finite = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False)

@@ -17,16 +17,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pointd.config import parse_config
-from pointd.daemon import Supervisor
-from pointd.engine import Event
-from pointd.recorder import (
+from pointd.core.engine import Event
+from pointd.record.recorder import (
     Recorder,
     Recording,
     engine_config_from_dict,
     engine_config_to_dict,
     read_recording,
 )
+from pointd.runtime.config import parse_config
+from pointd.runtime.daemon import Supervisor
 from pointd.sim import scenarios
 from pointd.sim.runner import run_scenario
 

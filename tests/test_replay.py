@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from pointd.cli import cli
-from pointd.devices import ImuSource, Robot
-from pointd.engine import Engine
-from pointd.recorder import Recorder, Recording, read_recording
-from pointd.replay import (
+from pointd.cli.main import cli
+from pointd.core.engine import Engine
+from pointd.core.types import Led, Setpoint
+from pointd.record.recorder import Recorder, Recording, read_recording
+from pointd.record.replay import (
     ReplayImu,
     ReplayRobot,
     compare,
@@ -22,7 +22,7 @@ from pointd.replay import (
     replay_engine,
     replay_session,
 )
-from pointd.types import Led, Setpoint
+from pointd.runtime.devices import ImuSource, Robot
 from tests.test_recorder import sim_recording  # noqa: F401 - the shared session fixture
 
 

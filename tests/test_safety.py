@@ -8,7 +8,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pointd.safety import (
+from pointd.core.safety import (
     SafetyFilter,
     SafetyLimits,
     guard_path,

@@ -28,8 +28,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from pointd.actions import SendSetpoint
-from pointd.engine import (
+from pointd.core.actions import SendSetpoint
+from pointd.core.engine import (
     CommandError,
     Engine,
     EngineConfig,
@@ -39,13 +39,13 @@ from pointd.engine import (
     SafetyConfig,
     UserSpec,
 )
-from pointd.geometry import elevation
-from pointd.interaction import RobotMode, to_h, to_r
-from pointd.pointing import BodyModel
-from pointd.safety import SafetyLimits, project_safe
+from pointd.core.geometry import elevation
+from pointd.core.interaction import RobotMode, to_h, to_r
+from pointd.core.pointing import BodyModel
+from pointd.core.safety import SafetyLimits, project_safe
+from pointd.core.types import ButtonEvent, LinkState, LinkStatus, Pose, Sample
 from pointd.sim.person import true_arm_quaternion
 from pointd.sim.robot import SimRobot
-from pointd.types import ButtonEvent, LinkState, LinkStatus, Pose, Sample
 
 #: Sessions in the test (the benchmark runs more, see benchmarks/fuzz.py).
 N_SESSIONS = 1000
@@ -384,7 +384,7 @@ def _command(engine: Engine, name: str, args: dict, t: float) -> None:
 
 
 def _dispatch(robot: SimRobot, act: object, t: float) -> None:
-    from pointd.actions import EmergencyStop, Hover, Jump, Land, Takeoff
+    from pointd.core.actions import EmergencyStop, Hover, Jump, Land, Takeoff
 
     if isinstance(act, SendSetpoint):
         robot.setpoint(t, act.setpoint)
@@ -427,7 +427,7 @@ def run_sessions(n: int, seed: int) -> dict:
 
 def test_monitor_catches_violations():
     """The monitor itself must fail on unsafe setpoints, or passing proves nothing."""
-    from pointd.types import Setpoint
+    from pointd.core.types import Setpoint
 
     safety = SafetyConfig((-2.0, -2.0, 0.0), (2.0, 2.0, 2.0), keep_out_radius=1.0, max_speed=1.0)
     m = SafetyMonitor(safety, (0.0, 0.0, 0.0, 0.0), np.array([0.0, 0.0, 1.7]), "hplane", 5.0)

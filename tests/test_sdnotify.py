@@ -7,7 +7,7 @@ import socket
 
 import pytest
 
-from pointd.sdnotify import Notifier
+from pointd.runtime.sdnotify import Notifier
 
 
 def _receiver(address: str | bytes) -> socket.socket:
@@ -170,7 +170,7 @@ async def test_supervisor_pings_only_while_the_tick_runs(receiver):
 async def test_failing_tick_stops_the_watchdog(receiver):
     import asyncio
 
-    from pointd.engine import Engine
+    from pointd.core.engine import Engine
     from tests.test_daemon import make_supervisor
 
     class Broken(Engine):

@@ -1,4 +1,4 @@
-"""Who may command: real Zenoh sessions on loopback against a Bus built by pointd.security.
+"""Who may command: real Zenoh sessions on loopback against a Bus built by pointd.runtime.security.
 
 Certificates (a CA, a second unrelated CA, server and client leaves) are generated per test session
 with `cryptography` into a temporary folder. The daemon side is a real `Bus` whose command
@@ -34,11 +34,11 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pointd import security
-from pointd.bus import Bus, key, zenoh_config
-from pointd.config import ConfigError, load_config, parse_config
-from pointd.pointctl import EXIT_OK, EXIT_UNKNOWN, cli
-from pointd.security import SecurityConfig, client_config, parse_security
+from pointd.cli.pointctl import EXIT_OK, EXIT_UNKNOWN, cli
+from pointd.runtime import security
+from pointd.runtime.bus import Bus, key, zenoh_config
+from pointd.runtime.config import ConfigError, load_config, parse_config
+from pointd.runtime.security import SecurityConfig, client_config, parse_security
 
 NODE = "sec"
 
@@ -494,7 +494,7 @@ def test_pointd_run_with_security_end_to_end(tmp_path):
     sock = tmp_path / "rt" / "pointd.sock"
 
     def pointctl(*argv: str) -> subprocess.CompletedProcess:
-        code = "from pointd.pointctl import main; main()"
+        code = "from pointd.cli.pointctl import main; main()"
         return subprocess.run(
             [sys.executable, "-c", code, "--timeout", "1", *argv],
             capture_output=True,

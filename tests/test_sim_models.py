@@ -8,14 +8,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pointd.devices import DeviceError, ImuSource, Robot
-from pointd.geometry import angle_between
-from pointd.pointing import BodyModel, PointingModel
+from pointd.core.geometry import angle_between
+from pointd.core.pointing import BodyModel, PointingModel
+from pointd.core.surfaces import make_surface
+from pointd.core.types import FlightState, Haptic, Led, LinkState, Setpoint
+from pointd.runtime.devices import DeviceError, ImuSource, Robot
 from pointd.sim.devices import SimImu, SimRobotDevice, create_imu, create_robot
 from pointd.sim.person import SimPerson
 from pointd.sim.robot import SimRobot
-from pointd.surfaces import make_surface
-from pointd.types import FlightState, Haptic, Led, LinkState, Setpoint
 
 RATE = 50.0
 

@@ -1,4 +1,4 @@
-"""Tests for pointd.surfaces: ray-surface hits, workspace surfaces and switching."""
+"""Tests for pointd.core.surfaces: ray-surface hits, workspace surfaces and switching."""
 
 import math
 
@@ -7,9 +7,9 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from pointd.geometry import angle_between, elevation, unit
-from pointd.pointing import Ray
-from pointd.surfaces import (
+from pointd.core.geometry import angle_between, elevation, unit
+from pointd.core.pointing import Ray
+from pointd.core.surfaces import (
     Cylinder,
     GroundPlane,
     HeightMap,

@@ -1,7 +1,7 @@
 """Async adapters that make the pure sim models behave as devices (kind = "sim").
 
-`SimImu` satisfies `pointd.devices.ImuSource` and `SimRobotDevice` satisfies
-`pointd.devices.Robot`. Both run in real time on asyncio.sleep, reading time from
+`SimImu` satisfies `pointd.runtime.devices.ImuSource` and `SimRobotDevice` satisfies
+`pointd.runtime.devices.Robot`. Both run in real time on asyncio.sleep, reading time from
 a `clock` callable (default `time.monotonic`), so the runtime cannot tell them
 from hardware. A refused robot command raises `DeviceError` with the reason.
 
@@ -10,7 +10,7 @@ Config tables (the `[[users]].imu` / `[[robots]]` TOML tables, kind = "sim"):
 IMU (`create_imu`): ``name``; ``rate_hz`` (50); ``seed`` (0); ``lag_s`` (0.3);
 ``tremor_deg`` (0.5); ``drift_deg_per_min`` (0); ``shoulder_offset`` (0.18, the
 simulated person's true lateral shoulder offset); ``arm`` ("right"); ``mount``
-(as in `pointd.pointing.mount_rotation`); ``target`` ([x, y, z] in {H}: point
+(as in `pointd.core.pointing.mount_rotation`); ``target`` ([x, y, z] in {H}: point
 there from the start, else the arm rests); ``battery`` (1.0).
 
 Robot (`create_robot`): ``name``; ``rate_hz`` (50); ``seed`` (0); ``position``
@@ -36,11 +36,8 @@ from typing import Any
 
 import numpy as np
 
-from pointd.devices import DeviceError, ImuSink, RobotSink
-from pointd.pointing import BodyModel
-from pointd.sim.person import SimPerson
-from pointd.sim.robot import SimRobot
-from pointd.types import (
+from pointd.core.pointing import BodyModel
+from pointd.core.types import (
     Battery,
     FlightState,
     Haptic,
@@ -49,6 +46,9 @@ from pointd.types import (
     LinkStatus,
     Setpoint,
 )
+from pointd.runtime.devices import DeviceError, ImuSink, RobotSink
+from pointd.sim.person import SimPerson
+from pointd.sim.robot import SimRobot
 
 log = logging.getLogger(__name__)
 

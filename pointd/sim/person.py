@@ -13,9 +13,9 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
-from pointd.geometry import angle_between, rot_z, rotation_to_quat, unit
-from pointd.pointing import BodyModel, mount_rotation
-from pointd.types import ButtonEvent, Sample
+from pointd.core.geometry import angle_between, rot_z, rotation_to_quat, unit
+from pointd.core.pointing import BodyModel, mount_rotation
+from pointd.core.types import ButtonEvent, Sample
 
 log = logging.getLogger(__name__)
 

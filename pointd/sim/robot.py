@@ -22,8 +22,8 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
-from pointd.geometry import rot_z, wrap_angle
-from pointd.types import Battery, FlightState, Led, LedMode, Pose, Setpoint
+from pointd.core.geometry import rot_z, wrap_angle
+from pointd.core.types import Battery, FlightState, Led, LedMode, Pose, Setpoint
 
 log = logging.getLogger(__name__)
 

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pointd.engine import Engine, EngineConfig, Event
-from pointd.interaction import to_h
+from pointd.core.engine import Engine, EngineConfig, Event
+from pointd.core.interaction import to_h
 from pointd.sim import scenarios
 from pointd.sim.person import SimPerson
 from pointd.sim.scenarios import PARTICIPANTS, Scenario, World, WorldBase
@@ -63,12 +63,12 @@ def run_scenario(
 
     `on_step(world)` is called after every tick (tests use it to inject faults).
     `record` writes the session to that MCAP file, `live_port` serves the live 3D view
-    (pointd.recorder.SimSession). Ends when the participant is done or the time limit passes.
+    (pointd.sim.session.SimSession). Ends when the participant is done or the time limit passes.
     """
     sc = scenario if scenario is not None else scenarios.get(name)
     rec = None
     if record is not None or live_port is not None:  # h10: tap the engine, add ground truth
-        from pointd.recorder import SimSession
+        from pointd.sim.session import SimSession
 
         rec = SimSession(sc, seed, record=record, live_port=live_port)
         progress = rec.tap_progress(progress)
@@ -357,8 +357,8 @@ def run_with_config(
     with the scenario's interaction settings. Always wall-clock paced;
     `time_limit_s` overrides the scenario's limit.
     """
-    from pointd.config import load_config
-    from pointd.daemon import Supervisor
+    from pointd.runtime.config import load_config
+    from pointd.runtime.daemon import Supervisor
     from pointd.sim.devices import SimImu
 
     config = load_config(config_path)
@@ -386,14 +386,14 @@ def run_with_config(
     observers: list = [tap]
     rec = None
     if record is not None:  # recording (h10)
-        from pointd.recorder import Recorder
+        from pointd.record.recorder import Recorder
 
         meta = {"kind": "sim-config", "scenario": sc.name, "seed": seed, "source": config_path}
         rec = Recorder(record, engine_config=engine.config, metadata=meta, hold_open=True)
         rec.scene.set_markers({t.name: t.position for t in sc.targets})
         observers.append(rec)
     if live_port is not None:  # live view (h10), sharing the recorder's channels if any
-        from pointd.live import LiveView
+        from pointd.record.live import LiveView
 
         observers.append(LiveView(telemetry=rec, engine_config=engine.config, port=live_port))
     sup = Supervisor(config, imus={user: imu}, engine=engine, observers=observers)

@@ -35,7 +35,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from pointd.actions import (
+from pointd.core import metrics
+from pointd.core.actions import (
     Action,
     EmergencyStop,
     Hover,
@@ -47,7 +48,7 @@ from pointd.actions import (
     UserLed,
     Vibrate,
 )
-from pointd.engine import (
+from pointd.core.engine import (
     Engine,
     EngineConfig,
     Event,
@@ -56,10 +57,10 @@ from pointd.engine import (
     SafetyConfig,
     UserSpec,
 )
-from pointd.geometry import elevation
-from pointd.interaction import Frame, to_h, to_r
-from pointd.pointing import BodyModel
-from pointd.sim import metrics
+from pointd.core.geometry import elevation
+from pointd.core.interaction import Frame, to_h, to_r
+from pointd.core.metrics import CLEAR_HOLD_S, HEAD, ZONE_HORIZONTAL, ZONE_VERTICAL
+from pointd.core.pointing import BodyModel
 from pointd.sim.person import SimPerson
 from pointd.sim.robot import SimRobot
 
@@ -67,13 +68,6 @@ log = logging.getLogger(__name__)
 
 USER = "participant"
 TICK_HZ = 50.0
-#: Confirmation zone of the 3D study (3.4 step 6): horizontal radius and half height (m).
-ZONE_HORIZONTAL = 0.10
-ZONE_VERTICAL = 0.20
-#: Time in the zone that clears a target (s).
-CLEAR_HOLD_S = 2.0
-#: The head point of the thesis's localization error metric (4.4.4), in {H}.
-HEAD = np.array([0.0, 0.0, 1.83])
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ import math
 import time
 from collections.abc import Callable
 
-from pointd.types import Battery, FlightState, LinkState, LinkStatus, Pose
+from pointd.core.types import Battery, FlightState, LinkState, LinkStatus, Pose
 
 
 async def wait_until(

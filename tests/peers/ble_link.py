@@ -3,7 +3,7 @@
 `EmulatedPeripheral` owns a bumble `Device` in the peripheral role, its GATT
 services and its advertising; subclasses (the MetaWear and Myo peers) add the
 device protocol. A peripheral can sit on a `LocalLink` shared with the bumble
-central of `drivers.bumble_backend` (same process), or on any bumble transport
+central of `drivers.ble.bumble_backend` (same process), or on any bumble transport
 such as `tcp-client:127.0.0.1:PORT` of `python -m bumble.apps.controllers`.
 
 Sequence numbers are embedded in emulated orientation data as a yaw angle, so
