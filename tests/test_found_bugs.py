@@ -41,7 +41,7 @@ from tests.test_fuzz_radio import SIGNING_KEY, _mavlink_setup, _signer, _vehicle
 pytestmark = pytest.mark.timeout(60)
 
 
-# -- pointd/engine.py: Engine.command -------------------------------------------------------
+# -- pointd/core/engine.py: Engine.command -------------------------------------------------------
 
 
 @pytest.mark.parametrize(
@@ -61,7 +61,7 @@ def test_engine_command_unhashable_name_is_a_command_error(name, args):
         engine.command(name, args, 0.0)
 
 
-# -- pointd/bus.py: parse_args ----------------------------------------------------------------
+# -- pointd/runtime/bus.py: parse_args ----------------------------------------------------------------
 
 
 def test_parse_args_deep_nesting_is_a_command_error():
@@ -71,7 +71,7 @@ def test_parse_args_deep_nesting_is_a_command_error():
         parse_args(b"[" * 100_000)
 
 
-# -- pointd/config.py: load_config -----------------------------------------------------------
+# -- pointd/runtime/config.py: load_config -----------------------------------------------------------
 
 
 def test_load_config_non_utf8_file_is_a_config_error(tmp_path):
@@ -201,7 +201,7 @@ def test_mavlink_signed_link_survives_a_corrupted_signature(tmp_path):
     assert [p.position[0] for p in sink.poses] == [1.0, 3.0]
 
 
-# -- pointd/interaction.py: localization patterns bypass the safety filter ---------------------
+# -- pointd/core/interaction: localization patterns bypass the safety filter ---------------------
 
 
 BODY = BodyModel()

@@ -16,9 +16,10 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from pointd.core import metrics, scenarios
+from pointd.core import metrics
 from pointd.core.actions import Vibrate
 from pointd.core.engine import SafetyConfig
+from pointd.sim import scenarios
 from pointd.sim.runner import format_report, run_cli, run_scenario
 from pointd.sim.scenarios import Study3DParticipant, World, with_overrides
 

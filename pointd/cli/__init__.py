@@ -1,0 +1,1 @@
+"""The command-line front ends: `pointd` (main) and `pointctl`; they parse, call and print."""
