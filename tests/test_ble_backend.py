@@ -160,7 +160,7 @@ def test_example_configs_build_real_drivers(filename, kind):
     cfg = parse_config(tomllib.loads((REPO / "config" / filename).read_text()))
     (imu,) = build_imus(cfg).values()
     assert isinstance(imu, ImuSource)
-    assert type(imu).__module__ == f"drivers.{kind}"
+    assert type(imu).__module__ == f"drivers.ble.{kind}"
     assert imu.target.transport == "bluez" and imu.target.arm == "right"
 
 
