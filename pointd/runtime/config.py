@@ -31,6 +31,7 @@ from typing import Any
 from pointd.core.engine import EngineConfig, InteractionConfig, RobotSpec, SafetyConfig, UserSpec
 from pointd.core.pointing import BodyModel, mount_rotation
 from pointd.runtime.devices import ImuSource, Robot
+from pointd.runtime.poses import PoseSourceConfig, PoseSourceError, wrap_robot
 from pointd.runtime.security import SecurityConfig, parse_security
 
 log = logging.getLogger(__name__)
@@ -371,7 +372,7 @@ def _parse_user(data: object, path: str) -> tuple[UserSpec, DeviceConfig]:
     return UserSpec(name=name, body=body, mount=mount, model=model), imu
 
 
-ROBOT_KEYS = {"name", "kind", "uri", "takeoff_height", "frame"}
+ROBOT_KEYS = {"name", "kind", "uri", "takeoff_height", "frame", "pose"}
 
 
 def _parse_frame(data: object, path: str) -> tuple[float, float, float, float]:
@@ -396,6 +397,12 @@ def _parse_robot(data: object, path: str) -> tuple[RobotSpec, DeviceConfig]:
         raise _fail(f"{path}.uri", "missing")
     height = _number(t.get("takeoff_height", 1.0), f"{path}.takeoff_height", positive=True)
     frame = _parse_frame(t["frame"], f"{path}.frame") if "frame" in t else None
+    if "pose" in t:  # an external pose source (pointd.runtime.poses)
+        try:
+            PoseSourceConfig.from_table(_table(t["pose"], f"{path}.pose"), name)
+        except ValueError as exc:
+            key, _, reason = str(exc).partition(": ")
+            raise _fail(f"{path}.pose.{key}", reason) from None
     spec = RobotSpec(name=name, kind=kind, takeoff_height=height, frame=frame)
     return spec, DeviceConfig(name=name, kind=kind, table=_freeze(dict(t)))
 
@@ -595,8 +602,14 @@ def _factory(modules: Mapping[str, str], kind: str, attr: str, path: str) -> Any
 
 
 def _construct(factory: Any, dev: DeviceConfig, path: str) -> Any:
+    table = dev.driver_table()
+    pose = table.pop("pose", None)
     try:
-        return factory(dev.driver_table())
+        if pose is not None:
+            return wrap_robot(factory, table, pose, dev.name)
+        return factory(table)
+    except PoseSourceError as exc:
+        raise _fail(f"{path}.pose", str(exc)) from None
     except (ValueError, TypeError, KeyError) as exc:
         raise _fail(path, f"{dev.kind} driver refused the table: {exc}") from None
 

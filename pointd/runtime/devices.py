@@ -109,3 +109,13 @@ class Robot(Protocol):
     async def emergency_stop(self) -> None:
         """Motors off where the vehicle supports it, else land now."""
         ...
+
+
+@runtime_checkable
+class ExternalPoseSink(Protocol):
+    """A robot whose autopilot fuses an external pose (motion capture) into its own estimate,
+    so that its setpoints are in that pose's frame (pointd.runtime.poses)."""
+
+    def send_external_pose(self, pose: Pose) -> None:
+        """Hand over one external pose; never blocks (latest wins)."""
+        ...

@@ -44,6 +44,7 @@ from pointd.core.types import (
     Led,
     LinkState,
     LinkStatus,
+    Pose,
     Setpoint,
 )
 from pointd.runtime.devices import DeviceError, ImuSink, RobotSink
@@ -146,6 +147,14 @@ class SimRobotDevice:
         self.robot = robot
         self.rate_hz = _rate(rate_hz)
         self.clock = clock
+        self.external_poses = 0  # poses handed over by an external source (motion capture)
+
+    def send_external_pose(self, pose: Pose) -> None:
+        """Accept a motion-capture pose, as an autopilot's estimator would (extpos).
+
+        The simulated vehicle flies on its true state, which is what an estimator fused with
+        good motion capture converges to; the pose is counted, not used."""
+        self.external_poses += 1
 
     def _now(self) -> float:
         """Bring the model up to the present before a command acts on it."""
