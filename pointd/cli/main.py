@@ -11,6 +11,7 @@ import asyncio
 import importlib
 import json
 import logging
+import math
 import sys
 from typing import Any
 
@@ -129,6 +130,13 @@ def run(config_path: str, live: bool) -> None:
 @click.option("--record", default=None, type=click.Path(dir_okay=False), help="MCAP output.")
 @click.option("--live", is_flag=True, help="Serve the live 3D view (implies --realtime).")
 @click.option("--port", default=8765, show_default=True, type=int, help="Live view port.")
+@click.option(
+    "--placement",
+    default=None,
+    metavar="X,Y,Z,YAW_DEG",
+    help="With --config: where a robot without a frame truly stands in the user's frame "
+    "(hidden from the engine, which localizes it; default: the scenario's start position).",
+)
 def sim(
     scenario: str,
     json_out: bool,
@@ -138,12 +146,20 @@ def sim(
     record: str | None,
     live: bool,
     port: int,
+    placement: str | None,
 ) -> None:
     """Run a simulated session (study3d, landing, identify, ...) and print its metrics."""
     from pointd.sim.runner import run_cli
 
+    frame = None
+    if placement is not None:
+        try:
+            x, y, z, yaw_deg = (float(v) for v in placement.split(","))
+        except ValueError:
+            raise click.BadParameter("give four numbers: X,Y,Z,YAW_DEG", param_hint="--placement") from None
+        frame = (x, y, z, math.radians(yaw_deg))
     live_port = port if live else None
-    sys.exit(run_cli(scenario, json_out, realtime, config_path, seed, record, live_port))
+    sys.exit(run_cli(scenario, json_out, realtime, config_path, seed, record, live_port, placement=frame))
 
 
 @cli.command()

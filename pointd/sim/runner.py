@@ -186,6 +186,8 @@ def run_cli(
     seed: int = 0,
     record: str | None = None,
     live_port: int | None = None,
+    *,
+    placement: tuple[float, float, float, float] | None = None,
 ) -> int:
     """Entry point of `pointd sim`; returns the exit code (0 = scenario passed).
 
@@ -217,6 +219,7 @@ def run_cli(
                 realtime=realtime,
                 record=record,
                 live_port=live_port,
+                placement=placement,
             )
         except (ValueError, OSError) as exc:
             print(f"pointd sim: {exc}", file=sys.stderr)
@@ -259,9 +262,12 @@ class _Seen:
 class LiveWorld(WorldBase):
     """The participant's view of a Supervisor run on configured devices.
 
-    The person sees a robot at its true position when the device is simulated
-    (it knows it), else at the reported pose mapped with the configured T_hr;
-    with neither the robot is invisible to them.
+    The person sees a robot at its true position when the device is simulated (it knows it),
+    else at the reported pose mapped with the configured T_hr. A robot with no configured
+    frame (the normal case: the frame is what localization finds) stands at a hidden true
+    placement that only the person knows: `placements[name]` if given, else the scenario's
+    start position for that robot, with the scenario's yaw, fixed when its first pose arrives.
+    The engine must then localize it from motion before the study can go on.
     """
 
     def __init__(
@@ -273,8 +279,11 @@ class LiveWorld(WorldBase):
         devices: dict[str, object],
         clock: Callable[[], float],
         progress: Callable[[str], None] | None,
+        placements: dict[str, tuple[float, float, float, float]] | None = None,
     ) -> None:
         super().__init__(scenario, user, progress)
+        self.placements: dict[str, tuple[float, float, float, float]] = dict(placements or {})
+        self._announced: set[str] = set()
         self.engine = engine
         self.person = person
         self.devices = devices
@@ -293,11 +302,32 @@ class LiveWorld(WorldBase):
         if model is not None and hasattr(model, "true_position_h"):
             return np.asarray(model.true_position_h, dtype=float)
         track = self.engine.core.robots[name]
-        spec_frame = track.spec.frame
         p = track.position_r()
-        if spec_frame is None or p is None:
+        if p is None:
             return None
-        return to_h(tuple(spec_frame), p)
+        frame = track.spec.frame if track.spec.frame is not None else self.true_frame(name, p)
+        return to_h(tuple(frame), p)
+
+    def true_frame(self, name: str, first_p_r: np.ndarray) -> tuple[float, float, float, float]:
+        """The hidden placement T_hr of a robot without a configured frame (class docstring)."""
+        if name not in self.placements:
+            setup = next(r for r in self.scenario.robots if r.name == name)
+            yaw = float(setup.frame[3])
+            start = np.asarray(setup.start_h, dtype=float)
+            c, s = math.cos(yaw), math.sin(yaw)
+            p = np.asarray(first_p_r, dtype=float)
+            rotated = np.array([c * p[0] - s * p[1], s * p[0] + c * p[1], p[2]])
+            x, y, _ = start - rotated
+            self.placements[name] = (float(x), float(y), 0.0, yaw)
+        frame = self.placements[name]
+        if name not in self._announced:
+            self._announced.add(name)
+            self.say(
+                f"{name} has no configured frame: it stands at a placement hidden from the engine "
+                f"({frame[0]:.2f}, {frame[1]:.2f} m, {math.degrees(frame[3]):.0f} deg); "
+                "it must be localized from motion"
+            )
+        return frame
 
     def on_tick(self, events: list[Event]) -> None:
         """Called once per runtime tick with that tick's events."""
@@ -348,6 +378,7 @@ def run_with_config(
     time_limit_s: float | None = None,
     record: str | None = None,
     live_port: int | None = None,
+    placement: tuple[float, float, float, float] | None = None,
 ) -> dict:
     """Run the scenario's participant against the configured robots, under the Supervisor.
 
@@ -355,7 +386,9 @@ def run_with_config(
     becomes the simulated participant (its IMU is the `SimPerson`, whatever the
     config says). The engine uses the config's users, robots, safety and tick rate
     with the scenario's interaction settings. Always wall-clock paced;
-    `time_limit_s` overrides the scenario's limit.
+    `time_limit_s` overrides the scenario's limit. A robot without a configured `frame`
+    stands at a hidden placement (`placement`, T_hr as x, y, z, yaw in radians, else the
+    scenario's start position; see LiveWorld) and is localized from motion first.
     """
     from pointd.runtime.config import load_config
     from pointd.runtime.daemon import Supervisor
@@ -397,7 +430,9 @@ def run_with_config(
 
         observers.append(LiveView(telemetry=rec, engine_config=engine.config, port=live_port))
     sup = Supervisor(config, imus={user: imu}, engine=engine, observers=observers)
-    world = LiveWorld(sc, user, engine, person, sup.robots, sup.clock, progress)
+    unframed = [r.name for r in ec.robots if r.frame is None]
+    placements = {unframed[0]: placement} if placement is not None and unframed else None
+    world = LiveWorld(sc, user, engine, person, sup.robots, sup.clock, progress, placements)
     holder["world"] = world
     participant = PARTICIPANTS[sc.name](world)
     stop = asyncio.Event()

@@ -444,6 +444,7 @@ class Study3DParticipant(Participant):
         self.cleared: list[tuple[str, float]] = []
         self.engaged_t: float | None = None
         self.landed_t: float | None = None
+        self.localized: dict | None = None
         self.landing_spot = np.asarray(world.scenario.landing_spot, dtype=float)
 
     def update(self) -> None:
@@ -456,9 +457,17 @@ class Study3DParticipant(Participant):
                 w.say("robot hovering; second press starts the interaction")
                 self.goto("selecting")
         elif self.phase == "selecting":
+            for e in w.new_events:
+                if e.kind == "localizing":
+                    w.say("frame unknown: the robot flies its pattern, the arm follows it")
+                elif e.kind == "identified":
+                    self.localized = dict(e.data, t=e.t)
+                    w.say(f"localized {e.data['robot']} (residual {e.data['residual_deg']:.1f} deg)")
             if "engaged" in w.kinds():
                 self.engaged_t = w.t
-                w.say(f"engaged {self.robot} by pointing (vibration, jump); workspace cylinder")
+                how = next((e.data.get("how") for e in w.new_events if e.kind == "engaged"), "")
+                by = "after localization from motion" if how == "localized" else "by pointing"
+                w.say(f"engaged {self.robot} {by} (vibration, jump); workspace cylinder")
                 self.goto("target")
                 self.steer.reset()
                 w.say(f"target {sc.order[0]} lights up")
@@ -514,7 +523,13 @@ class Study3DParticipant(Participant):
         if self.landed_t is not None:
             le = metrics.landing_error(w.robot_h(self.robot), self.landing_spot)
             landing = {"error": le.error, "radial": le.radial, "tangential": le.tangential}
-        return {
+        out = {} if self.localized is None else {
+            "localized": {
+                "at_s": self.localized["t"] - w.t0,
+                "residual_deg": self.localized.get("residual_deg"),
+            }
+        }
+        return out | {
             "targets_cleared": len(self.cleared),
             "targets_total": len(sc.order),
             # Seconds since the run started; a run on configured devices is on the system's
