@@ -12,10 +12,30 @@ reads) and then behaves like the firmware where the driver depends on it:
 - legacy RPYT commander (cflib's close_link sends thrust 0: motors off);
 - high-level commander: takeoff(2), land(2), go_to(1/2), stop -- ignored while low-level
   setpoints have priority, exactly like the firmware, until notify-setpoint-stop;
-- supervisor: state bitfield query, emergency stop (locks), arming;
+- supervisor: state bitfield query, emergency stop (locks; also the deprecated localization-port
+  stop), arming (supervisor port and the deprecated platform-port request);
 - the supervisor watchdog: 500 ms without low-level setpoints -> level out and hold,
   2 s -> motors cut and the vehicle locked until `reset()` (a reboot);
+- the supervisor state machine and its `supervisor.info` bits (see below);
 - a simple vehicle model that moves toward its targets.
+
+The supervisor follows bitcraze/crazyflie-firmware `src/modules/src/supervisor.c`,
+`supervisor_state_machine.c`, `crtp_supervisor.c` and `platformservice.c`:
+
+- is-flying: true while any motor ran above idle thrust in the last
+  IS_FLYING_HYSTERESIS_THRESHOLD (2000 ms) -- so the is-flying bit stays set for 2 s after
+  the motors stop, and only then does the state go Flying -> Landed;
+- arming: motors run only in Ready to fly / Flying / Landed. `require_arming=True` is a board
+  built with CONFIG_MOTORS_REQUIRE_ARMING (Crazyflie 2.1 Brushless, Bolt: configs/cf21bl_defconfig,
+  configs/bolt_defconfig): no auto-arm, an arming request is needed in Pre-flight checks passed
+  (the only state that accepts one). Otherwise the board arms itself on entering that state.
+  Without bidirectional DShot the Arming state passes on the next tick (RPM check always valid);
+- a landing disarms: Landed -> Reset after LANDING_TIMEOUT_MS (3000 ms,
+  src/platform/interface/platform_defaults.h) or at once on a disarm request, then Pre-flight
+  checks (not) passed; Ready to fly disarms after PREFLIGHT_TIMEOUT_MS (30 s) without flying;
+- can-fly (bit 3) is set in Ready to fly, Flying and Landed; can-be-armed (bit 0) only in
+  Pre-flight checks passed; a tumbled vehicle (`tumbled = True`) or a deck fault (`deck_fault =
+  True`, bit 11) fails the pre-flight checks.
 
 Faults on request: `silent = True` (sends nothing, ignores what arrives) and
 `send_malformed()`. Run standalone (`python -m tests.peers.crazyflie_peer --seconds 60`)
@@ -40,7 +60,7 @@ logger = logging.getLogger(__name__)
 
 # CRTP ports
 P_CONSOLE, P_PARAM, P_COMMANDER, P_MEM, P_LOG = 0x0, 0x2, 0x3, 0x4, 0x5
-P_GENERIC, P_HL, P_SUPERVISOR, P_PLATFORM, P_LINK = 0x7, 0x8, 0x9, 0xD, 0xF
+P_LOCALIZATION, P_GENERIC, P_HL, P_SUPERVISOR, P_PLATFORM, P_LINK = 0x6, 0x7, 0x8, 0x9, 0xD, 0xF
 
 # log types (fetch/storage ids) and their struct codes
 LOG_TYPES = {1: "<B", 2: "<H", 3: "<L", 4: "<b", 5: "<h", 6: "<i", 7: "<f", 8: "<e"}
@@ -64,10 +84,19 @@ LOG_VARS: list[tuple[str, str, int]] = [
 # bits of supervisor.info (firmware supervisor.h)
 BIT_CAN_BE_ARMED, BIT_IS_ARMED, BIT_AUTO_ARMED, BIT_CAN_FLY, BIT_IS_FLYING = 0, 1, 2, 3, 4
 BIT_IS_TUMBLED, BIT_IS_LOCKED, BIT_IS_CRASHED = 5, 6, 7
-BIT_HL_ACTIVE, BIT_HL_FINISHED, BIT_HL_DISABLED = 8, 9, 10
+BIT_HL_ACTIVE, BIT_HL_FINISHED, BIT_HL_DISABLED, BIT_DECK_FAULT = 8, 9, 10, 11
 
 WATCHDOG_LEVEL_S = 0.5
 WATCHDOG_CUTOFF_S = 2.0
+IS_FLYING_HYSTERESIS_S = 2.0  # supervisor.c IS_FLYING_HYSTERESIS_THRESHOLD
+LANDING_TIMEOUT_S = 3.0  # platform_defaults.h LANDING_TIMEOUT_MS
+PREFLIGHT_TIMEOUT_S = 30.0  # platform_defaults.h PREFLIGHT_TIMEOUT_MS
+
+# supervisor states (supervisor_state_machine.c), the Arming state folded into Ready to fly
+S_PREFLIGHT_FAIL, S_PREFLIGHT_OK, S_READY = "preflight_not_passed", "preflight_passed", "ready"
+S_FLYING, S_LANDED, S_LOCKED = "flying", "landed", "locked"
+MOTOR_STATES = frozenset({S_READY, S_FLYING, S_LANDED})  # supervisorAreMotorsAllowedToRun
+CAN_FLY_STATES = MOTOR_STATES  # supervisorCanFly
 
 
 def toc_crc(entries: list[tuple[str, str, int]]) -> int:
@@ -122,6 +151,7 @@ class FakeCrazyflie:
         max_speed: float = 2.0,
         tau_s: float = 0.12,
         tick_hz: float = 200.0,
+        require_arming: bool = False,
     ) -> None:
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind((host, port))
@@ -140,8 +170,17 @@ class FakeCrazyflie:
         # vehicle
         self.pos = [0.0, 0.0, 0.0]
         self.yaw_deg = 0.0
-        self.motors_on = False
+        self.motors_on = False  # the commanders ask for thrust (the supervisor may refuse it)
         self.locked = False
+        self.require_arming = require_arming
+        self.tumbled = False
+        self.deck_fault = False
+        self.armed = False
+        self.sup_state = S_PREFLIGHT_FAIL
+        self.state_since = self.boot
+        self.last_thrust_t: float | None = None
+        self.state_log: list[tuple[float, str]] = []
+        self.arm_requests: list[bool] = []
         self.mode = "idle"  # idle | hl | ll
         self.ll_target: tuple[float, float, float, float] | None = None
         self.ll_priority_high = False
@@ -178,6 +217,7 @@ class FakeCrazyflie:
                 "param_writes",
                 "log_packets",
                 "emergency_stops",
+                "stop_setpoints",
                 "echo",
             ),
             0,
@@ -206,9 +246,12 @@ class FakeCrazyflie:
         self._sock.close()
 
     def reset(self) -> None:
-        """A reboot: clears the supervisor lock, motors off, on the ground."""
+        """A reboot: clears the supervisor lock, motors off, disarmed, on the ground."""
         with self._lock:
             self.locked = False
+            self.armed = False
+            self.last_thrust_t = None
+            self._enter(S_PREFLIGHT_FAIL, time.monotonic())
             self.motors_on = False
             self.mode = "idle"
             self.traj = None
@@ -244,22 +287,89 @@ class FakeCrazyflie:
             self.vbat, self.pm_state = vbat, state
 
     def info_bits(self) -> int:
-        """The supervisor.info bitfield of the current state."""
-        b = 1 << BIT_CAN_BE_ARMED | 1 << BIT_AUTO_ARMED
-        if self.motors_on:
+        """The supervisor.info bitfield of the current state (supervisor.c updateLogData)."""
+        b = 0
+        if self.sup_state == S_PREFLIGHT_OK:
+            b |= 1 << BIT_CAN_BE_ARMED
+        if self.armed:
             b |= 1 << BIT_IS_ARMED
-        if not self.locked:
+        if not self.require_arming:
+            b |= 1 << BIT_AUTO_ARMED
+        if self.sup_state in CAN_FLY_STATES:
             b |= 1 << BIT_CAN_FLY
-        if self.motors_on and self.pos[2] > 0.02:
+        if self.sup_state == S_FLYING:
             b |= 1 << BIT_IS_FLYING
+        if self.tumbled:
+            b |= 1 << BIT_IS_TUMBLED
         if self.locked:
             b |= 1 << BIT_IS_LOCKED
+        if self.deck_fault:
+            b |= 1 << BIT_DECK_FAULT
         if self.mode == "hl" and self.traj is not None:
             _, _, done = self.traj.at(time.monotonic())
             b |= 1 << (BIT_HL_FINISHED if done else BIT_HL_ACTIVE)
         if self.mode == "ll":
             b |= 1 << BIT_HL_DISABLED
         return b
+
+    @property
+    def thrust(self) -> bool:
+        """Motors above idle: the commanders ask for thrust and the supervisor lets them run."""
+        return self.motors_on and self.sup_state in MOTOR_STATES
+
+    def request_arming(self, arm: bool) -> bool:
+        """supervisorRequestArming: arming is accepted only in Pre-flight checks passed."""
+        self.arm_requests.append(arm)
+        if arm == self.armed:
+            return True
+        if arm and self.sup_state != S_PREFLIGHT_OK:
+            return False
+        self.armed = arm
+        return True
+
+    def _enter(self, state: str, now: float) -> None:
+        """A state transition with the firmware's post-transition actions."""
+        if state == self.sup_state:
+            return
+        self.sup_state, self.state_since = state, now
+        self.state_log.append((now, state))
+        if state not in MOTOR_STATES:
+            self.armed = False  # disarm outside the flight states (also after a landing)
+        if state == S_PREFLIGHT_OK and not self.require_arming:
+            self.armed = True  # auto-arm
+
+    def _supervise(self, now: float) -> None:
+        """One supervisor tick: the conditions, then at most one transition."""
+        if self.thrust:
+            self.last_thrust_t = now
+        flying = self.last_thrust_t is not None and now - self.last_thrust_t < IS_FLYING_HYSTERESIS_S
+        st, age = self.sup_state, now - self.state_since
+        preflight_fault = self.tumbled or self.deck_fault
+        if self.locked:
+            self._enter(S_LOCKED, now)
+        elif st == S_PREFLIGHT_FAIL:
+            if not preflight_fault:
+                self._enter(S_PREFLIGHT_OK, now)
+        elif st == S_PREFLIGHT_OK:
+            if preflight_fault:
+                self._enter(S_PREFLIGHT_FAIL, now)
+            elif self.armed:
+                self._enter(S_READY, now)
+        elif st == S_READY:
+            if preflight_fault or not self.armed or age > PREFLIGHT_TIMEOUT_S:
+                self._enter(S_PREFLIGHT_FAIL, now)
+            elif flying:
+                self._enter(S_FLYING, now)
+        elif st == S_FLYING:
+            if not self.armed:
+                self._enter(S_PREFLIGHT_FAIL, now)  # via Reset
+            elif not flying:
+                self._enter(S_LANDED, now)
+        elif st == S_LANDED:
+            if age > LANDING_TIMEOUT_S or not self.armed:
+                self._enter(S_PREFLIGHT_FAIL, now)  # via Reset: a landing disarms
+            elif flying:
+                self._enter(S_FLYING, now)
 
     # ------------------------------------------------------------------ I/O loop
     def _send(self, port: int, channel: int, payload: bytes) -> None:
@@ -322,6 +432,7 @@ class FakeCrazyflie:
             P_COMMANDER: self._on_legacy_commander,
             P_HL: self._on_hl,
             P_SUPERVISOR: self._on_supervisor,
+            P_LOCALIZATION: self._on_localization,
         }.get(port)
         if handler is None:
             return
@@ -338,7 +449,10 @@ class FakeCrazyflie:
             self._send(P_LINK, 1, b"Bitcraze Crazyflie".ljust(30, b"\0"))
 
     def _on_platform(self, ch: int, payload: bytes) -> None:
-        if ch == 1 and payload[0] == 0:
+        if ch == 0 and payload[0] == 1:  # deprecated armSystem: the reply is the request echoed
+            ok = self.request_arming(bool(payload[1])) if len(payload) > 1 else False
+            self._send(P_PLATFORM, 0, bytes([1, int(ok), int(self.armed)]))
+        elif ch == 1 and payload[0] == 0:
             self._send(P_PLATFORM, 1, bytes([0, self.protocol_version]))
         elif ch == 1 and payload[0] == 1:
             self._send(P_PLATFORM, 1, b"\x01" + b"2025.02 fake")
@@ -477,6 +591,7 @@ class FakeCrazyflie:
             self.last_ll_t = now
             self.leveled = False
         elif kind == 0:  # stop
+            self.counts["stop_setpoints"] += 1
             self._motors_off()
 
     def _on_legacy_commander(self, ch: int, payload: bytes) -> None:
@@ -534,15 +649,24 @@ class FakeCrazyflie:
         if ch == 0 and cmd == 0x0C:
             self._send(P_SUPERVISOR, 0, struct.pack("<BH", 0x8C, self.info_bits()))
         elif ch == 1 and cmd == 0x03:  # emergency stop
-            self.counts["emergency_stops"] += 1
-            self._motors_off()
-            self.locked = True
-        elif ch == 1 and cmd == 0x01:
-            self._send(P_SUPERVISOR, 1, bytes([0x81, 1, int(payload[1])]))
+            self._emergency_stop()
+        elif ch == 1 and cmd == 0x01:  # arm / disarm: reply [success, is armed]
+            ok = self.request_arming(bool(payload[1]))
+            self._send(P_SUPERVISOR, 1, bytes([0x81, int(ok), int(self.armed)]))
+
+    def _on_localization(self, ch: int, payload: bytes) -> None:
+        if ch == 1 and payload[0] == 3:  # deprecated emergency stop (crtp_localization_service.c)
+            self._emergency_stop()
+
+    def _emergency_stop(self) -> None:
+        self.counts["emergency_stops"] += 1
+        self._motors_off()
+        self.locked = True
 
     # ------------------------------------------------------------------ model
     def _step(self, now: float, dt: float) -> None:
-        if not self.motors_on:
+        self._supervise(now)
+        if not self.thrust:
             self.pos[2] = max(0.0, self.pos[2] - 2.0 * dt)  # falls / rests on the ground
             return
         if self.mode == "ll":
@@ -586,6 +710,9 @@ class FakeCrazyflie:
                 "mode": self.mode,
                 "locked": self.locked,
                 "motors_on": self.motors_on,
+                "armed": self.armed,
+                "supervisor_state": self.sup_state,
+                "info": self.info_bits(),
                 "boot": self.boot,
                 "params": {k: v[1] for k, v in self.params.items()},
             }
