@@ -23,6 +23,20 @@ arrived. cflib's UDP link never reports a lost peer, so silence is detected here
 no packet for `stale_after_s` -> STALE, for `lost_after_s` -> DISCONNECTED, the
 setpoint stream stops and `run()` reconnects with exponential backoff.
 
+Supervisor (crazyflie-firmware src/modules/src/supervisor.c): the is-flying bit stays set for
+IS_FLYING_HYSTERESIS_THRESHOLD (2 s) after the motors drop to idle, so `land()` keeps the
+LANDING phase until the firmware itself says landed (take-off and setpoints stay refused
+meanwhile) and only then returns. Boards built with CONFIG_MOTORS_REQUIRE_ARMING (Crazyflie 2.1
+Brushless, Bolt) do not arm themselves: take-off sends an arming request when supervisor.info
+says "can be armed" and not "auto-arm", then waits for "can fly"; `land()` disarms such a board
+(the firmware would 3 s after landing, idling the motors until then). When "can fly" is not
+set, take-off says why (locked, crashed, tumbled, deck fault) and sends nothing.
+
+cflib: needs >= 0.1.32 (`Crazyflie.supervisor`, `Supervisor.send_arming_request`,
+`send_emergency_stop`; `link_statistics` came in 0.1.28); an older one is refused at import
+with one line. An unreachable Crazyflie is one DISCONNECTED state ("link down: ...") with one
+log line, however often the retries fail; cflib's tracebacks are cut down to their message.
+
 The Crazyflie's world frame is already {R} (x, y, z up, yaw about z, CCW); the
 firmware reports yaw in degrees, converted to radians here.
 
@@ -49,9 +63,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import importlib.metadata
 import logging
 import math
 import queue
+import re
 import struct
 import threading
 import time
@@ -65,24 +81,100 @@ from pointd.types import Battery, FlightState, Led, LedMode, LinkState, LinkStat
 
 logger = logging.getLogger(__name__)
 
+CFLIB_MIN = (0, 1, 32)  # Crazyflie.supervisor: arming, emergency stop (link_statistics: 0.1.28)
+_CFLIB_MIN_TEXT = ".".join(map(str, CFLIB_MIN))
+_VERSION_RE = re.compile(r"(\d+)\.(\d+)(?:\.(\d+))?(.*)$")
+_PRE_RELEASE_RE = re.compile(r"[.-]?(a|b|c|rc|alpha|beta|pre|preview|dev)\d*", re.IGNORECASE)
+
+
+def cflib_version_problem(version: str | None) -> str | None:
+    """Why this installed cflib version cannot drive a Crazyflie (one line), or None if it can.
+
+    A pre-release of the minimum (0.1.32rc1) is older than it, as in PEP 440.
+    """
+    need = f"the Crazyflie driver needs cflib>={_CFLIB_MIN_TEXT}"
+    fix = f"pip install -U 'cflib>={_CFLIB_MIN_TEXT}'"
+    if version is None:
+        return f"cflib is not installed: {need}; install it with: {fix}"
+    m = _VERSION_RE.match(version.strip())
+    if m is None:
+        return f"cflib version {version!r} not understood: {need}; reinstall it with: {fix}"
+    release = (int(m[1]), int(m[2]), int(m[3] or 0))
+    pre = _PRE_RELEASE_RE.match(m[4]) is not None
+    if release < CFLIB_MIN or (release == CFLIB_MIN and pre):
+        return (
+            f"cflib {version} is too old: {need} (Crazyflie.supervisor for arming and the "
+            f"emergency stop); upgrade it with: {fix}"
+        )
+    return None
+
+
+def _installed_cflib() -> str | None:
+    try:
+        return importlib.metadata.version("cflib")
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+_CFLIB_PROBLEM = cflib_version_problem(_installed_cflib())
+if _CFLIB_PROBLEM is not None:
+    raise ImportError(_CFLIB_PROBLEM)
+
 
 def _quiet_cflib() -> None:
-    """cflib logs every connection step at INFO and warns about a missing TOC cache on
-    each connect; keep that out of the daemon's log unless someone set cflib's level."""
+    """cflib logs every connection step at INFO, warns about a missing TOC cache on each
+    connect and logs each link error with its traceback; keep that out of the daemon's log
+    unless someone set cflib's level (the driver reports the link state itself)."""
     cflib_log = logging.getLogger("cflib")
     if cflib_log.level == logging.NOTSET:
         cflib_log.setLevel(logging.WARNING)
     logging.getLogger("cflib.crazyflie.toccache").addFilter(
         lambda record: "no writable directory" not in record.getMessage()
     )
+    logging.getLogger("cflib.crazyflie").addFilter(
+        lambda record: not str(record.msg).startswith("Got link error callback")
+    )
 
 
 _quiet_cflib()
 
+
+def one_line(message: str, limit: int = 200) -> str:
+    """A cflib error message (often with a traceback appended) as one short line."""
+    lines = []
+    for raw in str(message).splitlines():
+        line = raw.strip()
+        if line.startswith("Traceback"):
+            break
+        if line:
+            lines.append(line.removeprefix("Exception:").strip())
+    text = ": ".join(lines) or "unknown error"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
 PORT_PARAM, PORT_MEM, PORT_LOG, PORT_SUPERVISOR, PORT_LINK = 0x2, 0x4, 0x5, 0x9, 0xF
 KNOWN_PORTS = frozenset({0x0, 0x2, 0x3, 0x4, 0x5, 0x6, 0x7, 0x8, 0x9, 0xD, 0xF})
-SUPERVISOR_GET_STATE = 0x0C
+SUPERVISOR_GET_STATE, SUPERVISOR_ARM = 0x0C, 0x01
+# supervisor.info bits (crazyflie-firmware supervisor.c updateLogData)
+BIT_CAN_BE_ARMED, BIT_IS_ARMED, BIT_AUTO_ARMED, BIT_CAN_FLY = 0, 1, 2, 3
 BIT_IS_FLYING, BIT_IS_TUMBLED, BIT_IS_LOCKED, BIT_IS_CRASHED = 4, 5, 6, 7
+BIT_DECK_FAULT = 11
+INFO_NAMES = (
+    "can be armed",
+    "armed",
+    "auto-arm",
+    "can fly",
+    "flying",
+    "tumbled",
+    "locked",
+    "crashed",
+    "high-level active",
+    "high-level finished",
+    "high-level disabled",
+    "deck fault",
+)
+IS_FLYING_HYSTERESIS_S = 2.0  # supervisor.c IS_FLYING_HYSTERESIS_THRESHOLD
+ARMING_SPINUP_S = 2.0  # platform_defaults.h ARMING_SPINUP_TIMEOUT_MS
+LANDED_MARGIN_S = 2.0  # on top of the hysteresis, for a late log packet on a busy link
 PM_LOW_POWER, PM_SHUTDOWN = 3, 4
 RING_SOLID_EFFECT = 7
 POSE_VARS = ("stateEstimate.x", "stateEstimate.y", "stateEstimate.z", "stateEstimate.yaw")
@@ -155,6 +247,25 @@ def clamp_box(
 def battery_fraction(volts: float, empty: float = 3.0, full: float = 4.2) -> float:
     """Rough 1S LiPo charge from voltage, clamped to [0, 1]."""
     return min(max((volts - empty) / (full - empty), 0.0), 1.0)
+
+
+def describe_info(bits: int) -> str:
+    """The supervisor.info bits that are set, by name (for messages)."""
+    names = [n for i, n in enumerate(INFO_NAMES) if bits >> i & 1]
+    return f"0x{bits:04x}: " + (", ".join(names) if names else "none set")
+
+
+def why_cannot_fly(bits: int) -> str | None:
+    """What keeps the supervisor from flying that waiting or arming will not clear, or None."""
+    if bits >> BIT_IS_LOCKED & 1:
+        return "supervisor is locked (motors were cut); restart the Crazyflie"
+    if bits >> BIT_IS_CRASHED & 1:
+        return "supervisor reports a crash; restart the Crazyflie (or send a crash recovery)"
+    if bits >> BIT_IS_TUMBLED & 1:
+        return "supervisor reports it tumbled (tilted or upside down); set it level on the ground"
+    if bits >> BIT_DECK_FAULT & 1:
+        return "a deck reports a hardware fault; check the decks and restart"
+    return None
 
 
 def derive_flight_state(phase: FlightState | None, info: int | None, z: float) -> FlightState:
@@ -241,9 +352,9 @@ class _Worker(threading.Thread):
             try:
                 result = fn()
             except BaseException as exc:  # noqa: BLE001 - handed to the awaiting caller
-                loop.call_soon_threadsafe(_set_exception, fut, exc)
+                _to_loop(loop, _set_exception, fut, exc)
             else:
-                loop.call_soon_threadsafe(_set_result, fut, result)
+                _to_loop(loop, _set_result, fut, result)
 
         self._jobs.put(job)
         return fut
@@ -314,6 +425,13 @@ class _Worker(threading.Thread):
         self.sent += 1
 
 
+def _to_loop(loop: asyncio.AbstractEventLoop, fn: Callable[..., None], *args: Any) -> None:
+    """Hand a cflib-thread event to the loop; dropped once the loop is closed (cflib's
+    threads can report a link error after the driver has stopped)."""
+    with contextlib.suppress(RuntimeError):
+        loop.call_soon_threadsafe(fn, *args)
+
+
 def _set_result(fut: asyncio.Future, value: Any) -> None:
     if not fut.done():
         fut.set_result(value)
@@ -357,11 +475,14 @@ class CrazyflieRobot:
         self._param_seq: dict[str, int] = {}
         self._waiters: list[tuple[Callable[[], bool], asyncio.Future]] = []
         self._supervisor_waiters: list[asyncio.Future] = []
+        self._arm_waiters: list[asyncio.Future] = []
+        self._down_reason: str | None = None  # why the link is down (None: up or never tried)
         self._protocol = -1
         self._stats: dict[str, int] = dict.fromkeys(
             (
                 "malformed_frames",
                 "poses",
+                "connect_attempts",
                 "connects",
                 "link_losses",
                 "setpoints_ignored",
@@ -410,7 +531,9 @@ class CrazyflieRobot:
         try:
             while True:
                 honour_cancellation()
-                self._set_link(LinkState.CONNECTING, f"connecting to {self.uri}")
+                if self._down_reason is None:  # while down, retries stay DISCONNECTED
+                    self._set_link(LinkState.CONNECTING, f"connecting to {self.uri}")
+                self._stats["connect_attempts"] += 1
                 reason = await self._connect_once()
                 if reason is None:
                     backoff = self.options.backoff_initial_s
@@ -418,9 +541,8 @@ class CrazyflieRobot:
                     reason = await self._supervise()
                     self._stats["link_losses"] += 1
                 self._connected = False
-                self._set_link(LinkState.DISCONNECTED, reason)
+                self._link_down(reason)
                 await self._teardown()
-                logger.warning("%s: %s; retrying in %.1f s", self.name, reason, backoff)
                 await asyncio.sleep(backoff)
                 backoff = min(backoff * 2, self.options.backoff_max_s)
         finally:
@@ -428,6 +550,24 @@ class CrazyflieRobot:
                 await asyncio.shield(self._teardown())
             self._worker.shutdown()
             self._link = LinkState.DISCONNECTED
+
+    def _link_down(self, reason: str) -> None:
+        """Report the link down: one state change and one log line per new reason, so a
+        Crazyflie that stays unreachable does not fill the log; retries log at debug."""
+        reason = one_line(reason)
+        if reason == self._down_reason:
+            logger.debug("%s: still down: %s", self.name, reason)
+            return
+        level = logging.WARNING if self._down_reason is None else logging.INFO
+        self._down_reason = reason
+        self._set_link(LinkState.DISCONNECTED, f"link down: {reason}; retrying")
+        logger.log(
+            level,
+            "%s: link down: %s; retrying every %.1f s at most",
+            self.name,
+            reason,
+            self.options.backoff_max_s,
+        )
 
     async def _connect_once(self) -> str | None:
         """Open the link and wait for the TOCs and parameters; None on success, else why not."""
@@ -446,14 +586,16 @@ class CrazyflieRobot:
 
             cf = Crazyflie(rw_cache=self.options.toc_cache or None)
             cf.fully_connected.add_callback(
-                lambda uri: loop.call_soon_threadsafe(_set_result, ready, None)
+                lambda uri: _to_loop(loop, _set_result, ready, None)
             )
             cf.connection_failed.add_callback(
-                lambda uri, msg: loop.call_soon_threadsafe(
-                    _set_exception, ready, DeviceError(f"connection failed: {msg}")
+                lambda uri, msg: _to_loop(
+                    loop, _set_exception, ready, DeviceError(f"connection failed: {one_line(msg)}")
                 )
             )
-            cf.connection_lost.add_callback(lambda uri, msg: self._on_lost(f"link error: {msg}"))
+            cf.connection_lost.add_callback(
+                lambda uri, msg: self._on_lost(f"link error: {one_line(msg)}")
+            )
             cf.packet_received.add_callback(self._on_packet)
             cf.link_statistics.latency_updated.add_callback(self._on_latency)
             cf.link_statistics.link_quality_updated.add_callback(self._on_radio_quality)
@@ -468,12 +610,17 @@ class CrazyflieRobot:
             await self._worker.call(self._setup_logging)
         except TimeoutError:
             return f"no answer from {self.uri} within {self.options.connect_timeout_s:.1f} s"
-        except (DeviceError, KeyError, AttributeError) as exc:
+        except DeviceError as exc:
             return str(exc)
+        except Exception as exc:  # cflib raises what its transports raise (USB, radio, OS)
+            return f"connection failed: {type(exc).__name__}: {one_line(str(exc))}"
         self._protocol = self._cf.platform.get_protocol_version()
         self._connected = True
         self._last_rx = self._connected_at = time.monotonic()
         self._lost_reason = ""
+        if self._down_reason is not None:
+            logger.info("%s: link up again (protocol %d)", self.name, self._protocol)
+        self._down_reason = None
         self._set_link(LinkState.CONNECTED, f"protocol {self._protocol}")
         return None
 
@@ -603,13 +750,17 @@ class CrazyflieRobot:
 
     def _on_supervisor_packet(self, pk: Any) -> None:
         data = bytes(pk.data)
-        if len(data) >= 3 and data[0] == SUPERVISOR_GET_STATE | 0x80 and self._loop is not None:
+        if len(data) < 3 or self._loop is None:
+            return
+        if data[0] == SUPERVISOR_GET_STATE | 0x80:
             bits = int.from_bytes(data[1:3], "little")
-            self._loop.call_soon_threadsafe(self._resolve_supervisor, bits)
+            _to_loop(self._loop, self._resolve_supervisor, bits)
+        elif data[0] == SUPERVISOR_ARM | 0x80:  # [success, is armed] (crtp_supervisor.c)
+            _to_loop(self._loop, self._resolve_arming, bool(data[1]), bool(data[2]))
 
     def _on_param_update(self, name: str, value: str) -> None:
         if self._loop is not None:
-            self._loop.call_soon_threadsafe(self._bump_param, name)
+            _to_loop(self._loop, self._bump_param, name)
 
     def _on_pose_data(self, timestamp: int, data: dict, conf: Any) -> None:
         values = [data[v] for v in POSE_VARS]
@@ -620,7 +771,7 @@ class CrazyflieRobot:
         pose = Pose(t=t, position=(values[0], values[1], values[2]), yaw=math.radians(values[3]))
         info = data.get("supervisor.info")
         if self._loop is not None:
-            self._loop.call_soon_threadsafe(self._deliver_pose, pose, info)
+            _to_loop(self._loop, self._deliver_pose, pose, info)
 
     def _on_battery_data(self, timestamp: int, data: dict, conf: Any) -> None:
         volts, state = float(data["pm.vbat"]), int(data["pm.state"])
@@ -628,7 +779,7 @@ class CrazyflieRobot:
             self._count_malformed("non-finite battery")
             return
         if self._loop is not None:
-            self._loop.call_soon_threadsafe(self._deliver_battery, volts, state)
+            _to_loop(self._loop, self._deliver_battery, volts, state)
 
     # ------------------------------------------------------------ event-loop side
     def _deliver_pose(self, pose: Pose, info: int | None) -> None:
@@ -664,6 +815,11 @@ class CrazyflieRobot:
         for fut in waiters:
             _set_result(fut, bits)
 
+    def _resolve_arming(self, success: bool, armed: bool) -> None:
+        waiters, self._arm_waiters = self._arm_waiters, []
+        for fut in waiters:
+            _set_result(fut, (success, armed))
+
     def _bump_param(self, name: str) -> None:
         self._param_seq[name] = self._param_seq.get(name, 0) + 1
         self._check_waiters()
@@ -682,9 +838,9 @@ class CrazyflieRobot:
     def _fail_waiters(self, exc: Exception) -> None:
         for _, fut in self._waiters:
             _set_exception(fut, exc)
-        for fut in self._supervisor_waiters:
+        for fut in self._supervisor_waiters + self._arm_waiters:
             _set_exception(fut, exc)
-        self._waiters, self._supervisor_waiters = [], []
+        self._waiters, self._supervisor_waiters, self._arm_waiters = [], [], []
 
     async def _wait_until(self, cond: Callable[[], bool], timeout: float, what: str) -> None:
         """Wait for a telemetry condition; DeviceTimeout if it does not happen in time."""
@@ -728,8 +884,70 @@ class CrazyflieRobot:
         except TimeoutError:
             raise DeviceTimeout(f"{self.name}: supervisor did not answer") from None
 
+    async def _supervisor_bits(self) -> int | None:
+        """supervisor.info now: asked on the supervisor port (protocol >= 12), else the latest
+        logged value; None when the firmware offers neither."""
+        if self._protocol >= 12:
+            return await self.supervisor_state()
+        return self._info
+
+    async def _request_arming(self, arm: bool) -> bool:
+        """Send an arming (or disarming) request; whether the supervisor accepted it.
+
+        Firmware before protocol 12 takes it on the platform port (cflib falls back by
+        itself) and its answer is not read here: True means "sent".
+        """
+        cf, worker = self._require_link()
+        if self._protocol < 12:
+            await worker.call(lambda: cf.supervisor.send_arming_request(arm))
+            return True
+        fut: asyncio.Future = asyncio.get_running_loop().create_future()
+        self._arm_waiters.append(fut)
+        await worker.call(lambda: cf.supervisor.send_arming_request(arm))
+        try:
+            success, _armed = await asyncio.wait_for(fut, self.options.command_timeout_s)
+        except TimeoutError:
+            raise DeviceTimeout(
+                f"{self.name}: supervisor did not answer the {'arming' if arm else 'disarm'} request"
+            ) from None
+        return success
+
+    async def _ready_to_fly(self, bits: int) -> None:
+        """Arm if the board needs it, then wait for "can fly" and "armed"; DeviceError saying
+        why not. (Just after a disarm the bits still say "can fly" for a supervisor tick.)"""
+        timeout = ARMING_SPINUP_S + self.options.command_timeout_s
+        deadline = time.monotonic() + timeout
+        asked = False
+        while not (bits >> BIT_CAN_FLY & 1 and bits >> BIT_IS_ARMED & 1):
+            why = why_cannot_fly(bits)
+            if why is not None:
+                raise DeviceError(f"{self.name}: takeoff refused: {why}")
+            if not asked and bits >> BIT_CAN_BE_ARMED & 1 and not bits >> BIT_AUTO_ARMED & 1:
+                asked = True
+                logger.info("%s: arming (this Crazyflie does not arm itself)", self.name)
+                if not await self._request_arming(True):
+                    raise DeviceError(
+                        f"{self.name}: takeoff refused: the supervisor refused to arm "
+                        f"({describe_info(bits)})"
+                    )
+            if time.monotonic() > deadline:
+                raise DeviceTimeout(
+                    f"{self.name}: takeoff refused: the supervisor is not ready to fly after "
+                    f"{timeout:.1f} s (pre-flight checks not passed or not armed; "
+                    f"{describe_info(bits)})"
+                )
+            await asyncio.sleep(0.02)
+            latest = await self._supervisor_bits()
+            if latest is None:
+                return
+            bits = latest
+
     async def takeoff(self, height: float | None = None) -> None:
-        """High-level takeoff to `height` m; returns once there. Refused if the supervisor says no."""
+        """High-level takeoff to `height` m; returns once there.
+
+        Refused, with the reason, if the battery is low or the supervisor cannot fly (locked,
+        crashed, tumbled, deck fault); a board that needs arming is armed first.
+        """
         height = self.options.takeoff_height if height is None else float(height)
         if not 0.0 < height <= self.options.max_height:
             raise DeviceError(
@@ -738,16 +956,14 @@ class CrazyflieRobot:
         cf, worker = self._require_link()
         if self._flight in (FlightState.FLYING, FlightState.TAKING_OFF, FlightState.LANDING):
             raise DeviceError(f"{self.name}: takeoff refused, already {self._flight.value}")
-        bits = await self.supervisor_state()
-        if bits is not None:
-            if bits & (1 << BIT_IS_LOCKED):
-                raise DeviceError(
-                    f"{self.name}: supervisor is locked (motors were cut); restart the Crazyflie"
-                )
-            if bits & (1 << BIT_IS_CRASHED | 1 << BIT_IS_TUMBLED):
-                raise DeviceError(f"{self.name}: supervisor reports crashed/tumbled")
         if self._battery_state in (PM_LOW_POWER, PM_SHUTDOWN):
             raise DeviceError(f"{self.name}: battery low (pm.state={self._battery_state})")
+        bits = await self._supervisor_bits()
+        if bits is not None:
+            why = why_cannot_fly(bits)
+            if why is not None:
+                raise DeviceError(f"{self.name}: takeoff refused: {why}")
+            await self._ready_to_fly(bits)
         duration = max(1.0, height / self.options.takeoff_speed)
 
         def go() -> None:
@@ -766,8 +982,17 @@ class CrazyflieRobot:
             if self._phase is FlightState.TAKING_OFF:
                 self._set_phase(None)
 
+    def _supervisor_says_flying(self) -> bool:
+        return self._info is not None and bool(self._info >> BIT_IS_FLYING & 1)
+
     async def land(self) -> None:
-        """Hand over to the high-level commander, land, then stop the motors."""
+        """Hand over to the high-level commander, land, stop the motors, and return once the
+        firmware says landed.
+
+        The supervisor keeps its is-flying bit 2 s after the motors stop; until it clears, the
+        phase stays LANDING (no take-off, no setpoints). A board that does not arm itself is
+        then disarmed, so its motors stop idling.
+        """
         cf, worker = self._require_link(allow_stale=True)
         z = self._pose.position[2] if self._pose else 0.0
         duration = max(1.0, z / self.options.takeoff_speed)
@@ -785,13 +1010,40 @@ class CrazyflieRobot:
                 "did not land",
             )
             await worker.call(cf.high_level_commander.stop)
+            await self._wait_until(
+                lambda: not self._supervisor_says_flying(),
+                IS_FLYING_HYSTERESIS_S + LANDED_MARGIN_S,
+                "supervisor still reports flying after touchdown (motors above idle?)",
+            )
+            info = self._info
+            if info is not None and info >> BIT_IS_ARMED & 1 and not info >> BIT_AUTO_ARMED & 1:
+                await self._disarm_after_landing()
             self._set_phase(None)
             await self._wait_until(
-                lambda: self._flight is FlightState.LANDED, 1.0, "motors still running after land"
+                lambda: self._flight is FlightState.LANDED,
+                self.options.command_timeout_s,
+                "not reported landed after land",
             )
         finally:
             if self._phase is FlightState.LANDING:
                 self._set_phase(None)
+
+    async def _disarm_after_landing(self) -> None:
+        """Disarm after a landing; a failure is logged, not raised (the vehicle is down, and
+        the firmware disarms by itself 3 s after landing)."""
+        try:
+            ok = await self._request_arming(False)
+        except DeviceError as exc:
+            ok, why = False, str(exc)
+        else:
+            why = "refused"
+        if not ok:
+            logger.warning(
+                "%s: landed, but the disarm request failed (%s); the firmware disarms 3 s "
+                "after landing",
+                self.name,
+                why,
+            )
 
     def send_setpoint(self, setpoint: Setpoint) -> None:
         """Latest target wins; the worker streams it at setpoint_rate_hz. Never blocks.
@@ -918,19 +1170,53 @@ class CrazyflieRobot:
         )
 
     async def emergency_stop(self) -> None:
-        """Supervisor emergency stop plus a commander stop: motors off now (the firmware locks)."""
-        cf = self._cf
-        if not self._connected or cf is None or self._worker is None:
-            raise DeviceError(f"{self.name}: not connected, cannot stop the motors")
-        self._worker.streaming = False
+        """Motors off now: a stop setpoint, then the supervisor's emergency stop (which locks).
 
-        def stop() -> None:
-            cf.supervisor.send_emergency_stop()
-            cf.commander.send_stop_setpoint()
+        The stop setpoint goes first because every cflib and firmware takes it; whatever
+        fails after it is reported once the stop is on its way. DeviceError if the vehicle
+        could not be locked (motors stopped, but a new setpoint would start them) or nothing
+        could be sent.
+        """
+        cf = self._cf
+        worker = self._worker
+        if not self._connected or cf is None or worker is None:
+            raise DeviceError(f"{self.name}: not connected, cannot stop the motors")
+        worker.streaming = False
+
+        def stop() -> dict[str, str]:
+            failed = {}
+            for what, send in (
+                ("stop setpoint", cf.commander.send_stop_setpoint),
+                ("supervisor emergency stop", lambda: cf.supervisor.send_emergency_stop()),
+            ):
+                try:
+                    send()
+                except Exception as exc:  # noqa: BLE001 - the next stop must still go out
+                    failed[what] = f"{type(exc).__name__}: {one_line(str(exc))}"
+            return failed
 
         # Not through the worker queue: a blocked radio send must not delay the stop.
-        await asyncio.get_running_loop().run_in_executor(None, stop)
+        failed = await asyncio.get_running_loop().run_in_executor(None, stop)
+        # ... and once more through it, after any position setpoint the worker was sending.
+        worker.post(cf.commander.send_stop_setpoint)
         self._set_phase(FlightState.EMERGENCY)
+        lock = failed.get("supervisor emergency stop")
+        if "stop setpoint" in failed and lock:
+            raise DeviceError(
+                f"{self.name}: emergency stop could not be sent (stop setpoint: "
+                f"{failed['stop setpoint']}; supervisor: {lock}); cut the power"
+            )
+        if lock:
+            raise DeviceError(
+                f"{self.name}: motors stopped by a stop setpoint, but the supervisor emergency "
+                f"stop failed ({lock}): the Crazyflie is not locked"
+            )
+        if failed:
+            logger.warning(
+                "%s: stop setpoint failed (%s); the supervisor emergency stop was sent",
+                self.name,
+                failed["stop setpoint"],
+            )
 
 
 def _parse_options(cfg: dict) -> CrazyflieOptions:

@@ -228,7 +228,7 @@ async def test_emergency_stop_stops_the_motors_first_whatever_raises(why):
                     warnings.simplefilter("error")
                 with pytest.raises(DeviceError, match="not locked"):
                     await robot.emergency_stop()
-            await wait_until(lambda: peer.counts["stop_setpoints"] == 1, 2.0, "stop setpoint")
+            await wait_until(lambda: peer.counts["stop_setpoints"] >= 1, 2.0, "stop setpoint")
             assert not peer.motors_on
             assert robot.flight_state is FlightState.EMERGENCY
             assert not robot.following
@@ -241,7 +241,7 @@ async def test_emergency_stop_sends_both_and_locks(peer):
         await robot.takeoff(0.3)
         await robot.emergency_stop()
         await wait_until(lambda: peer.counts["emergency_stops"] == 1, 2.0, "supervisor stop")
-        await wait_until(lambda: peer.counts["stop_setpoints"] == 1, 2.0, "stop setpoint")
+        await wait_until(lambda: peer.counts["stop_setpoints"] >= 1, 2.0, "stop setpoint")
         assert peer.locked and not peer.motors_on
 
 
