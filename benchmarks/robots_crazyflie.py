@@ -5,6 +5,12 @@ measured here (process time of this process / wall time) is the driver's: cflib'
 the worker thread and the event loop. The driver takes off, then follows a circle sent at
 50 Hz for --seconds (60; --quick: 10) and lands.
 
+Then take-off/land cycles (--cycles, 5; --quick: 3) on two boards: one that arms itself
+(Crazyflie 2.x) and one built with CONFIG_MOTORS_REQUIRE_ARMING (2.1 Brushless, Bolt), whose
+take-off includes the arming request. Per board: take-off time, land time and, inside it, the
+wait from touchdown until the supervisor's is-flying bit clears (its 2 s hysteresis), as
+median and worst.
+
 Pose age: the peer stamps each log packet with its 24-bit millisecond clock; the driver maps
 it onto time.monotonic() (shared by both processes on Linux); the age is the time the pose
 reached the sink minus the time the peer sent it.
@@ -31,7 +37,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from drivers.crazyflie import create_robot  # noqa: E402
-from pointd.types import LinkState, Setpoint  # noqa: E402
+from pointd.types import FlightState, LinkState, Setpoint  # noqa: E402
 
 
 class _Sink:
@@ -39,10 +45,14 @@ class _Sink:
         self.recording = False
         self.poses: list[tuple[float, float]] = []  # (received, pose.t)
         self.links: list = []
+        self.touchdown: float | None = None
+        self.watch_touchdown = False
 
     def on_pose(self, pose) -> None:
         if self.recording:
             self.poses.append((time.monotonic(), pose.t))
+        if self.watch_touchdown and self.touchdown is None and pose.position[2] < 0.05:
+            self.touchdown = time.monotonic()
 
     def on_link(self, status) -> None:
         self.links.append(status)
@@ -54,15 +64,67 @@ class _Sink:
         pass
 
 
-async def bench(seconds: float) -> dict:
+def _start_peer(*args: str) -> tuple[subprocess.Popen, dict]:
     peer = subprocess.Popen(
-        [sys.executable, "-m", "tests.peers.crazyflie_peer", "--until-stdin"],
+        [sys.executable, "-m", "tests.peers.crazyflie_peer", "--until-stdin", *args],
         cwd=REPO,
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         text=True,
     )
-    hello = json.loads(peer.stdout.readline())
+    return peer, json.loads(peer.stdout.readline())
+
+
+def _spread(values: list[float]) -> dict:
+    return {
+        "median": round(statistics.median(values), 3),
+        "worst": round(max(values), 3),
+        "n": len(values),
+    }
+
+
+async def cycles(require_arming: bool, n: int) -> dict:
+    """n take-off / land cycles on one board; times in seconds."""
+    peer, hello = _start_peer(*(["--require-arming"] if require_arming else []))
+    robot = create_robot(
+        {"name": "cf-cycles", "kind": "crazyflie", "uri": f"udp://127.0.0.1:{hello['port']}"}
+    )
+    sink = _Sink()
+    task = asyncio.create_task(robot.run(sink))
+    takeoff_s, land_s, confirm_s = [], [], []
+    try:
+        while robot.flight_state is not FlightState.LANDED:
+            await asyncio.sleep(0.05)
+        for _ in range(n):
+            t0 = time.monotonic()
+            await robot.takeoff(0.4)
+            takeoff_s.append(time.monotonic() - t0)
+            await asyncio.sleep(0.5)
+            sink.touchdown, sink.watch_touchdown = None, True
+            t0 = time.monotonic()
+            await robot.land()
+            t1 = time.monotonic()
+            sink.watch_touchdown = False
+            land_s.append(t1 - t0)
+            confirm_s.append(t1 - (sink.touchdown or t1))
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        out, _ = peer.communicate("\n", timeout=10)
+    peer_stats = json.loads(out.strip().splitlines()[-1])
+    return {
+        "board": "requires arming (2.1 Brushless, Bolt)" if require_arming else "auto-arm (2.x)",
+        "takeoff_s": _spread(takeoff_s),
+        "land_s": _spread(land_s),
+        "touchdown_to_landed_s": _spread(confirm_s),
+        "arm_requests_at_peer": peer_stats["arm_requests"].count(True),
+        "disarm_requests_at_peer": peer_stats["arm_requests"].count(False),
+    }
+
+
+async def bench(seconds: float) -> dict:
+    peer, hello = _start_peer()
     robot = create_robot(
         {"name": "cf-bench", "kind": "crazyflie", "uri": f"udp://127.0.0.1:{hello['port']}"}
     )
@@ -127,10 +189,13 @@ async def bench(seconds: float) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
-    ap.add_argument("--quick", action="store_true", help="10 s instead of 60")
+    ap.add_argument("--quick", action="store_true", help="10 s instead of 60, 3 cycles")
+    ap.add_argument("--cycles", type=int, default=5, help="take-off/land cycles per board")
     ap.add_argument("--out", type=Path, default=Path("results") / "robots_crazyflie.json")
     args = ap.parse_args()
     result = asyncio.run(bench(10.0 if args.quick else args.seconds))
+    n = 3 if args.quick else args.cycles
+    result["takeoff_land_cycles"] = [asyncio.run(cycles(arming, n)) for arming in (False, True)]
     print(json.dumps(result, indent=2))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")

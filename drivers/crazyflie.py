@@ -151,6 +151,7 @@ def one_line(message: str, limit: int = 200) -> str:
     text = ": ".join(lines) or "unknown error"
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
+
 PORT_PARAM, PORT_MEM, PORT_LOG, PORT_SUPERVISOR, PORT_LINK = 0x2, 0x4, 0x5, 0x9, 0xF
 KNOWN_PORTS = frozenset({0x0, 0x2, 0x3, 0x4, 0x5, 0x6, 0x7, 0x8, 0x9, 0xD, 0xF})
 SUPERVISOR_GET_STATE, SUPERVISOR_ARM = 0x0C, 0x01
@@ -585,9 +586,7 @@ class CrazyflieRobot:
             from cflib.crazyflie import Crazyflie
 
             cf = Crazyflie(rw_cache=self.options.toc_cache or None)
-            cf.fully_connected.add_callback(
-                lambda uri: _to_loop(loop, _set_result, ready, None)
-            )
+            cf.fully_connected.add_callback(lambda uri: _to_loop(loop, _set_result, ready, None))
             cf.connection_failed.add_callback(
                 lambda uri, msg: _to_loop(
                     loop, _set_exception, ready, DeviceError(f"connection failed: {one_line(msg)}")

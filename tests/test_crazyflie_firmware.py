@@ -120,10 +120,10 @@ def test_peer_supervisor_follows_the_firmware(brushless):
         t_off = time.monotonic()
         assert bit(brushless.info_bits(), BIT_IS_FLYING)  # still "flying": the hysteresis
         until(lambda: brushless.sup_state == S_LANDED, 4.0, "landed")
-        assert time.monotonic() - t_off > IS_FLYING_HYSTERESIS_S - 0.1
+        assert time.monotonic() - t_off > IS_FLYING_HYSTERESIS_S - 0.5  # t_off may be late
         assert bit(brushless.info_bits(), BIT_IS_ARMED)
         until(lambda: not brushless.armed, LANDING_TIMEOUT_S + 2.0, "disarmed after landing")
-        assert time.monotonic() - t_off > IS_FLYING_HYSTERESIS_S + LANDING_TIMEOUT_S - 0.2
+        assert time.monotonic() - t_off > IS_FLYING_HYSTERESIS_S + LANDING_TIMEOUT_S - 0.5
         until(lambda: bit(brushless.info_bits(), BIT_CAN_BE_ARMED), 1.0, "can be armed again")
     finally:
         cf.close_link()

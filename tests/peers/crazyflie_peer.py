@@ -342,7 +342,9 @@ class FakeCrazyflie:
         """One supervisor tick: the conditions, then at most one transition."""
         if self.thrust:
             self.last_thrust_t = now
-        flying = self.last_thrust_t is not None and now - self.last_thrust_t < IS_FLYING_HYSTERESIS_S
+        flying = (
+            self.last_thrust_t is not None and now - self.last_thrust_t < IS_FLYING_HYSTERESIS_S
+        )
         st, age = self.sup_state, now - self.state_since
         preflight_fault = self.tumbled or self.deck_fault
         if self.locked:
@@ -727,8 +729,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--port", type=int, default=0)
     ap.add_argument("--seconds", type=float, default=0.0)
     ap.add_argument("--until-stdin", action="store_true")
+    ap.add_argument(
+        "--require-arming", action="store_true", help="a board without auto-arm (2.1 Brushless)"
+    )
     args = ap.parse_args(argv)
-    peer = FakeCrazyflie(port=args.port).start()
+    peer = FakeCrazyflie(port=args.port, require_arming=args.require_arming).start()
     print(json.dumps({"port": peer.port, "boot": peer.boot}), flush=True)
     t0 = time.process_time()
     try:
@@ -748,6 +753,7 @@ def main(argv: list[str] | None = None) -> None:
     )[-50:]
     snap["setpoint_count"] = len(times)
     snap["cpu_s"] = time.process_time() - t0
+    snap["arm_requests"] = list(peer.arm_requests)
     peer.stop()
     print(json.dumps(snap), flush=True)
 
