@@ -75,6 +75,15 @@ def _start_peer(*args: str) -> tuple[subprocess.Popen, dict]:
     return peer, json.loads(peer.stdout.readline())
 
 
+async def _stop(task: asyncio.Task, peer: subprocess.Popen) -> dict:
+    """Cancel the driver, end the peer and return the statistics it printed."""
+    task.cancel()
+    with contextlib.suppress(asyncio.CancelledError):
+        await task
+    out, _ = peer.communicate("\n", timeout=10)
+    return json.loads(out.strip().splitlines()[-1])
+
+
 def _spread(values: list[float]) -> dict:
     return {
         "median": round(statistics.median(values), 3),
@@ -108,11 +117,7 @@ async def cycles(require_arming: bool, n: int) -> dict:
             land_s.append(t1 - t0)
             confirm_s.append(t1 - (sink.touchdown or t1))
     finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
-        out, _ = peer.communicate("\n", timeout=10)
-    peer_stats = json.loads(out.strip().splitlines()[-1])
+        peer_stats = await _stop(task, peer)
     return {
         "board": "requires arming (2.1 Brushless, Bolt)" if require_arming else "auto-arm (2.x)",
         "takeoff_s": _spread(takeoff_s),
@@ -151,11 +156,7 @@ async def bench(seconds: float) -> dict:
         stats = robot.stats
         await robot.land()
     finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
-        out, _ = peer.communicate("\n", timeout=10)
-    peer_stats = json.loads(out.strip().splitlines()[-1])
+        peer_stats = await _stop(task, peer)
     offset, boot = stats["clock_offset_s"], hello["boot"]
     ages_ms = [(recv - (t - offset + boot)) * 1000.0 for recv, t in sink.poses]
     first, last = peer_stats["setpoint_times"]
