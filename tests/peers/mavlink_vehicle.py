@@ -9,8 +9,15 @@ limited in speed and acceleration), so it lags and smooths a jittery target
 like a real copter instead of copying it.
 
 Behaviour:
-- Heartbeat at 1 Hz with the flavour's autopilot id and custom_mode encoding
-  (ArduPilot copter mode numbers; PX4 main/sub mode in bytes 2 and 3).
+- Heartbeat at 1 Hz with the flavour's autopilot id, the airframe's MAV_TYPE
+  and custom_mode encoding. ArduPilot numbers its modes per vehicle, so
+  ``vehicle`` picks the table: "copter" (MAV_TYPE_QUADROTOR, ArduCopter/mode.h:
+  GUIDED 4, LAND 9), "quadplane" (MAV_TYPE_VTOL_QUADROTOR) and "plane"
+  (MAV_TYPE_FIXED_WING, ArduPlane/mode.h: ACRO 4, GUIDED 15, QLAND 20), "rover"
+  (MAV_TYPE_GROUND_ROVER, Rover/mode.h: HOLD 4, GUIDED 15). The tables below
+  are transcribed from those enums in ArduPilot/ardupilot (not taken from
+  pymavlink, which the driver uses, so the two are checked against each other).
+  PX4 puts main/sub mode in bytes 2 and 3 (px4_custom_mode.h) for every type.
 - SET_MESSAGE_INTERVAL streams LOCAL_POSITION_NED, ATTITUDE, SYS_STATUS,
   BATTERY_STATUS and EXTENDED_SYS_STATE at the requested interval.
 - Commands are acknowledged: DO_SET_MODE, ARM/DISARM (refused while the
@@ -18,15 +25,27 @@ Behaviour:
   NAV_TAKEOFF (ArduPilot: GUIDED and armed; above the fence altitude refused),
   NAV_LAND; unknown commands get MAV_RESULT_UNSUPPORTED.
 - ArduPilot takes position targets only in GUIDED and rejects targets outside
-  the fence; PX4 refuses OFFBOARD unless setpoints have streamed (> 2 Hz) and
-  falls back to hold (AUTO.LOITER) when they stop for 0.5 s.
+  the fence; PX4 refuses OFFBOARD unless setpoints have streamed (> 2 Hz).
+- PX4 offboard loss: in OFFBOARD, no setpoint for ``offboard_loss_timeout`` s
+  (COM_OF_LOSS_T, default 1.0 s in PX4-Autopilot's
+  src/modules/commander/commander_params.yaml) triggers the offboard-loss
+  action (COM_OBL_RC_ACT default 0: Position mode, failsafe.cpp
+  fromOffboardLossActParam); here Position mode without sticks holds position.
 - GCS-loss failsafe: no GCS heartbeat for `gcs_timeout` s while flying -> LAND
   (ArduPilot) or RTL (PX4: back over home, then land).
 - Signing: with a key, outgoing frames are signed and unsigned incoming ones
   are dropped (so unsigned commands are never acted on or acknowledged).
-- Faults: `go_silent()` cuts the link both ways; `send_malformed(n)` sends junk.
+- Faults: `go_silent()` cuts the link both ways; `send_malformed(n)` sends junk;
+  `lose_commands(cmd, n)` loses the next n COMMAND_LONGs of a kind on the way
+  up, `lose_acks(cmd, n)` acts on them but loses their COMMAND_ACKs.
+- ``radio=SikRadio()`` puts a pair of SiK telemetry radios between the GCS and
+  the vehicle (see `SikRadio`): bandwidth shared by both directions, the
+  radios' buffers, and RADIO_STATUS from system 51, component 68 to both ends.
+  The vehicle throttles its streams on its radio's txbuf as its firmware does
+  (ArduPilot: GCS_Common.cpp handle_radio_status, stream_slowdown_ms;
+  PX4: mavlink_main.cpp update_radio_status, a rate multiplier).
 
-Run alone: ``python -m tests.peers.mavlink_vehicle --autopilot px4`` prints its port.
+Run alone: ``python -m tests.peers.mavlink_vehicle --autopilot px4 [--sik]`` prints its port.
 """
 
 from __future__ import annotations
@@ -46,7 +65,33 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 log = logging.getLogger(__name__)
 
-ACM = {name: num for num, name in mavutil.mode_mapping_acm.items()}
+# ArduPilot mode numbers per vehicle, transcribed from each vehicle's `enum Number` in
+# ArduPilot/ardupilot: ArduCopter/mode.h, ArduPlane/mode.h (the Q modes are the QuadPlane's),
+# Rover/mode.h. Names are spelt as pymavlink's tables spell them.
+COPTER_MODES = {
+    "STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6,
+    "CIRCLE": 7, "LAND": 9, "DRIFT": 11, "SPORT": 13, "FLIP": 14, "AUTOTUNE": 15,
+    "POSHOLD": 16, "BRAKE": 17, "THROW": 18, "AVOID_ADSB": 19, "GUIDED_NOGPS": 20,
+    "SMART_RTL": 21,
+}  # fmt: skip
+PLANE_MODES = {
+    "MANUAL": 0, "CIRCLE": 1, "STABILIZE": 2, "TRAINING": 3, "ACRO": 4, "FBWA": 5, "FBWB": 6,
+    "CRUISE": 7, "AUTOTUNE": 8, "AUTO": 10, "RTL": 11, "LOITER": 12, "TAKEOFF": 13,
+    "AVOID_ADSB": 14, "GUIDED": 15, "INITIALISING": 16, "QSTABILIZE": 17, "QHOVER": 18,
+    "QLOITER": 19, "QLAND": 20, "QRTL": 21, "QAUTOTUNE": 22, "QACRO": 23, "THERMAL": 24,
+}  # fmt: skip
+ROVER_MODES = {
+    "MANUAL": 0, "ACRO": 1, "STEERING": 3, "HOLD": 4, "LOITER": 5, "FOLLOW": 6, "SIMPLE": 7,
+    "AUTO": 10, "RTL": 11, "SMART_RTL": 12, "GUIDED": 15, "INITIALISING": 16,
+}  # fmt: skip
+# vehicle -> (heartbeat MAV_TYPE, ArduPilot mode table, ArduPilot's mode at boot)
+VEHICLES = {
+    "copter": (mav2.MAV_TYPE_QUADROTOR, COPTER_MODES, "STABILIZE"),
+    "quadplane": (mav2.MAV_TYPE_VTOL_QUADROTOR, PLANE_MODES, "MANUAL"),
+    "plane": (mav2.MAV_TYPE_FIXED_WING, PLANE_MODES, "MANUAL"),
+    "rover": (mav2.MAV_TYPE_GROUND_ROVER, ROVER_MODES, "MANUAL"),
+}
+RADIO_SYSID, RADIO_COMPID = ord("3"), ord("D")  # SiK's RADIO_SOURCE_SYSTEM/COMPONENT: 51, 68
 STREAMABLE = {
     mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
     mav2.MAVLINK_MSG_ID_ATTITUDE,
@@ -62,6 +107,183 @@ def px4_custom_mode(name: str) -> int:
     return (main << 16) | (sub << 24)
 
 
+class SikRadio:
+    """A pair of SiK telemetry radios (GCS side and vehicle side), after ArduPilot/SiK's firmware.
+
+    - Air time (Firmware/radio/tdm.c, tdm_init): ``ticks_per_byte = (8 + 8e6/air_rate)/16 + 1``
+      ticks of 16 us, a packet costs ``packet_latency = 13*ticks_per_byte + 13`` ticks plus its
+      bytes (Golay ECC doubles the byte cost, adds 4 bytes, halves the packet), each radio's
+      transmit window holds 3 full packets (capped by MAX_WINDOW, 131 ms by default), and a
+      silence of 2 packet latencies follows each window. The two radios take turns; a radio
+      with nothing to send yields its window to the other. At the default AIR_SPEED of 64
+      (parameters.c) that is 750 bytes per 114 ms window, a 237 ms round: about 3.2 kB/s each
+      way while both have data, 6.3 kB/s in all.
+    - Buffers (serial.c): each radio queues what its serial port receives in a 1850-byte rx
+      buffer (boards other than the Si1030) until air time comes; bytes that do not fit are
+      dropped (``serial_rx_overflow``). Here whole frames are dropped and counted.
+    - RADIO_STATUS (mavlink.c, MAVLink_report; packet.c spots the heartbeat): once per MAVLink
+      heartbeat a radio sees on its serial port, it writes RADIO_STATUS back to that port from
+      system 51 ('3'), component 68 ('D'), unsigned, in the MAVLink version of the heartbeat.
+      ``txbuf`` is that radio's free rx-buffer space in percent (serial_read_space), ``rssi`` and
+      ``noise`` its own averaged RSSI-register readings and ``remrssi``/``remnoise`` the other
+      radio's, in the radio's units: dBm = raw / 1.9 - 127 (SiK documentation; the Si1000
+      datasheet's RSSI curve). ``rxerrors`` and ``fixed`` count receive errors and ECC fixes.
+    """
+
+    RX_BUFFER = 1850
+    ROUND_TICK_S = 16e-6
+
+    def __init__(
+        self,
+        air_speed_kbps: int = 64,
+        *,
+        ecc: bool = False,
+        max_window_ms: int = 131,
+        rssi: int = 160,
+        remrssi: int = 150,
+        noise: int = 50,
+        remnoise: int = 55,
+    ) -> None:
+        tpb = (8 + 8_000_000 // (air_speed_kbps * 1000)) // 16 + 1
+        latency = 13 * tpb + 13
+        max_packet = 250  # MAX_PACKET_LENGTH 252 less the 2-byte trailer
+        if ecc:
+            max_packet = 252 // 2 - 8
+            tpb *= 2
+            latency += 4 * tpb
+        window = min(3 * (latency + max_packet * tpb), max_window_ms * 62, 0x1FFF)
+        self.window_s = window * self.ROUND_TICK_S
+        self.silence_s = 2 * latency * self.ROUND_TICK_S
+        self.byte_s = tpb * self.ROUND_TICK_S
+        self.packet_s = latency * self.ROUND_TICK_S
+        self.max_packet = max_packet
+        self.rssi, self.remrssi, self.noise, self.remnoise = rssi, remrssi, noise, remnoise
+        # per direction: queued frames [(frame, time queued)], bytes queued, bytes dropped
+        self.up: deque[tuple[bytes, float]] = deque()
+        self.down: deque[tuple[bytes, float]] = deque()
+        self.queued = {"up": 0, "down": 0}
+        self.dropped = {"up": 0, "down": 0}
+        self.delays: dict[str, list[float]] = {"up": [], "down": []}
+        self._sent_of_head = {"up": 0.0, "down": 0.0}  # bytes of the head frame already on air
+        self._t0: float | None = None
+        self._last: float | None = None
+        self._status_to_gcs = self._status_to_vehicle = False
+        self._enc_gcs = mav2.MAVLink(None, RADIO_SYSID, RADIO_COMPID)
+        self._enc_vehicle = mav2.MAVLink(None, RADIO_SYSID, RADIO_COMPID)
+
+    def per_direction_bytes_s(self) -> float:
+        """Payload bytes per second one way while both radios have data to send."""
+        per_window = self.window_s / self.byte_s * self._efficiency()
+        return per_window / (2 * (self.window_s + self.silence_s))
+
+    def summary(self) -> dict[str, object]:
+        """Bytes dropped and queueing delay (median, 95th percentile, max, s) per direction."""
+        out: dict[str, object] = {"dropped_bytes": dict(self.dropped)}
+        for d, xs in self.delays.items():
+            ys = sorted(xs)
+            out[f"{d}_delay_s"] = (
+                {
+                    "median": ys[len(ys) // 2],
+                    "p95": ys[int(0.95 * (len(ys) - 1))],
+                    "max": ys[-1],
+                    "frames": len(ys),
+                }
+                if ys
+                else None
+            )
+        return out
+
+    def txbuf(self, direction: str) -> int:
+        """The free rx-buffer percentage the radio feeding `direction` reports."""
+        space = self.RX_BUFFER - self.queued[direction]
+        return (100 * (space // 8)) // (self.RX_BUFFER // 8)
+
+    @staticmethod
+    def _is_heartbeat(data: bytes) -> bool:
+        # packet.c: a MAVLink 2 frame with message id 0 (bytes 7-9) is a heartbeat
+        return len(data) >= 10 and data[0] == 0xFD and data[7:10] == b"\0\0\0"
+
+    def _queue(self, direction: str, data: bytes, now: float) -> None:
+        if self.queued[direction] + len(data) > self.RX_BUFFER:
+            self.dropped[direction] += len(data)
+            return
+        (self.up if direction == "up" else self.down).append((data, now))
+        self.queued[direction] += len(data)
+
+    def from_gcs(self, data: bytes, now: float) -> None:
+        """Bytes the GCS wrote to its radio's serial port."""
+        if self._is_heartbeat(data):
+            self._status_to_gcs = True
+        self._queue("up", data, now)
+
+    def from_vehicle(self, data: bytes, now: float) -> None:
+        """Bytes the autopilot wrote to its radio's serial port."""
+        if self._is_heartbeat(data):
+            self._status_to_vehicle = True
+        self._queue("down", data, now)
+
+    def _status(self, enc: mav2.MAVLink, local: str) -> bytes:
+        rssi, noise = (self.rssi, self.noise) if local == "up" else (self.remrssi, self.remnoise)
+        rem, remn = (self.remrssi, self.remnoise) if local == "up" else (self.rssi, self.noise)
+        msg = enc.radio_status_encode(rssi, rem, self.txbuf(local), noise, remn, 0, 0)
+        return bytes(msg.pack(enc))
+
+    def pump(self, now: float) -> tuple[list[bytes], list[bytes]]:
+        """Advance air time to `now`: (bytes for the vehicle's port, bytes for the GCS's port)."""
+        to_vehicle: list[bytes] = []
+        to_gcs: list[bytes] = []
+        if self._status_to_gcs:  # written straight back to the GCS's serial port
+            self._status_to_gcs = False
+            to_gcs.append(self._status(self._enc_gcs, "up"))
+        if self._status_to_vehicle:
+            self._status_to_vehicle = False
+            to_vehicle.append(self._status(self._enc_vehicle, "down"))
+        if self._t0 is None:
+            self._t0 = self._last = now
+            return to_vehicle, to_gcs
+        assert self._last is not None
+        t, self._last = self._last, now
+        round_s = 2 * (self.window_s + self.silence_s)
+        while t < now:  # walk the TDM round: GCS window, silence, vehicle window, silence
+            phase = (t - self._t0) % round_s
+            if phase < self.window_s:
+                owner, end = "up", t + (self.window_s - phase)
+            elif phase < self.window_s + self.silence_s:
+                t = min(now, t + (self.window_s + self.silence_s - phase))
+                continue
+            elif phase < 2 * self.window_s + self.silence_s:
+                owner, end = "down", t + (2 * self.window_s + self.silence_s - phase)
+            else:
+                t = min(now, t + (round_s - phase))
+                continue
+            end = min(end, now)
+            other = "down" if owner == "up" else "up"
+            talker = owner if self.queued[owner] else other  # an idle radio yields its window
+            if self.queued[talker]:
+                out = to_vehicle if talker == "up" else to_gcs
+                self._send(talker, (end - t) / self.byte_s * self._efficiency(), end, out)
+            t = end
+        return to_vehicle, to_gcs
+
+    def _efficiency(self) -> float:
+        return self.max_packet * self.byte_s / (self.packet_s + self.max_packet * self.byte_s)
+
+    def _send(self, direction: str, budget: float, now: float, out: list[bytes]) -> None:
+        q = self.up if direction == "up" else self.down
+        while q and budget > 0:
+            data, t_in = q[0]
+            need = len(data) - self._sent_of_head[direction]
+            if need > budget:
+                self._sent_of_head[direction] += budget
+                return
+            budget -= need
+            q.popleft()
+            self._sent_of_head[direction] = 0.0
+            self.queued[direction] -= len(data)
+            self.delays[direction].append(now - t_in)
+            out.append(data)
+
+
 class _Out:
     def __init__(self, vehicle: MavlinkVehicle) -> None:
         self.vehicle = vehicle
@@ -71,7 +293,7 @@ class _Out:
 
 
 class MavlinkVehicle:
-    """An emulated ArduPilot or PX4 multicopter speaking MAVLink 2 over UDP."""
+    """An emulated ArduPilot or PX4 vehicle (a multicopter unless `vehicle` says otherwise)."""
 
     def __init__(
         self,
@@ -91,10 +313,25 @@ class MavlinkVehicle:
         rate: float = 200.0,
         send_to: tuple[str, int] | None = None,
         transport: str = "udp",
+        vehicle: str = "copter",
+        radio: SikRadio | None = None,
+        offboard_loss_timeout: float = 1.0,
     ) -> None:
         if autopilot not in ("ardupilot", "px4"):
             raise ValueError(f"autopilot: {autopilot!r}")
+        if vehicle not in VEHICLES:
+            raise ValueError(f"vehicle: {vehicle!r}")
         self.autopilot = autopilot
+        self.vehicle = vehicle
+        self.mav_type, self.modes, boot_mode = VEHICLES[vehicle]
+        self.radio = radio
+        self.offboard_loss_timeout = offboard_loss_timeout
+        self.stream_slowdown_s = 0.0  # ArduPilot: added to every stream interval
+        self.rate_mult = 1.0  # PX4: multiplies every stream rate
+        self._lose_commands: dict[int, int] = {}
+        self._lose_acks: dict[int, int] = {}
+        self.lost_commands = 0
+        self.lost_acks = 0
         self.gcs_timeout = gcs_timeout
         self.max_speed = max_speed
         self.pos_gain = pos_gain
@@ -142,7 +379,7 @@ class MavlinkVehicle:
         self.yaw = 0.0
         self.target: list[float] | None = None
         self.armed = False
-        self.mode = "STABILIZE" if autopilot == "ardupilot" else "POSCTL"
+        self.mode = boot_mode if autopilot == "ardupilot" else "POSCTL"
         self.landed_state = mav2.MAV_LANDED_STATE_ON_GROUND
         self.battery_v = 16.8
         self.intervals: dict[int, float] = {}
@@ -202,6 +439,16 @@ class MavlinkVehicle:
                 self._tx(bytes(bad))
                 self._tx(good[: len(good) // 2])
 
+    def lose_commands(self, command: int, count: int) -> None:
+        """Lose the next `count` COMMAND_LONGs with this command id before the vehicle sees them."""
+        with self._lock:
+            self._lose_commands[command] = count
+
+    def lose_acks(self, command: int, count: int) -> None:
+        """Act on the next `count` commands with this id but lose their COMMAND_ACKs."""
+        with self._lock:
+            self._lose_acks[command] = count
+
     def _pack(self, msg: mav2.MAVLink_message) -> bytes:
         return bytes(msg.pack(self._mav))
 
@@ -228,12 +475,19 @@ class MavlinkVehicle:
     def custom_mode(self) -> int:
         """The heartbeat's custom_mode for the current mode."""
         if self.autopilot == "ardupilot":
-            return ACM[self.mode]
+            return self.modes[self.mode]
         return px4_custom_mode(self.mode)
 
     def _tx(self, data: bytes) -> None:
+        """The vehicle writes bytes toward the GCS (through the radio pair, if any)."""
         if self.silent:
             return
+        if self.radio is not None:
+            self.radio.from_vehicle(data, time.monotonic())
+            return
+        self._wire(data)
+
+    def _wire(self, data: bytes) -> None:
         try:
             if self._client is not None:
                 step = self.tcp_chunk or len(data)
@@ -262,7 +516,17 @@ class MavlinkVehicle:
             with self._lock:
                 if data and not self.silent:
                     self._gcs = self._send_to or addr
-                    self._receive(data, now)
+                    if self.radio is not None:
+                        self.radio.from_gcs(data, now)
+                    else:
+                        self._receive(data, now)
+                if self.radio is not None:
+                    up, down = self.radio.pump(now)
+                    for frame in up:
+                        self._receive(frame, now)
+                    for frame in down:
+                        if not self.silent:
+                            self._wire(frame)
                 self._physics(now - last, now)
                 last = now
                 if now >= next_hb:
@@ -304,15 +568,47 @@ class MavlinkVehicle:
                 if msg.type == mav2.MAV_TYPE_GCS:
                     self._last_gcs_hb = now
             elif mtype == "COMMAND_LONG":
+                if self._lose_commands.get(msg.command, 0) > 0:
+                    self._lose_commands[msg.command] -= 1
+                    self.lost_commands += 1
+                    continue
                 self._command(msg, now)
+            elif mtype == "RADIO_STATUS" and msg.get_srcSystem() == RADIO_SYSID:
+                self._radio_status(msg.txbuf)
             elif mtype == "SET_POSITION_TARGET_LOCAL_NED":
                 self._position_target(msg, now)
             elif mtype == "TIMESYNC" and msg.tc1 == 0:
                 self._mav.timesync_send(time.monotonic_ns(), msg.ts1)
 
+    def _radio_status(self, txbuf: int) -> None:
+        """Throttle the streams on the vehicle radio's free buffer, as each firmware does."""
+        if self.autopilot == "ardupilot":  # GCS_Common.cpp, GCS_MAVLINK::handle_radio_status
+            slow = self.stream_slowdown_s
+            if txbuf < 20 and slow < 2.0:
+                slow += 0.06
+            elif txbuf < 50 and slow < 2.0:
+                slow += 0.02
+            elif txbuf > 95 and slow > 0.2:
+                slow -= 0.04
+            elif txbuf > 90 and slow != 0:
+                slow = max(0.0, slow - 0.02)
+            self.stream_slowdown_s = slow
+        else:  # mavlink_main.cpp, Mavlink::update_radio_status
+            if txbuf < 25:
+                self.rate_mult *= 0.8
+            elif txbuf < 35:
+                self.rate_mult *= 0.975
+            elif txbuf > 50:
+                self.rate_mult *= 1.025
+            self.rate_mult = min(1.0, max(0.01, self.rate_mult))
+
     # -------------------------------------------------------------- commands
     def _ack(self, msg: mav2.MAVLink_command_long_message, result: int) -> None:
         self.commands.append((msg.command, result))
+        if self._lose_acks.get(msg.command, 0) > 0:
+            self._lose_acks[msg.command] -= 1
+            self.lost_acks += 1
+            return
         self._mav.command_ack_send(
             msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
         )
@@ -348,7 +644,7 @@ class MavlinkVehicle:
 
     def _set_mode_cmd(self, msg: mav2.MAVLink_command_long_message, now: float) -> int:
         if self.autopilot == "ardupilot":
-            names = [n for n, num in ACM.items() if num == int(msg.param2)]
+            names = [n for n, num in self.modes.items() if num == int(msg.param2)]
             if not names:
                 return mav2.MAV_RESULT_DENIED
             name = names[0]
@@ -376,7 +672,7 @@ class MavlinkVehicle:
                 self.landed_state = (
                     mav2.MAV_LANDED_STATE_LANDING if name == "LAND" else self.landed_state
                 )
-        if name == "LOITER" or (name == "GUIDED" and self.target is None):
+        if name in ("LOITER", "POSCTL") or (name == "GUIDED" and self.target is None):
             self.target = list(self.position)
 
     def _arm_cmd(self, msg: mav2.MAVLink_command_long_message) -> int:
@@ -392,7 +688,11 @@ class MavlinkVehicle:
                     if self.autopilot == "ardupilot"
                     else mav2.MAV_RESULT_DENIED
                 )
-            if self.autopilot == "ardupilot" and self.mode not in ("GUIDED", "STABILIZE", "LOITER"):
+            if (
+                self.autopilot == "ardupilot"
+                and self.vehicle == "copter"
+                and self.mode not in ("GUIDED", "STABILIZE", "LOITER")
+            ):
                 return mav2.MAV_RESULT_FAILED
             self.armed = True
             self.target = list(self.position) if self.autopilot == "ardupilot" else self.target
@@ -447,9 +747,10 @@ class MavlinkVehicle:
         if self.autopilot == "px4" and self.mode == "OFFBOARD":
             if self.target is None and self._px4_pending is not None:
                 self.target = self._px4_pending
-            if self._setpoint_times and now - self._setpoint_times[-1] > 0.5 and self.armed:
+            last = self._setpoint_times[-1] if self._setpoint_times else -math.inf
+            if self.armed and now - last > self.offboard_loss_timeout:
                 self.failsafe = "offboard loss"
-                self._enter_mode("LOITER")
+                self._enter_mode("POSCTL")  # COM_OBL_RC_ACT 0: Position mode
         if self.armed and self._flying() and now - self._last_gcs_hb > self.gcs_timeout:
             self.failsafe = "gcs loss"
             self._enter_mode("LAND" if self.autopilot == "ardupilot" else "RTL")
@@ -520,12 +821,13 @@ class MavlinkVehicle:
         status = mav2.MAV_STATE_ACTIVE if self.armed else mav2.MAV_STATE_STANDBY
         if self.failsafe:
             status = mav2.MAV_STATE_CRITICAL
-        self._mav.heartbeat_send(mav2.MAV_TYPE_QUADROTOR, ap, base, self.custom_mode, status)
+        self._mav.heartbeat_send(self.mav_type, ap, base, self.custom_mode, status)
 
     def _send_streams(self, now: float) -> None:
-        for msg_id, interval in self.intervals.items():
+        for msg_id, requested in self.intervals.items():
             if now < self._next_due.get(msg_id, 0.0):
                 continue
+            interval = requested / self.rate_mult + self.stream_slowdown_s
             due = self._next_due.get(msg_id, now) + interval
             self._next_due[msg_id] = due if due > now else now + interval
             self._send_one(msg_id)
@@ -566,10 +868,19 @@ def main() -> None:
     ap.add_argument("--port", type=int, default=0)
     ap.add_argument("--signing-key-hex", default=None)
     ap.add_argument("--gcs-timeout", type=float, default=5.0)
+    ap.add_argument("--vehicle", choices=sorted(VEHICLES), default="copter")
+    ap.add_argument(
+        "--sik", type=int, metavar="AIR_KBPS", default=0, help="a SiK radio pair at this AIR_SPEED"
+    )
     args = ap.parse_args()
     key = bytes.fromhex(args.signing_key_hex) if args.signing_key_hex else None
     vehicle = MavlinkVehicle(
-        args.autopilot, port=args.port, signing_key=key, gcs_timeout=args.gcs_timeout
+        args.autopilot,
+        port=args.port,
+        signing_key=key,
+        gcs_timeout=args.gcs_timeout,
+        vehicle=args.vehicle,
+        radio=SikRadio(args.sik) if args.sik else None,
     )
     signal.signal(signal.SIGTERM, _interrupt)
     print(json.dumps({"port": vehicle.port}), flush=True)
@@ -579,7 +890,10 @@ def main() -> None:
                 time.sleep(1.0)
         except KeyboardInterrupt:
             pass
-    print(json.dumps(vehicle.setpoint_summary()), flush=True)
+    summary: dict[str, object] = dict(vehicle.setpoint_summary())
+    if vehicle.radio is not None:
+        summary["radio"] = vehicle.radio.summary()
+    print(json.dumps(summary), flush=True)
 
 
 if __name__ == "__main__":
