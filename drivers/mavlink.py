@@ -13,9 +13,43 @@ back (the autopilot holds or runs its own failsafe meanwhile).
 
 Flavours:
 - ArduPilot: GUIDED mode, arm, MAV_CMD_NAV_TAKEOFF, position targets, LAND mode.
+  ArduPilot numbers its modes per vehicle (Copter GUIDED 4 / LAND 9, Plane 4 is
+  ACRO, Rover 4 is HOLD), so mode numbers come from the table pymavlink keeps
+  for the heartbeat's MAV_TYPE (mavutil.mode_mapping_bynumber).
 - PX4: setpoints stream first (PX4 refuses OFFBOARD without them), then
-  OFFBOARD, arm, the climb is a setpoint; landing is AUTO.LAND.
+  OFFBOARD, arm, the climb is a setpoint; landing is AUTO.LAND. Setpoints keep
+  streaming until the vehicle confirms AUTO.LAND (COMMAND_ACK, or the
+  heartbeat's custom_mode when acks are lost): PX4 leaves OFFBOARD for its
+  offboard-loss action COM_OF_LOSS_T (1 s by default) after the last setpoint,
+  and a lost LAND command must not hand the vehicle to that failsafe.
 - ``autopilot = "auto"`` picks one from the vehicle heartbeat's autopilot field.
+- Airframes: multirotors and helicopters (the MAV_TYPEs pymavlink maps to
+  Copter's table). Flying any other type (QuadPlane, plane, rover, boat, sub)
+  is refused with one line naming the type; its telemetry is still read.
+
+Link budget (bandwidth from the MAVLink 2 frame sizes: 10-byte header, the
+payload, 2-byte CRC, 13 more when signed; `frame_bytes`): at 50 Hz the
+setpoints need about 3.3 kB/s up and pose plus attitude about 4.4 kB/s down.
+A SiK telemetry radio at its default AIR_SPEED of 64 kbit/s carries about
+3.2 kB/s each way while both directions are busy (its TDM windows, see
+`sik_bytes_per_s`), so the rates are planned to the link, with 20% headroom:
+- a serial URI's baud bounds each direction to baud/10 bytes/s (8N1);
+- RADIO_STATUS from a SiK radio (system 51, component 68, ArduPilot/SiK's
+  mavlink.c) bounds it to the radio's air rate (`radio_air_kbps`);
+- the radio's ``txbuf`` (free space of its serial buffer, i.e. of what we sent
+  that has not gone on air yet) throttles the setpoint stream further, in
+  steps once per RADIO_STATUS as PX4's mavlink_main.cpp (x0.8 below 25%, x0.975
+  below 35%, x1.025 above 50%) and ArduPilot's handle_radio_status (below 20%
+  and 50%, above 90% and 95%) do for their streams: x0.8 below 50%, x0.95 below
+  75%, x1.025 above 90%, never above the plan, at least 5 Hz. The thresholds are
+  higher than theirs because a queued setpoint is a late one: 25% of SiK's
+  1850-byte buffer is already ~0.3 s at 64 kbit/s; a TDM half-round of backlog
+  (~17% at the plan) is normal and left alone.
+Each reduction is logged with the rates chosen. RADIO_STATUS rssi/noise are
+in the radio's own units; SiK's are converted with dBm = raw / 1.9 - 127 (the
+SiK documentation's formula, from the Si1000 RSSI curve). Link quality is then
+the smaller fade margin (signal over noise, local and remote) over 20 dB,
+capped at 1, and never more than the share of frames received.
 
 Threads: none for UDP/TCP. pymavlink's blocking parts are mavutil's
 recv/select loops; its ``MAVLink`` class is only a codec (pack and parse are
@@ -40,7 +74,8 @@ Config (a ``[[robots]]`` table; unknown keys raise ValueError naming the key):
                                  outgoing messages are signed and unsigned
                                  incoming ones are dropped (counted).
   signing_link_id = 0            link id used in signatures.
-  loop_rate_hz = 50              setpoint stream and pose request rate.
+  loop_rate_hz = 50              setpoint stream and pose request rate (the
+                                 most; the link budget may plan less).
   battery_rate_hz = 2            battery/landed-state request rate; battery
                                  changes slowly and a 57600 radio is scarce.
   takeoff_height = 1.0           default height (m above the local origin) used
@@ -55,6 +90,8 @@ Config (a ``[[robots]]`` table; unknown keys raise ValueError naming the key):
   offboard_prestream_s = 0.5     PX4: setpoints streamed before OFFBOARD.
   source_system = 255, source_component = 190, target_system = 0 (0: first seen)
   reconnect_max_s = 5.0          reconnect backoff ceiling.
+  radio_air_kbps = 64            a SiK radio's AIR_SPEED (SiK's default); used once
+                                 RADIO_STATUS shows a SiK radio. Halve it with ECC on.
 The vehicle has no LED: `set_led` is a no-op that logs once.
 """
 
@@ -97,7 +134,17 @@ MASK_VELOCITY_BITS = 0b111000  # cleared during the jump: velocity feed-forward
 FORCE_DISARM_MAGIC = 21196
 SIGNING_EPOCH = 1420070400  # MAVLink 2 signing timestamps count from 2015-01-01
 RUNTIME_KEYS = frozenset({"frame"})  # read by pointd.config, not by the driver
-ARDUPILOT_MODES = {name: num for num, name in mavutil.mode_mapping_acm.items()}
+# Airframes the flight flow is for: what pymavlink maps to ArduCopter's mode table
+# (multirotors, helicopters, coaxial). The same MAV_TYPEs are the PX4 multicopters.
+COPTER_TYPES = frozenset(
+    t for t, table in mavutil.AP_MAV_TYPE_MODE_MAP.items() if table is mavutil.mode_mapping_acm
+)
+SIK_SYSID, SIK_COMPID = 51, 68  # SiK's RADIO_SOURCE_SYSTEM '3', RADIO_SOURCE_COMPONENT 'D'
+MAVLINK2_OVERHEAD = 12  # 10-byte header and 2-byte CRC around the payload
+SIGNATURE_BYTES = 13
+LINK_HEADROOM = 0.8  # plan streams to at most this share of the link
+MIN_STREAM_HZ = 5.0  # PX4 needs > 2 Hz of setpoints to stay in OFFBOARD
+FADE_MARGIN_FULL_DB = 20.0  # radio fade margin reported as quality 1
 
 _LANDED_STATES = {
     mav2.MAV_LANDED_STATE_ON_GROUND: FlightState.LANDED,
@@ -121,6 +168,96 @@ def yaw_ned_to_enu(yaw: float) -> float:
 
 
 yaw_enu_to_ned = yaw_ned_to_enu
+
+
+def type_name(mav_type: int | None) -> str:
+    """The MAV_TYPE enum name of a heartbeat's type."""
+    entry = mav2.enums["MAV_TYPE"].get(mav_type) if mav_type is not None else None
+    return entry.name if entry else f"MAV_TYPE_{mav_type}"
+
+
+def sik_dbm(raw: int) -> float | None:
+    """A SiK RSSI/noise reading in dBm (raw / 1.9 - 127); None for 255, MAVLink's unknown."""
+    return None if raw == 255 else raw / 1.9 - 127.0
+
+
+def frame_bytes(msg_id: int, signed: bool = False) -> int:
+    """Bytes of one MAVLink 2 frame of this message on the wire, payload untruncated."""
+    payload = mav2.mavlink_map[msg_id].unpacker.size
+    return MAVLINK2_OVERHEAD + payload + (SIGNATURE_BYTES if signed else 0)
+
+
+def sik_bytes_per_s(air_kbps: float) -> float:
+    """Bytes/s one way over a SiK radio pair while both directions have data to send.
+
+    After ArduPilot/SiK's tdm.c: a byte takes ``(8 + 8e6/air_rate)/16 + 1`` ticks of 16 us,
+    each radio sends in its own window (room for three 250-byte packets, each costing 13
+    bytes' worth of latency, at most MAX_WINDOW = 131 ms) and a silence of two packet
+    latencies follows each window: at 64 kbit/s one direction gets 45% of the air's rate.
+    """
+    ticks = (8 + 8_000_000 // int(air_kbps * 1000)) // 16 + 1
+    latency = 13 * ticks + 13
+    window = min(3 * (latency + 250 * ticks), 131 * 62)
+    per_window = window / ticks * (250 * ticks / (latency + 250 * ticks))
+    return per_window / (2 * (window + 2 * latency) * 16e-6)
+
+
+@dataclass(frozen=True)
+class LinkPlan:
+    """Stream rates planned for a link, the per-direction budget and why."""
+
+    setpoint_hz: float
+    pose_hz: float
+    up_bytes_s: float
+    down_bytes_s: float
+    budget_bytes_s: float | None
+    source: str
+
+
+def plan_link(
+    loop_rate_hz: float,
+    battery_rate_hz: float,
+    budget_bytes_s: float | None,
+    *,
+    signed: bool = False,
+    source: str = "",
+) -> LinkPlan:
+    """The setpoint and pose rates (at most `loop_rate_hz`) that fit a per-direction budget.
+
+    Up: setpoints plus the GCS HEARTBEAT and TIMESYNC at 1 Hz. Down: LOCAL_POSITION_NED and
+    ATTITUDE at the pose rate, SYS_STATUS and BATTERY_STATUS at the battery rate,
+    EXTENDED_SYS_STATE at least 5 Hz, HEARTBEAT and TIMESYNC at 1 Hz. Each direction gets
+    `LINK_HEADROOM` of the budget; neither rate goes below `MIN_STREAM_HZ`.
+    """
+    ids = mav2
+
+    def size(msg_id: int) -> int:
+        return frame_bytes(msg_id, signed)
+
+    beat = size(ids.MAVLINK_MSG_ID_HEARTBEAT) + size(ids.MAVLINK_MSG_ID_TIMESYNC)
+    up_fixed = float(beat)
+    up_per_hz = size(ids.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED)
+    down_fixed = (
+        beat
+        + battery_rate_hz
+        * (size(ids.MAVLINK_MSG_ID_SYS_STATUS) + size(ids.MAVLINK_MSG_ID_BATTERY_STATUS))
+        + max(battery_rate_hz, 5.0) * size(ids.MAVLINK_MSG_ID_EXTENDED_SYS_STATE)
+    )
+    down_per_hz = size(ids.MAVLINK_MSG_ID_LOCAL_POSITION_NED) + size(ids.MAVLINK_MSG_ID_ATTITUDE)
+    setpoint_hz = pose_hz = loop_rate_hz
+    if budget_bytes_s is not None:
+        room = LINK_HEADROOM * budget_bytes_s
+        setpoint_hz = min(loop_rate_hz, max(MIN_STREAM_HZ, (room - up_fixed) / up_per_hz))
+        pose_hz = min(loop_rate_hz, max(MIN_STREAM_HZ, (room - down_fixed) / down_per_hz))
+        setpoint_hz, pose_hz = math.floor(setpoint_hz), math.floor(pose_hz)
+    return LinkPlan(
+        float(setpoint_hz),
+        float(pose_hz),
+        up_fixed + up_per_hz * setpoint_hz,
+        down_fixed + down_per_hz * pose_hz,
+        budget_bytes_s,
+        source,
+    )
 
 
 def result_name(result: int) -> str:
@@ -178,6 +315,7 @@ class MavlinkOptions:
     source_component: int = 190
     target_system: int = 0
     reconnect_max_s: float = 5.0
+    radio_air_kbps: int = 64
 
     @classmethod
     def from_config(cls, cfg: dict) -> MavlinkOptions:
@@ -442,6 +580,9 @@ class MavlinkRobot:
         self._cmd_lock = asyncio.Lock()
         self._led_logged = False
         self._pose_event = asyncio.Event()
+        self._landing = False  # a land is being confirmed: the hold keeps streaming
+        self._stats["radio_status"] = 0
+        self._requested_pose_hz: float | None = None
 
     # ----------------------------------------------------------------- state
     def _reset_vehicle_state(self) -> None:
@@ -462,6 +603,12 @@ class MavlinkRobot:
         self._win_lost = 0
         self._latency_ms: float | None = None
         self._radio_quality: float | None = None
+        self._radio: dict[str, float | int | None] | None = None
+        self._mav_type: int | None = None
+        self._type_warned = False
+        self._txbuf_mult = 1.0
+        self._txbuf_logged = 0.0
+        self._plan = self._make_plan()
 
     @property
     def stats(self) -> dict[str, int]:
@@ -482,7 +629,77 @@ class MavlinkRobot:
             return mavutil.interpret_px4_mode(
                 mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, self._custom_mode
             )
-        return mavutil.mode_mapping_acm.get(self._custom_mode, f"Mode({self._custom_mode})")
+        table = mavutil.mode_mapping_bynumber(self._mav_type) or {}
+        return table.get(self._custom_mode, f"Mode({self._custom_mode})")
+
+    @property
+    def vehicle_type(self) -> str | None:
+        """The heartbeat's MAV_TYPE name once a vehicle heartbeat arrived."""
+        return type_name(self._mav_type) if self._mav_type is not None else None
+
+    @property
+    def radio_status(self) -> dict[str, float | int | None] | None:
+        """The local SiK radio's last RADIO_STATUS: dBm (rssi, remrssi, noise, remnoise),
+        txbuf %, rxerrors, fixed; None until one arrived."""
+        return dict(self._radio) if self._radio is not None else None
+
+    @property
+    def link_plan(self) -> LinkPlan:
+        """The stream rates planned for this link (see the module docstring)."""
+        return self._plan
+
+    @property
+    def setpoint_rate_hz(self) -> float:
+        """The setpoint stream rate now: the plan, throttled by the radio's txbuf."""
+        return max(MIN_STREAM_HZ, self._plan.setpoint_hz * self._txbuf_mult)
+
+    def _make_plan(self) -> LinkPlan:
+        """Plan rates from what is known of the link: the serial baud, a SiK radio seen."""
+        budgets: list[tuple[float, str]] = []
+        scheme, _, baud = _parse_uri(self.options.uri)
+        if scheme == "serial":
+            budgets.append((baud / 10.0, f"serial {baud} baud"))
+        if self._radio is not None:
+            kbps = self.options.radio_air_kbps
+            budgets.append((sik_bytes_per_s(kbps), f"SiK radio, AIR_SPEED {kbps}"))
+        budget, source = min(budgets) if budgets else (None, "unlimited")
+        return plan_link(
+            self.options.loop_rate_hz,
+            self.options.battery_rate_hz,
+            budget,
+            signed=self.options.signing_key_file is not None,
+            source=source,
+        )
+
+    def _replan(self) -> None:
+        plan = self._make_plan()
+        if plan == self._plan:
+            return
+        self._plan = plan
+        full = self.options.loop_rate_hz
+        if plan.setpoint_hz < full or plan.pose_hz < full:
+            log.warning(
+                "%s: rates reduced to fit the link (%s, %.0f B/s each way, %.0f%% used): "
+                "setpoints %.0f Hz, pose %.0f Hz instead of %.0f Hz",
+                self.name,
+                plan.source,
+                plan.budget_bytes_s or 0.0,
+                100 * LINK_HEADROOM,
+                plan.setpoint_hz,
+                plan.pose_hz,
+                full,
+            )
+        if self._connected.is_set() and plan.pose_hz != self._requested_pose_hz:
+            asyncio.get_running_loop().create_task(self._request_streams())
+
+    def _check_airframe(self) -> None:
+        """Refuse to fly a vehicle type the flight flow is not for, in one line."""
+        if self._mav_type is not None and self._mav_type not in COPTER_TYPES:
+            raise DeviceError(
+                f"{self.name}: {self._autopilot} vehicle type {type_name(self._mav_type)} is not "
+                "supported: pointd flies multicopters and helicopters (GUIDED/OFFBOARD position "
+                "targets, copter take-off and LAND); fly this vehicle with its own ground station"
+            )
 
     @property
     def pose(self) -> Pose | None:
@@ -507,10 +724,11 @@ class MavlinkRobot:
             self._sink.on_link(LinkStatus(state, quality, latency, detail))
 
     def _quality(self) -> float | None:
-        if self._radio_quality is not None:
-            return self._radio_quality
         total = self._win_rx + self._win_lost
-        return self._win_rx / total if total else None
+        frames = self._win_rx / total if total else None
+        if self._radio_quality is None:
+            return frames
+        return self._radio_quality if frames is None else min(frames, self._radio_quality)
 
     def _update_flight(self) -> None:
         if self._emergency:
@@ -561,6 +779,12 @@ class MavlinkRobot:
             else:
                 self._stats["malformed_frames"] += 1
             return
+        if mtype == "RADIO_STATUS" and (msg.get_srcSystem(), msg.get_srcComponent()) == (
+            SIK_SYSID,
+            SIK_COMPID,
+        ):  # our own SiK radio speaks for itself, not for the vehicle
+            self._on_radio_status(msg, now)
+            return
         if self._sysid and msg.get_srcSystem() != self._sysid:
             return
         if mtype == "HEARTBEAT":
@@ -600,6 +824,14 @@ class MavlinkRobot:
             log.info("%s: autopilot detected: %s", self.name, self._autopilot)
         elif msg.autopilot == mav2.MAV_AUTOPILOT_PX4 and self._autopilot != "px4":
             log.warning("%s: configured ardupilot but the heartbeat says PX4", self.name)
+        self._mav_type = msg.type
+        if msg.type not in COPTER_TYPES and not self._type_warned:
+            self._type_warned = True
+            log.warning(
+                "%s: vehicle type %s: telemetry only, flying it is refused",
+                self.name,
+                type_name(msg.type),
+            )
         self._armed = bool(msg.base_mode & mav2.MAV_MODE_FLAG_SAFETY_ARMED)
         if msg.custom_mode != self._custom_mode:
             self._custom_mode = msg.custom_mode
@@ -664,7 +896,66 @@ class MavlinkRobot:
                 self._latency_ms = rtt_ns / 2e6
 
     def _on_radio_status(self, msg: Any, now: float) -> None:
-        self._radio_quality = min(msg.rssi, msg.remrssi) / 254.0
+        """The local SiK radio's report: link quality from its fade margins, and txbuf
+        (its free serial buffer, i.e. our bytes not yet on air) throttling the setpoints."""
+        self._stats["radio_status"] += 1
+        first = self._radio is None
+        self._radio = {
+            "rssi_dbm": sik_dbm(msg.rssi),
+            "remrssi_dbm": sik_dbm(msg.remrssi),
+            "noise_dbm": sik_dbm(msg.noise),
+            "remnoise_dbm": sik_dbm(msg.remnoise),
+            "txbuf": msg.txbuf,
+            "rxerrors": msg.rxerrors,
+            "fixed": msg.fixed,
+        }
+        margins = [
+            s - n
+            for s, n in (
+                (self._radio["rssi_dbm"], self._radio["noise_dbm"]),
+                (self._radio["remrssi_dbm"], self._radio["remnoise_dbm"]),
+            )
+            if s is not None and n is not None
+        ]
+        self._radio_quality = (
+            max(0.0, min(1.0, min(margins) / FADE_MARGIN_FULL_DB)) if margins else None
+        )
+        if first:
+            log.info("%s: SiK radio on the link: %s", self.name, self._radio_detail())
+            self._replan()
+        before = self.setpoint_rate_hz
+        if msg.txbuf < 50:  # congested: the radio holds more than it can send
+            self._txbuf_mult *= 0.8
+        elif msg.txbuf < 75:
+            self._txbuf_mult *= 0.95
+        elif msg.txbuf > 90:
+            self._txbuf_mult *= 1.025
+        floor = MIN_STREAM_HZ / max(self._plan.setpoint_hz, MIN_STREAM_HZ)
+        self._txbuf_mult = max(floor, min(1.0, self._txbuf_mult))
+        rate = self.setpoint_rate_hz
+        if rate < before and (now - self._txbuf_logged > 5.0 or msg.txbuf < 50):
+            self._txbuf_logged = now
+            log.warning(
+                "%s: radio buffer %d%% free: setpoints reduced to %.0f Hz (plan %.0f Hz)",
+                self.name,
+                msg.txbuf,
+                rate,
+                self._plan.setpoint_hz,
+            )
+
+    def _radio_detail(self) -> str:
+        r = self._radio
+        if r is None:
+            return ""
+
+        def dbm(v: float | int | None) -> str:
+            return "?" if v is None else f"{v:.0f}"
+
+        return (
+            f"SiK rssi {dbm(r['rssi_dbm'])}/{dbm(r['remrssi_dbm'])} dBm, "
+            f"noise {dbm(r['noise_dbm'])}/{dbm(r['remnoise_dbm'])} dBm (local/remote), "
+            f"txbuf {r['txbuf']}%"
+        )
 
     def _on_statustext(self, msg: Any, now: float) -> None:
         log.info("%s: vehicle says: %s", self.name, msg.text)
@@ -677,7 +968,6 @@ class MavlinkRobot:
         "EXTENDED_SYS_STATE": _on_extended_sys_state,
         "COMMAND_ACK": _on_command_ack,
         "TIMESYNC": _on_timesync,
-        "RADIO_STATUS": _on_radio_status,
         "STATUSTEXT": _on_statustext,
     }
 
@@ -776,12 +1066,13 @@ class MavlinkRobot:
             )
             self._mav.timesync_send(0, time.monotonic_ns())
             if self._link_state == LinkState.CONNECTED:
-                self._emit_link(LinkState.CONNECTED)
+                self._emit_link(LinkState.CONNECTED, self._radio_detail())
             self._win_rx = self._win_lost = 0
             await asyncio.sleep(1.0)
 
     async def _request_streams(self) -> None:
-        rate = self.options.loop_rate_hz
+        rate = self._plan.pose_hz
+        self._requested_pose_hz = rate
         slow = self.options.battery_rate_hz
         wanted = [
             (mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate),
@@ -797,10 +1088,10 @@ class MavlinkRobot:
                 log.warning("%s: stream request for message %d: %s", self.name, msg_id, exc)
 
     async def _stream_loop(self) -> None:
-        """Stream setpoints at the loop rate and watch link health until the heartbeat stops."""
-        dt = 1.0 / self.options.loop_rate_hz
+        """Stream setpoints at the planned rate and watch link health until the heartbeat stops."""
         next_t = self._clock()
         while True:
+            dt = 1.0 / self.setpoint_rate_hz
             now = self._clock()
             if now - self._last_hb > self.options.heartbeat_timeout:
                 log.warning("%s: no heartbeat for %.1f s", self.name, now - self._last_hb)
@@ -898,21 +1189,61 @@ class MavlinkRobot:
     async def set_mode(self, mode: str) -> None:
         """Switch flight mode with MAV_CMD_DO_SET_MODE, by pymavlink's mode name.
 
-        ArduPilot names as in mavutil.mode_mapping_acm ("GUIDED", "LAND", ...),
+        ArduPilot names from the table for the heartbeat's vehicle type
+        (mavutil.mode_mapping_byname: Copter "GUIDED", "LAND", ...; Plane "QLAND", ...),
         PX4 names as in mavutil.px4_map ("OFFBOARD", "LAND", "LOITER", ...).
         """
-        table = mavutil.px4_map if self._autopilot == "px4" else ARDUPILOT_MODES
-        if mode not in table:
-            raise DeviceError(f"{self.name}: unknown {self._autopilot} mode {mode!r}")
         if self._autopilot == "px4":
+            if mode not in mavutil.px4_map:
+                raise DeviceError(f"{self.name}: PX4 has no mode {mode!r}")
             base, main, sub = mavutil.px4_map[mode]
             await self._command(mav2.MAV_CMD_DO_SET_MODE, base, main, sub)
-        else:
-            await self._command(
-                mav2.MAV_CMD_DO_SET_MODE,
-                mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                ARDUPILOT_MODES[mode],
+            return
+        table = mavutil.mode_mapping_byname(self._mav_type) if self._mav_type is not None else None
+        if table is None:
+            raise DeviceError(
+                f"{self.name}: no ArduPilot mode table for vehicle type {type_name(self._mav_type)}"
             )
+        if mode not in table:
+            raise DeviceError(
+                f"{self.name}: ArduPilot {type_name(self._mav_type)} has no mode {mode!r}"
+            )
+        await self._command(
+            mav2.MAV_CMD_DO_SET_MODE, mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, table[mode]
+        )
+
+    async def _confirm_mode(self, mode: str, timeout: float) -> None:
+        """Switch to `mode` until the vehicle confirms it by COMMAND_ACK or by its heartbeat.
+
+        A lost command is sent again (set_mode's retries, then again until `timeout`); a lost
+        ack is made up for by the heartbeat's custom_mode. A refusal raises at once.
+        """
+        deadline = self._clock() + timeout
+        while True:
+            attempt = asyncio.ensure_future(self.set_mode(mode))
+            try:
+                while not attempt.done():
+                    if self.mode == mode:
+                        return
+                    await asyncio.sleep(0.02)
+                try:
+                    attempt.result()
+                    return
+                except DeviceTimeout:
+                    if self.mode == mode:
+                        return
+                    if self._clock() > deadline:
+                        raise DeviceTimeout(
+                            f"{self.name}: {mode} not confirmed in {timeout:.0f} s "
+                            "(no COMMAND_ACK, heartbeat still says "
+                            f"{self.mode}); try again or take over by RC"
+                        ) from None
+                    log.warning("%s: %s not acknowledged; sending it again", self.name, mode)
+            finally:
+                if not attempt.done():
+                    attempt.cancel()
+                    with contextlib.suppress(asyncio.CancelledError, DeviceError):
+                        await attempt
 
     async def _arm(self) -> None:
         await self._command(mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
@@ -951,9 +1282,11 @@ class MavlinkRobot:
             except TimeoutError:
                 raise DeviceError(f"{self.name}: not connected") from None
         self._require_link()
+        self._check_airframe()
         pose = await self._wait_pose()
         x, y, _ = pose.position
         self._jump_dz = 0.0
+        self._landing = False
         try:
             if self._autopilot == "px4":
                 self._target, self._target_yaw, self._cmd_pos = (x, y, height), None, None
@@ -982,10 +1315,26 @@ class MavlinkRobot:
         self._streaming = True
 
     async def land(self) -> None:
-        """Stop streaming, switch to the autopilot's land mode and wait until landed."""
+        """Switch to the autopilot's land mode, holding position until it is confirmed, and
+        wait until landed.
+
+        While the mode change is unconfirmed the setpoint stream goes on holding the current
+        position: on PX4 a stream that stops for COM_OF_LOSS_T hands the vehicle to the
+        offboard-loss failsafe instead of the landing. If the land is never confirmed the hold
+        goes on (the vehicle is still under control) and DeviceTimeout says so.
+        """
         self._require_link()
-        self._streaming = False
-        await self.set_mode("LAND")
+        self._check_airframe()
+        if self._streaming:
+            self._landing = True  # send_setpoint is ignored from now on
+            hold = self._pose.position if self._pose is not None else self._cmd_pos
+            self._target, self._cmd_pos = hold, hold
+        try:
+            await self._confirm_mode("LAND", self.options.land_timeout)
+        except BaseException:
+            self._landing = False
+            raise
+        self._streaming = self._landing = False
         await self._wait_until(
             lambda: not self._armed or self._landed_state == mav2.MAV_LANDED_STATE_ON_GROUND,
             self.options.land_timeout,
@@ -993,8 +1342,8 @@ class MavlinkRobot:
         )
 
     def send_setpoint(self, setpoint: Setpoint) -> None:
-        """Latest target wins; the stream loop sends it at the loop rate while flying."""
-        if not self._streaming:
+        """Latest target wins; the stream loop sends it at the planned rate while flying."""
+        if not self._streaming or self._landing:
             self._stats["setpoints_ignored"] += 1
             return
         self._target = tuple(float(v) for v in setpoint.position)  # type: ignore[assignment]
@@ -1017,6 +1366,8 @@ class MavlinkRobot:
 
     async def _take_over(self, position: Vec3) -> None:
         """Hold `position` under setpoint control: stream it, then GUIDED / OFFBOARD (no arming)."""
+        self._check_airframe()
+        self._landing = False
         self._target, self._target_yaw, self._cmd_pos = tuple(position), None, None
         self._streaming = True
         try:

@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from drivers.mavlink import (
     ClockMap,
@@ -28,7 +29,7 @@ from drivers.mavlink import (
 from pointd.devices import DeviceError, DeviceTimeout, Robot
 from pointd.types import FlightState, Led, LedMode, LinkState, Setpoint
 from tests.peers import RobotRecorder, wait_until
-from tests.peers.mavlink_vehicle import MavlinkVehicle
+from tests.peers.mavlink_vehicle import MavlinkVehicle, SikRadio
 
 FAST = {
     "heartbeat_timeout": 1.6,
@@ -53,9 +54,18 @@ class Flight:
         self.vehicle, self.robot, self.sink, self.task = vehicle, robot, sink, task
 
 
-async def start(autopilot: str = "ardupilot", cfg_autopilot: str = "auto", **vehicle_kw) -> Flight:
+async def start(
+    autopilot: str = "ardupilot", cfg_autopilot: str = "auto", cfg: dict | None = None, **vehicle_kw
+) -> Flight:
     vehicle = MavlinkVehicle(autopilot, **vehicle_kw).start()
-    cfg = {"name": "m1", "kind": "mavlink", "uri": vehicle.uri, "autopilot": cfg_autopilot, **FAST}
+    cfg = {
+        "name": "m1",
+        "kind": "mavlink",
+        "uri": vehicle.uri,
+        "autopilot": cfg_autopilot,
+        **FAST,
+        **(cfg or {}),
+    }
     robot = create_robot(cfg)
     sink = RobotRecorder()
     task = asyncio.create_task(robot.run(sink))
@@ -489,3 +499,178 @@ async def test_tcp_link_parses_the_byte_stream():
         await asyncio.sleep(0.3)
         assert robot.stats["malformed_frames"] == 0
         assert robot.stats["rx_messages"] > 20
+
+
+# ------------------------------------------------- real firmware: airframes, SiK radio, PX4 land
+@pytest.mark.parametrize(
+    "autopilot,vehicle,boot_mode",
+    [
+        ("ardupilot", "quadplane", "MANUAL"),
+        ("ardupilot", "rover", "MANUAL"),
+        ("px4", "rover", "POSCTL"),
+    ],
+)
+async def test_mode_table_follows_the_vehicle_type_and_other_airframes_are_refused(
+    autopilot, vehicle, boot_mode
+):
+    """ArduPilot's mode numbers are per vehicle (Plane/Rover 4 is ACRO/HOLD, Copter's GUIDED):
+    the mode is read with the heartbeat type's table, and a vehicle the copter flight flow is
+    not for is refused in one line before anything is sent to it."""
+    f = await start(autopilot, vehicle=vehicle)
+    try:
+        await wait_until(lambda: f.robot.mode == boot_mode, 2.0, f"mode {boot_mode}")
+        sent = len(f.vehicle.commands)
+        with pytest.raises(DeviceError, match="not supported") as err:
+            await f.robot.takeoff(1.0)
+        assert "\n" not in str(err.value) and "MAV_TYPE_" in str(err.value)
+        with pytest.raises(DeviceError, match="not supported"):
+            await f.robot.land()
+        assert f.vehicle.mode == boot_mode and not f.vehicle.armed
+        assert len(f.vehicle.commands) == sent  # nothing reached the vehicle
+    finally:
+        await stop(f)
+
+
+async def test_set_mode_by_name_uses_the_quadplane_table():
+    f = await start("ardupilot", vehicle="quadplane")
+    try:
+        await f.robot.set_mode("QHOVER")  # ArduPlane/mode.h: 18 (Copter's 18 is THROW)
+        assert f.vehicle.mode == "QHOVER"
+        await wait_until(lambda: f.robot.mode == "QHOVER", 2.0, "QHOVER in the heartbeat")
+        with pytest.raises(DeviceError, match="no mode 'LAND'"):
+            await f.robot.set_mode("LAND")  # a QuadPlane lands in QLAND
+        assert f.vehicle.mode == "QHOVER"
+    finally:
+        await stop(f)
+
+
+def _sik_dbm(raw: int) -> float:
+    return raw / 1.9 - 127  # SiK's documented conversion, written out independently
+
+
+async def test_sik_radio_status_gives_link_quality_in_dbm():
+    """RADIO_STATUS comes from the radio (system 51, component 68), not from the vehicle: it is
+    read, its raw RSSI/noise converted to dBm, and quality is the smaller fade margin / 20 dB."""
+    radio = SikRadio(rssi=120, remrssi=130, noise=100, remnoise=90)
+    f = await start("ardupilot", radio=radio, cfg={"ack_timeout": 0.6})
+    try:
+        local = _sik_dbm(120) - _sik_dbm(100)  # 10.5 dB
+        remote = _sik_dbm(130) - _sik_dbm(90)  # 21.1 dB
+        expected = min(local, remote) / 20.0
+        await wait_until(
+            lambda: any(
+                s.state == LinkState.CONNECTED
+                and "SiK" in s.detail
+                and s.quality is not None
+                and abs(s.quality - expected) < 1e-6
+                for s in f.sink.links
+            ),
+            3.0,
+            f"link quality {expected:.3f} from RADIO_STATUS",
+        )
+        detail = [s.detail for s in f.sink.links if "SiK" in s.detail][-1]
+        assert "rssi -64/-59 dBm" in detail and "noise -74/-80 dBm" in detail, detail
+        status = f.robot.radio_status
+        assert status["rssi_dbm"] == pytest.approx(_sik_dbm(120))
+        assert status["remnoise_dbm"] == pytest.approx(_sik_dbm(90))
+        assert 0 <= status["txbuf"] <= 100
+    finally:
+        await stop(f)
+
+
+async def _follow_circle(robot, seconds: float) -> None:
+    t0 = time.monotonic()
+    while (t := time.monotonic() - t0) < seconds:
+        robot.send_setpoint(Setpoint(t, (0.5 * math.cos(0.6 * t), 0.5 * math.sin(0.6 * t), 1.2)))
+        await asyncio.sleep(0.02)
+
+
+def test_link_plan_counts_real_mavlink2_frames():
+    """The budget counts the frames pymavlink actually packs (header, payload, CRC, signature),
+    and a serial link's baud bounds the rates."""
+    from drivers.mavlink import plan_link
+
+    mav = mav2.MAVLink(None, 255, 190)
+    setpoint = mav.set_position_target_local_ned_encode(1, 1, 1, 1, 3576, *[0.5] * 10, 0.1)
+    pose = mav.local_position_ned_encode(1, 0.5, 0.5, 0.5, 0.1, 0.1, 0.1)
+    att = mav.attitude_encode(1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1)
+    up_hz = len(setpoint.pack(mav))
+    down_hz = len(pose.pack(mav)) + len(att.pack(mav))
+    assert (up_hz, down_hz) == (65, 80)
+    free = plan_link(50.0, 2.0, None)
+    assert (free.setpoint_hz, free.pose_hz) == (50.0, 50.0)
+    assert free.up_bytes_s >= 50 * up_hz and free.down_bytes_s >= 50 * down_hz
+    plan = plan_link(50.0, 2.0, 1920.0)  # a 19200-baud serial link: 1920 B/s each way
+    assert plan.setpoint_hz < 50 and plan.pose_hz < 50
+    assert plan.up_bytes_s <= 0.8 * 1920 and plan.down_bytes_s <= 0.8 * 1920
+    assert plan.setpoint_hz * up_hz > 0.7 * 1920 - 100  # not needlessly low
+    robot = create_robot({"name": "m", "kind": "mavlink", "uri": "/dev/ttyUSB0:19200"})
+    assert robot.link_plan == plan_link(50.0, 2.0, 1920.0, source="serial 19200 baud")
+
+
+async def test_rates_fit_a_sik_radio_at_its_default_air_speed(caplog):
+    """At 50 Hz, setpoints up and pose plus attitude down need ~7.7 kB/s; a SiK pair at
+    AIR_SPEED 64 carries ~3.2 kB/s each way. Once the radio shows itself the rates are cut
+    to fit, said in the log: nothing is dropped and nothing waits in the radio's buffer
+    longer than its TDM turn."""
+    radio = SikRadio()
+    with caplog.at_level("WARNING", logger="drivers.mavlink"):
+        f = await start("ardupilot", radio=radio, cfg={"ack_timeout": 0.6})
+        r, v = f.robot, f.vehicle
+        try:
+            await r.takeoff(1.0)
+            await _follow_circle(r, 4.0)
+            rate = v.setpoint_rate(2.0)
+            await r.land()
+        finally:
+            await stop(f)
+    summary = radio.summary()
+    assert summary["dropped_bytes"] == {"up": 0, "down": 0}, summary
+    for direction in ("up", "down"):
+        assert summary[f"{direction}_delay_s"]["p95"] < 0.2, summary
+    assert 25 <= rate <= 45, rate  # the planned rate arrives at the vehicle
+    assert any("rates reduced" in rec.message for rec in caplog.records), caplog.text
+
+
+async def test_radio_txbuf_throttles_setpoints_when_the_radio_is_slower_than_planned(caplog):
+    """The radio runs at AIR_SPEED 32 while the driver plans for SiK's default 64: its txbuf
+    falls as our setpoints queue up, and the stream slows until the radio keeps up."""
+    radio = SikRadio(32)
+    with caplog.at_level("WARNING", logger="drivers.mavlink"):
+        f = await start("ardupilot", radio=radio, cfg={"ack_timeout": 1.0, "takeoff_timeout": 10.0})
+        r, v = f.robot, f.vehicle
+        try:
+            await r.takeoff(1.0)
+            follow = asyncio.create_task(_follow_circle(r, 12.0))
+            await asyncio.sleep(6.0)  # settle
+            dropped, delays = radio.dropped["up"], len(radio.delays["up"])
+            await follow
+            rate = v.setpoint_rate(4.0)
+        finally:
+            await stop(f)
+    assert radio.dropped["up"] == dropped, radio.summary()  # no loss once settled
+    late = sorted(radio.delays["up"][delays:])
+    assert late[int(0.95 * (len(late) - 1))] < 0.5, radio.summary()
+    assert 10 <= rate <= radio.per_direction_bytes_s() / 65, rate
+    assert any("radio buffer" in rec.message for rec in caplog.records), caplog.text
+
+
+@pytest.mark.parametrize("loss", ["commands", "acks"])
+async def test_px4_land_holds_under_offboard_until_the_mode_change_is_confirmed(loss):
+    """PX4 leaves OFFBOARD for its offboard-loss action COM_OF_LOSS_T (1 s) after the last
+    setpoint: the hold streams on until AUTO.LAND is acknowledged or shows in the heartbeat.
+    Lost commands are sent again; lost acks are made up for by the heartbeat."""
+    f = await start("px4")
+    r, v = f.robot, f.vehicle
+    try:
+        await r.takeoff(1.0)
+        if loss == "commands":
+            v.lose_commands(mav2.MAV_CMD_DO_SET_MODE, 3)  # every try of one set_mode
+        else:
+            v.lose_acks(mav2.MAV_CMD_DO_SET_MODE, 100)
+        await r.land()
+        assert not v.armed and vehicle_enu(v)[2] == 0.0
+        assert v.failsafe == "", v.failsafe
+        assert (v.lost_commands if loss == "commands" else v.lost_acks) >= 1
+    finally:
+        await stop(f)

@@ -54,6 +54,7 @@ import argparse
 import json
 import logging
 import math
+import random
 import signal
 import socket
 import threading
@@ -242,27 +243,29 @@ class SikRadio:
             self._t0 = self._last = now
             return to_vehicle, to_gcs
         assert self._last is not None
-        t, self._last = self._last, now
-        round_s = 2 * (self.window_s + self.silence_s)
-        while t < now:  # walk the TDM round: GCS window, silence, vehicle window, silence
-            phase = (t - self._t0) % round_s
-            if phase < self.window_s:
-                owner, end = "up", t + (self.window_s - phase)
-            elif phase < self.window_s + self.silence_s:
-                t = min(now, t + (self.window_s + self.silence_s - phase))
+        rel, stop_at = self._last - self._t0, now - self._t0
+        self._last = now
+        w, q = self.window_s, self.silence_s
+        round_s = 2 * (w + q)
+        while rel < stop_at:  # walk the TDM round: GCS window, silence, vehicle window, silence
+            base = math.floor(rel / round_s) * round_s
+            slots = (("up", base, base + w), ("down", base + w + q, base + 2 * w + q))
+            slot = next((sl for sl in slots if rel < sl[2]), None)
+            if slot is None:  # the silence closing the round
+                rel = max(base + round_s, math.nextafter(rel, math.inf))
                 continue
-            elif phase < 2 * self.window_s + self.silence_s:
-                owner, end = "down", t + (2 * self.window_s + self.silence_s - phase)
-            else:
-                t = min(now, t + (round_s - phase))
+            owner, start, stop = slot
+            if rel < start:  # a silence
+                rel = min(start, stop_at)
                 continue
-            end = min(end, now)
+            end = min(stop, stop_at)
             other = "down" if owner == "up" else "up"
             talker = owner if self.queued[owner] else other  # an idle radio yields its window
             if self.queued[talker]:
                 out = to_vehicle if talker == "up" else to_gcs
-                self._send(talker, (end - t) / self.byte_s * self._efficiency(), end, out)
-            t = end
+                budget = (end - rel) / self.byte_s * self._efficiency()
+                self._send(talker, budget, self._t0 + end, out)
+            rel = max(end, math.nextafter(rel, math.inf))
         return to_vehicle, to_gcs
 
     def _efficiency(self) -> float:
@@ -375,7 +378,9 @@ class MavlinkVehicle:
         # vehicle state (NED, metres)
         self.position = [0.0, 0.0, 0.0]
         self.velocity = [0.0, 0.0, 0.0]
+        self.accel = [0.0, 0.0, 0.0]
         self.target_vel = [0.0, 0.0, 0.0]  # velocity feed-forward of the last target
+        self._noise = random.Random(port or 1)  # estimator noise: real fields are never 0
         self.yaw = 0.0
         self.target: list[float] | None = None
         self.armed = False
@@ -805,6 +810,7 @@ class MavlinkVehicle:
         for i in range(3):
             self.velocity[i] += dv[i]
             self.position[i] += self.velocity[i] * dt
+            self.accel[i] = dv[i] / dt if dt > 0 else 0.0
         if self.position[2] > 0.0:  # the ground
             self.position[2] = 0.0
             self.velocity[2] = min(self.velocity[2], 0.0)
@@ -835,10 +841,19 @@ class MavlinkVehicle:
     def _send_one(self, msg_id: int) -> None:
         t = self._time_ms()
         x, y, z = self.position
+        g = self._noise.gauss
         if msg_id == mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            self._mav.local_position_ned_send(t, x, y, z, *self.velocity)
+            vel = [v + g(0.0, 0.005) for v in self.velocity]
+            self._mav.local_position_ned_send(t, x, y, z, *vel)
         elif msg_id == mav2.MAVLINK_MSG_ID_ATTITUDE:
-            self._mav.attitude_send(t, 0, 0, self.yaw, 0, 0, 0)
+            # a multicopter tilts into its horizontal acceleration (body axes: yaw from north)
+            an, ae = self.accel[0], self.accel[1]
+            fwd = an * math.cos(self.yaw) + ae * math.sin(self.yaw)
+            right = -an * math.sin(self.yaw) + ae * math.cos(self.yaw)
+            roll = math.atan2(right, 9.81) + g(0.0, 0.002)
+            pitch = -math.atan2(fwd, 9.81) + g(0.0, 0.002)
+            rates = [g(0.0, 0.01) for _ in range(3)]
+            self._mav.attitude_send(t, roll, pitch, self.yaw, *rates)
         elif msg_id == mav2.MAVLINK_MSG_ID_SYS_STATUS:
             pct = int(max(0.0, min(100.0, (self.battery_v - 13.2) / 3.6 * 100)))
             self._mav.sys_status_send(
