@@ -36,15 +36,21 @@ A SiK telemetry radio at its default AIR_SPEED of 64 kbit/s carries about
 - a serial URI's baud bounds each direction to baud/10 bytes/s (8N1);
 - RADIO_STATUS from a SiK radio (system 51, component 68, ArduPilot/SiK's
   mavlink.c) bounds it to the radio's air rate (`radio_air_kbps`);
-- the radio's ``txbuf`` (free space of its serial buffer, i.e. of what we sent
-  that has not gone on air yet) throttles the setpoint stream further, in
-  steps once per RADIO_STATUS as PX4's mavlink_main.cpp (x0.8 below 25%, x0.975
-  below 35%, x1.025 above 50%) and ArduPilot's handle_radio_status (below 20%
-  and 50%, above 90% and 95%) do for their streams: x0.8 below 50%, x0.95 below
-  75%, x1.025 above 90%, never above the plan, at least 5 Hz. The thresholds are
-  higher than theirs because a queued setpoint is a late one: 25% of SiK's
-  1850-byte buffer is already ~0.3 s at 64 kbit/s; a TDM half-round of backlog
-  (~17% at the plan) is normal and left alone.
+- the radio's ``txbuf`` (free space of its 1850-byte serial buffer, i.e. of
+  what we sent that is not on air yet) throttles the setpoint stream further,
+  once per RADIO_STATUS. PX4's mavlink_main.cpp (x0.8 below 25%, x0.975 below
+  35%, x1.025 above 50%) and ArduPilot's handle_radio_status (slower below 20%
+  and 50%, faster above 90% and 95%) step their streams on it; a queued
+  setpoint is a late one, though (25% of the buffer is ~0.3 s at 64 kbit/s),
+  so here a backlog (over 25%, and over 17% at the report before) is measured
+  instead: bytes sent since the last report less the backlog's growth is what
+  the radio got on air, and the rate
+  is cut to 80% of that less what drains the backlog in ~4 s; as the two
+  directions share the radio's turns, the pose rate is planned for the same
+  measured budget (and the log says to set radio_air_kbps). Otherwise below
+  50% x0.8, above 90% x1.05 (back up to the best measurement); never above the
+  plan, at least 5 Hz. A TDM half-round of backlog (~17% at the plan) is normal
+  and left alone.
 Each reduction is logged with the rates chosen. RADIO_STATUS rssi/noise are
 in the radio's own units; SiK's are converted with dBm = raw / 1.9 - 127 (the
 SiK documentation's formula, from the Si1000 RSSI curve). Link quality is then
@@ -145,6 +151,7 @@ SIGNATURE_BYTES = 13
 LINK_HEADROOM = 0.8  # plan streams to at most this share of the link
 MIN_STREAM_HZ = 5.0  # PX4 needs > 2 Hz of setpoints to stay in OFFBOARD
 FADE_MARGIN_FULL_DB = 20.0  # radio fade margin reported as quality 1
+SIK_SERIAL_BUFFER = 1850  # SiK serial.c RX_BUFF_MAX (1024 on Si1030 boards): what txbuf is of
 
 _LANDED_STATES = {
     mav2.MAV_LANDED_STATE_ON_GROUND: FlightState.LANDED,
@@ -478,10 +485,12 @@ class _Writer:
 
     def __init__(self) -> None:
         self.transport: _Transport | None = None
+        self.bytes_sent = 0  # what went to the link, for the radio's flow control
 
     def write(self, buf: bytes) -> None:
         if self.transport is not None:
             self.transport.send(bytes(buf))
+            self.bytes_sent += len(buf)
 
 
 class ClockMap:
@@ -583,6 +592,7 @@ class MavlinkRobot:
         self._landing = False  # a land is being confirmed: the hold keeps streaming
         self._stats["radio_status"] = 0
         self._requested_pose_hz: float | None = None
+        self._session_tasks: list[asyncio.Task[None]] = []
 
     # ----------------------------------------------------------------- state
     def _reset_vehicle_state(self) -> None:
@@ -608,6 +618,9 @@ class MavlinkRobot:
         self._type_warned = False
         self._txbuf_mult = 1.0
         self._txbuf_logged = 0.0
+        self._txbuf_prev: tuple[float, int, float] | None = None  # (time, bytes sent, queued)
+        self._air_measured: float | None = None  # bytes/s the radio sent for us while backlogged
+        self._air_best = 0.0  # the most it was measured to send: creeping back stops there
         self._plan = self._make_plan()
 
     @property
@@ -662,6 +675,8 @@ class MavlinkRobot:
         if self._radio is not None:
             kbps = self.options.radio_air_kbps
             budgets.append((sik_bytes_per_s(kbps), f"SiK radio, AIR_SPEED {kbps}"))
+        if self._air_measured is not None:
+            budgets.append((self._air_measured, "measured on the radio"))
         budget, source = min(budgets) if budgets else (None, "unlimited")
         return plan_link(
             self.options.loop_rate_hz,
@@ -672,15 +687,20 @@ class MavlinkRobot:
         )
 
     def _replan(self) -> None:
-        plan = self._make_plan()
-        if plan == self._plan:
+        plan, old = self._make_plan(), self._plan
+        if plan == old:
             return
         self._plan = plan
         full = self.options.loop_rate_hz
-        if plan.setpoint_hz < full or plan.pose_hz < full:
+        if plan.setpoint_hz < old.setpoint_hz or plan.pose_hz < old.pose_hz:
+            hint = (
+                f"; set radio_air_kbps to the radio's AIR_SPEED (now {self.options.radio_air_kbps})"
+                if self._air_measured is not None
+                else ""
+            )
             log.warning(
                 "%s: rates reduced to fit the link (%s, %.0f B/s each way, %.0f%% used): "
-                "setpoints %.0f Hz, pose %.0f Hz instead of %.0f Hz",
+                "setpoints %.0f Hz, pose %.0f Hz instead of %.0f Hz%s",
                 self.name,
                 plan.source,
                 plan.budget_bytes_s or 0.0,
@@ -688,9 +708,18 @@ class MavlinkRobot:
                 plan.setpoint_hz,
                 plan.pose_hz,
                 full,
+                hint,
+            )
+        else:
+            log.debug(
+                "%s: rates up to setpoints %.0f Hz, pose %.0f Hz (%s)",
+                self.name,
+                plan.setpoint_hz,
+                plan.pose_hz,
+                plan.source,
             )
         if self._connected.is_set() and plan.pose_hz != self._requested_pose_hz:
-            asyncio.get_running_loop().create_task(self._request_streams())
+            self._session_tasks.append(asyncio.create_task(self._request_streams()))
 
     def _check_airframe(self) -> None:
         """Refuse to fly a vehicle type the flight flow is not for, in one line."""
@@ -924,14 +953,7 @@ class MavlinkRobot:
             log.info("%s: SiK radio on the link: %s", self.name, self._radio_detail())
             self._replan()
         before = self.setpoint_rate_hz
-        if msg.txbuf < 50:  # congested: the radio holds more than it can send
-            self._txbuf_mult *= 0.8
-        elif msg.txbuf < 75:
-            self._txbuf_mult *= 0.95
-        elif msg.txbuf > 90:
-            self._txbuf_mult *= 1.025
-        floor = MIN_STREAM_HZ / max(self._plan.setpoint_hz, MIN_STREAM_HZ)
-        self._txbuf_mult = max(floor, min(1.0, self._txbuf_mult))
+        self._throttle_on_txbuf(msg.txbuf, now)
         rate = self.setpoint_rate_hz
         if rate < before and (now - self._txbuf_logged > 5.0 or msg.txbuf < 50):
             self._txbuf_logged = now
@@ -942,6 +964,44 @@ class MavlinkRobot:
                 rate,
                 self._plan.setpoint_hz,
             )
+
+    def _throttle_on_txbuf(self, txbuf: int, now: float) -> None:
+        """Fit the setpoints to what the radio gets on air (see the module docstring)."""
+        queued = (100 - txbuf) / 100 * SIK_SERIAL_BUFFER
+        sent = self._writer.bytes_sent
+        prev, self._txbuf_prev = self._txbuf_prev, (now, sent, queued)
+        backlog = 0.17 * SIK_SERIAL_BUFFER  # a TDM half-round's worth at the plan is normal
+        if (
+            queued > 0.25 * SIK_SERIAL_BUFFER
+            and prev is not None
+            and prev[2] > backlog
+            and now - prev[0] > 0.2
+        ):
+            # backlogged all along: what left the buffer is what the radio could send for us, the
+            # other direction, sharing its turns, can count on no more: plan both for it
+            aired = max(0.0, (sent - prev[1]) - (queued - prev[2])) / (now - prev[0])
+            budget = self._plan.budget_bytes_s
+            if budget is None or aired < 0.9 * budget:
+                self._air_measured = aired
+                self._air_best = max(self._air_best, aired)
+                self._replan()
+            plan = self._plan
+            per_hz = frame_bytes(
+                mav2.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED,
+                self.options.signing_key_file is not None,
+            )
+            room = plan.up_bytes_s - (queued - backlog) / 4.0  # the excess gone in ~4 s
+            fixed = plan.up_bytes_s - per_hz * plan.setpoint_hz
+            self._txbuf_mult = min(1.0, (room - fixed) / per_hz / plan.setpoint_hz)
+        elif txbuf < 50:
+            self._txbuf_mult *= 0.8
+        elif txbuf > 90:  # room to spare: creep back up, the measured budget too
+            if self._txbuf_mult >= 1.0 and self._air_measured is not None:
+                self._air_measured = min(1.05 * self._air_measured, self._air_best)
+                self._replan()
+            self._txbuf_mult *= 1.05
+        floor = MIN_STREAM_HZ / max(self._plan.setpoint_hz, MIN_STREAM_HZ)
+        self._txbuf_mult = max(floor, min(1.0, self._txbuf_mult))
 
     def _radio_detail(self) -> str:
         r = self._radio
@@ -1024,6 +1084,7 @@ class MavlinkRobot:
         self._writer.transport = transport
         self._update_signing_time()
         tasks: list[asyncio.Task[None]] = []
+        self._session_tasks = tasks  # the session's tasks, cancelled when it ends
         try:
             tasks.append(asyncio.create_task(self._heartbeat_loop()))
             try:
@@ -1043,7 +1104,7 @@ class MavlinkRobot:
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await task
             self._connected.clear()
-            self._streaming = False
+            self._streaming = self._landing = False
             self._target = None
             self._cmd_pos = None
             for fut in self._pending.values():
