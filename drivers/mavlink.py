@@ -467,7 +467,8 @@ class _SerialTransport(_Transport):
             try:
                 data = self._port.read(max(1, self._port.in_waiting))
             except Exception as exc:  # noqa: BLE001 - the port went away; the heartbeat timeout reports it
-                log.warning("serial read failed: %s", exc)
+                if not self._stop.is_set():
+                    log.warning("serial read failed: %s", exc)
                 return
             if data:
                 self._loop.call_soon_threadsafe(on_bytes, data)
@@ -477,6 +478,7 @@ class _SerialTransport(_Transport):
 
     def close(self) -> None:
         self._stop.set()
+        self._thread.join(timeout=0.5)  # its reads time out after 0.1 s
         self._port.close()
 
 
@@ -691,25 +693,8 @@ class MavlinkRobot:
         if plan == old:
             return
         self._plan = plan
-        full = self.options.loop_rate_hz
         if plan.setpoint_hz < old.setpoint_hz or plan.pose_hz < old.pose_hz:
-            hint = (
-                f"; set radio_air_kbps to the radio's AIR_SPEED (now {self.options.radio_air_kbps})"
-                if self._air_measured is not None
-                else ""
-            )
-            log.warning(
-                "%s: rates reduced to fit the link (%s, %.0f B/s each way, %.0f%% used): "
-                "setpoints %.0f Hz, pose %.0f Hz instead of %.0f Hz%s",
-                self.name,
-                plan.source,
-                plan.budget_bytes_s or 0.0,
-                100 * LINK_HEADROOM,
-                plan.setpoint_hz,
-                plan.pose_hz,
-                full,
-                hint,
-            )
+            self._log_reduced(plan)
         else:
             log.debug(
                 "%s: rates up to setpoints %.0f Hz, pose %.0f Hz (%s)",
@@ -720,6 +705,25 @@ class MavlinkRobot:
             )
         if self._connected.is_set() and plan.pose_hz != self._requested_pose_hz:
             self._session_tasks.append(asyncio.create_task(self._request_streams()))
+
+    def _log_reduced(self, plan: LinkPlan) -> None:
+        hint = (
+            f"; set radio_air_kbps to the radio's AIR_SPEED (now {self.options.radio_air_kbps})"
+            if self._air_measured is not None
+            else ""
+        )
+        log.warning(
+            "%s: rates reduced to fit the link (%s, %.0f B/s each way, %.0f%% used): "
+            "setpoints %.0f Hz, pose %.0f Hz instead of %.0f Hz%s",
+            self.name,
+            plan.source,
+            plan.budget_bytes_s or 0.0,
+            100 * LINK_HEADROOM,
+            plan.setpoint_hz,
+            plan.pose_hz,
+            self.options.loop_rate_hz,
+            hint,
+        )
 
     def _check_airframe(self) -> None:
         """Refuse to fly a vehicle type the flight flow is not for, in one line."""
@@ -1085,6 +1089,8 @@ class MavlinkRobot:
         self._update_signing_time()
         tasks: list[asyncio.Task[None]] = []
         self._session_tasks = tasks  # the session's tasks, cancelled when it ends
+        if self._plan.setpoint_hz < self.options.loop_rate_hz:  # a serial baud; a radio tells more
+            self._log_reduced(self._plan)
         try:
             tasks.append(asyncio.create_task(self._heartbeat_loop()))
             try:

@@ -608,6 +608,26 @@ def test_link_plan_counts_real_mavlink2_frames():
     assert robot.link_plan == plan_link(50.0, 2.0, 1920.0, source="serial 19200 baud")
 
 
+async def test_serial_link_rates_fit_its_baud(caplog):
+    """Over a serial port (a pseudo-terminal here) at 19200 baud, 1920 B/s each way: the pose
+    (LOCAL_POSITION_NED + ATTITUDE, 80 B a sample) and setpoint (65 B) rates asked for and
+    sent fit 80% of it, and the log says the rates were reduced."""
+    v = MavlinkVehicle("ardupilot", transport="pty", serial_baud=19200).start()
+    room = 0.8 * 1920
+    with caplog.at_level("WARNING", logger="drivers.mavlink"):
+        async with running(v.uri, v) as robot:
+            await wait_until(
+                lambda: mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED in v.intervals, 2.0, "pose stream"
+            )
+            pose_hz = 1 / v.intervals[mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED]
+            await robot.takeoff(1.0)
+            await _follow_circle(robot, 2.5)
+            rate = v.setpoint_rate(2.0)
+    assert 5 <= pose_hz and pose_hz * 80 <= room, pose_hz
+    assert 0.6 * room <= rate * 65 <= 1.05 * room, rate
+    assert any("serial 19200 baud" in rec.message for rec in caplog.records), caplog.text
+
+
 async def test_rates_fit_a_sik_radio_at_its_default_air_speed(caplog):
     """At 50 Hz, setpoints up and pose plus attitude down need ~7.7 kB/s; a SiK pair at
     AIR_SPEED 64 carries ~3.2 kB/s each way. Once the radio shows itself the rates are cut

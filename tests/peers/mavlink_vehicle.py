@@ -2,7 +2,8 @@
 
 It listens on 127.0.0.1 (a free port unless given) and answers whoever talks
 to it, like an autopilot's UDP telemetry port (or, with ``transport="tcp"``,
-accepts one TCP client like SITL's port 5760). pymavlink is the codec; the
+accepts one TCP client like SITL's port 5760; with ``transport="pty"`` it is the
+far end of a pseudo-terminal, a serial port at ``serial_baud`` to the driver). pymavlink is the codec; the
 vehicle is a point mass under an autopilot-like position controller (P gain on
 position to a velocity, plus the target's velocity feed-forward when given,
 limited in speed and acceleration), so it lags and smooths a jittery target
@@ -54,7 +55,9 @@ import argparse
 import json
 import logging
 import math
+import os
 import random
+import select
 import signal
 import socket
 import threading
@@ -319,6 +322,7 @@ class MavlinkVehicle:
         vehicle: str = "copter",
         radio: SikRadio | None = None,
         offboard_loss_timeout: float = 1.0,
+        serial_baud: int = 57600,
     ) -> None:
         if autopilot not in ("ardupilot", "px4"):
             raise ValueError(f"autopilot: {autopilot!r}")
@@ -345,16 +349,27 @@ class MavlinkVehicle:
         self.fence_radius = fence_radius
         self.prearm_ok = True
         self.rate = rate
-        if transport not in ("udp", "tcp"):
+        if transport not in ("udp", "tcp", "pty"):
             raise ValueError(f"transport: {transport!r}")
         self.transport = transport
-        kind = socket.SOCK_DGRAM if transport == "udp" else socket.SOCK_STREAM
-        self._sock = socket.socket(socket.AF_INET, kind)
-        self._sock.bind(("127.0.0.1", port))
-        if transport == "tcp":
-            self._sock.listen(1)
-        self._sock.settimeout(1.0 / rate)
-        self.port = self._sock.getsockname()[1]
+        self.serial_baud = serial_baud
+        self._pty: tuple[int, int] | None = None
+        if transport == "pty":
+            import tty
+
+            master, slave = os.openpty()
+            tty.setraw(slave)  # no echo or line editing before the driver opens it
+            os.set_blocking(master, False)  # nobody reading: drop, do not stall the vehicle
+            self._pty = (master, slave)
+            self.port = master
+        else:
+            kind = socket.SOCK_DGRAM if transport == "udp" else socket.SOCK_STREAM
+            self._sock = socket.socket(socket.AF_INET, kind)
+            self._sock.bind(("127.0.0.1", port))
+            if transport == "tcp":
+                self._sock.listen(1)
+            self._sock.settimeout(1.0 / rate)
+            self.port = self._sock.getsockname()[1]
         self._client: socket.socket | None = None  # the TCP connection, if any
         self.tcp_chunk = 0  # > 0: write TCP data in pieces this big
         self._mav = mav2.MAVLink(_Out(self), system_id, mav2.MAV_COMP_ID_AUTOPILOT1)
@@ -403,6 +418,8 @@ class MavlinkVehicle:
         """The driver's connection string for this vehicle."""
         if self.transport == "tcp":
             return f"tcp:127.0.0.1:{self.port}"
+        if self._pty is not None:
+            return f"{os.ttyname(self._pty[1])}:{self.serial_baud}"
         return f"udpout:127.0.0.1:{self.port}"
 
     def start(self) -> MavlinkVehicle:
@@ -420,7 +437,11 @@ class MavlinkVehicle:
             self._thread.join(timeout=2.0)
         if self._client is not None:
             self._client.close()
-        self._sock.close()
+        if self._pty is not None:
+            for fd in self._pty:
+                os.close(fd)
+        else:
+            self._sock.close()
 
     def __enter__(self) -> MavlinkVehicle:
         return self.start()
@@ -494,7 +515,9 @@ class MavlinkVehicle:
 
     def _wire(self, data: bytes) -> None:
         try:
-            if self._client is not None:
+            if self._pty is not None:
+                os.write(self._pty[0], data)
+            elif self._client is not None:
                 step = self.tcp_chunk or len(data)
                 for i in range(0, len(data), step):  # small writes split frames across reads
                     self._client.sendall(data[i : i + step])
@@ -540,6 +563,9 @@ class MavlinkVehicle:
                 self._send_streams(now)
 
     def _recv(self) -> tuple[bytes, tuple[str, int] | None]:
+        if self._pty is not None:
+            ready, _, _ = select.select([self._pty[0]], [], [], 1.0 / self.rate)
+            return (os.read(self._pty[0], 4096) if ready else b""), None
         if self.transport == "udp":
             return self._sock.recvfrom(4096)
         if self._client is None:
