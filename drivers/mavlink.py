@@ -359,6 +359,10 @@ class MavlinkOptions:
             raise ValueError(
                 f"autopilot: expected 'auto', 'ardupilot' or 'px4', got {kwargs['autopilot']!r}"
             )
+        if not 0 < kwargs.get("radio_air_kbps", 64) <= 1000:
+            raise ValueError(
+                f"radio_air_kbps: a SiK AIR_SPEED in kbit/s (2 to 250), got {kwargs['radio_air_kbps']}"
+            )
         opts = cls(**kwargs)
         _parse_uri(opts.uri)  # raises ValueError("uri: ...")
         return opts

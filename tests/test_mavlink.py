@@ -160,6 +160,8 @@ def test_config_validation(tmp_path):
         create_robot({**ok, "loop_rate_hz": "fast"})
     with pytest.raises(ValueError, match="kind"):
         create_robot({**ok, "kind": "bebop"})
+    with pytest.raises(ValueError, match="radio_air_kbps"):
+        create_robot({**ok, "radio_air_kbps": 0})
     key = tmp_path / "k.key"
     key.write_bytes(b"\x01" * 31)
     with pytest.raises(ValueError, match="signing_key_file"):
