@@ -7,9 +7,31 @@ own (FlyingStateChanged and settings states on buffer 126), pings, state events 
 ~5 Hz, and a vehicle model that responds to PCMD (roll/pitch -> tilt -> acceleration, gaz ->
 climb rate, yaw -> yaw rate), with take-off, landing, emergency and battery.
 
-Faults on request: `silent` (neither sends nor hears), `deaf` (sends, hears nothing), `drop_fraction` (each datagram either
-way), `send_malformed()` (a burst of broken frames), `refuse_handshake`, low battery (take-off
-refused with an AlertStateChanged).
+Checked against Parrot's public sources:
+
+* Buffers (Parrot-Developers/libARDiscovery, Sources/Wifi/ARDISCOVERY_DEVICE_Wifi.c,
+  `ARDISCOVERY_DEVICE_Wifi_InitBebopNetworkConfiguration`, used for the Bebop 2): the
+  controller's emergency buffer (id 12) is DATA_WITH_ACK with a 100 ms ack timeout and an
+  infinite number of retries, while the ordinary acknowledged buffer (id 11) gives up after
+  3 retries of 500 ms. A controller is expected to repeat Emergency until the drone acks it.
+  The peer records the arrival time of every Emergency frame, repeats included
+  (`emergency_rx`), so a test can see the controller's retry cadence and that it never gave up.
+* Settings (Parrot-Developers/arsdk-xml, xml/ardrone3.xml): PilotingSettings.MaxTilt (1-2-1),
+  SpeedSettings.MaxVerticalSpeed (1-11-0) and MaxRotationSpeed (1-11-1) each trigger their one
+  *Changed state at once (1-6-1, 1-12-0, 1-12-1: current, min, max), not every setting. PCMD
+  roll/pitch are a percentage of the max tilt, gaz of the max vertical speed and yaw of the max
+  rotation speed the drone applies. The peer keeps a requested value inside the range it
+  reports (`setting_ranges`, a Bebop 2's by default) and echoes what it applied, so a driver
+  that scales PCMD by its own request instead of the echo flies with the wrong gain.
+
+Airframe family: `Airframe` holds what differs between real Bebops and conditions (linear drag,
+tilt time constant, telemetry rate and extra latency, steady wind, battery sag); `family()`
+spans the ranges the position controller must hold across, and `FakeBebop(airframe=...)` /
+`VehicleModel.for_airframe` fly one member.
+
+Faults on request: `silent` (neither sends nor hears), `deaf` (sends, hears nothing),
+`drop_fraction` (each datagram either way), `send_malformed()` (a burst of broken frames),
+`refuse_handshake`, low battery (take-off refused with an AlertStateChanged).
 """
 
 from __future__ import annotations
@@ -31,6 +53,79 @@ from drivers import arsdk
 
 log = logging.getLogger(__name__)
 G = 9.81
+# Bebop 2 ranges (min, max) as its *Changed states report them (MaxTilt in deg, speeds in m/s
+# and deg/s); a requested value outside is kept inside.
+BEBOP2_RANGES: dict[str, tuple[float, float]] = {
+    "MaxAltitude": (0.5, 150.0),
+    "MaxDistance": (10.0, 2000.0),
+    "MaxTilt": (5.0, 35.0),
+    "MaxVerticalSpeed": (0.5, 6.0),
+    "MaxRotationSpeed": (10.0, 200.0),
+}
+
+
+@dataclass(frozen=True, slots=True)
+class Airframe:
+    """One member of the airframe family: what differs between real Bebops and conditions.
+
+    drag: linear drag on the airspeed in 1/s; tilt_tau: time constant from commanded to actual
+    tilt in s; telemetry_hz / latency: the odometry event rate and extra delay before an event
+    leaves the drone (s); wind: steady wind (east, north) in m/s; sag: fraction of tilt and
+    climb authority lost at an empty battery (a sagging battery also slows the tilt response);
+    charge: battery fraction at the start, draining by `drain` per second of flight.
+    """
+
+    drag: float = 0.6
+    tilt_tau: float = 0.12
+    telemetry_hz: float = 5.0
+    latency: float = 0.0
+    wind: tuple[float, float] = (0.0, 0.0)
+    sag: float = 0.0
+    charge: float = 1.0
+    drain: float = 0.0
+
+    def label(self) -> str:
+        """A short name for tables."""
+        w = math.hypot(*self.wind)
+        return (
+            f"d{self.drag:.2f} tau{self.tilt_tau:.2f} {self.telemetry_hz:.0f}Hz "
+            f"+{self.latency * 1000:.0f}ms w{w:.1f} sag{self.sag:.1f}"
+        )
+
+
+NOMINAL = Airframe()
+FAMILY_RANGES = {  # the spread the position controller must hold across (issue: real airframes)
+    "drag": (0.3, 0.8),
+    "tilt_tau": (0.08, 0.3),
+    "telemetry_hz": (5.0, 10.0),
+    "latency": (0.0, 0.2),
+    "wind": (0.0, 2.0),
+}
+
+
+def family(random_members: int = 36, seed: int = 7) -> list[Airframe]:
+    """The nominal airframe, every corner of FAMILY_RANGES with and without a sagging battery
+    (wind from a random direction), and `random_members` drawn uniformly inside the ranges."""
+    import itertools
+
+    rng = random.Random(seed)
+    members = [NOMINAL]
+
+    def wind(speed: float) -> tuple[float, float]:
+        a = rng.uniform(-math.pi, math.pi)
+        return (speed * math.cos(a), speed * math.sin(a))
+
+    sagging = {"sag": 0.4, "charge": 0.5, "drain": 0.01}  # 80 % authority, falling
+    keys = list(FAMILY_RANGES)
+    for corner in itertools.product(*(FAMILY_RANGES[k] for k in keys)):
+        values = dict(zip(keys, corner, strict=True))
+        for battery in ({}, sagging):
+            members.append(Airframe(**{**values, "wind": wind(values["wind"]), **battery}))
+    for _ in range(random_members):
+        values = {k: rng.uniform(*FAMILY_RANGES[k]) for k in keys}
+        battery = sagging if rng.random() < 0.5 else {}
+        members.append(Airframe(**{**values, "wind": wind(values["wind"]), **battery}))
+    return members
 
 
 @dataclass
@@ -51,11 +146,31 @@ class VehicleModel:
     max_distance: float = 10.0
     no_fly_over: bool = True
     takeoff_height: float = 1.0
-    drag: float = 0.6  # 1/s
+    drag: float = 0.6  # 1/s, on the airspeed
     tilt_tau: float = 0.12
     climb_tau: float = 0.2
+    wind: tuple[float, float] = (0.0, 0.0)  # steady wind (east, north), m/s
+    sag: float = 0.0  # tilt/climb authority lost at an empty battery
+    charge: float = 1.0  # battery fraction
     move_goal: list[float] | None = None
     move_done: bool = False
+
+    @classmethod
+    def for_airframe(cls, airframe: Airframe, **kw: object) -> VehicleModel:
+        """A vehicle with the dynamics of one family member."""
+        return cls(
+            drag=airframe.drag,
+            tilt_tau=airframe.tilt_tau,
+            wind=airframe.wind,
+            sag=airframe.sag,
+            charge=airframe.charge,
+            **kw,  # type: ignore[arg-type]
+        )
+
+    @property
+    def authority(self) -> float:
+        """Fraction of the commanded tilt and climb the sagging battery still delivers."""
+        return 1.0 - self.sag * (1.0 - max(0.0, min(1.0, self.charge)))
 
     def set_state(self, state: str, t: float) -> None:
         """Change the flying state (the peer announces it)."""
@@ -78,11 +193,8 @@ class VehicleModel:
             elif self.move_goal is not None:
                 self._steer_to_goal()
                 return self._integrate(dt, 0.0, 0.0, 0.0, 0.0, kinematic=True)
-            else:  # the Bebop's own hover: tilt against the current speed
-                c, s = math.cos(self.yaw), math.sin(self.yaw)
-                fwd, right = c * v[0] + s * v[1], s * v[0] - c * v[1]
-                pitch_cmd = max(-self.max_tilt, min(self.max_tilt, -math.atan(1.5 * fwd / G)))
-                roll_cmd = max(-self.max_tilt, min(self.max_tilt, -math.atan(1.5 * right / G)))
+            else:
+                roll_cmd, pitch_cmd = self._own_hover()
             if self.state == "hovering" and (
                 pcmd is not None and any(pcmd[k] for k in ("roll", "pitch", "gaz", "yaw"))
             ):
@@ -94,10 +206,12 @@ class VehicleModel:
             ):
                 self.set_state("hovering", t)
         elif self.state == "takingoff":
+            roll_cmd, pitch_cmd = self._own_hover()
             vz_cmd = 1.0 if p[2] < self.takeoff_height else 0.0
             if p[2] >= self.takeoff_height - 0.02:
                 self.set_state("hovering", t)
         elif self.state == "landing":
+            roll_cmd, pitch_cmd = self._own_hover()
             vz_cmd = -0.7
             if p[2] <= 0.01:
                 self.position[2] = 0.0
@@ -116,6 +230,20 @@ class VehicleModel:
             return None
         self._integrate(dt, roll_cmd, pitch_cmd, vz_cmd, yaw_rate)
         return None
+
+    def _own_hover(self) -> tuple[float, float]:
+        """The Bebop's own hold (PCMD flag 0, take-off, landing): brake the ground speed and
+        lean into the wind, as its optical-flow loop does; returns (roll, pitch) commands."""
+        v = self.velocity
+        ax = -1.5 * v[0] + self.drag * (v[0] - self.wind[0])
+        ay = -1.5 * v[1] + self.drag * (v[1] - self.wind[1])
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        fwd, right = c * ax + s * ay, s * ax - c * ay
+        lim = self.max_tilt
+        return (
+            max(-lim, min(lim, math.atan(right / G))),
+            max(-lim, min(lim, math.atan(fwd / G))),
+        )
 
     def _steer_to_goal(self) -> None:
         goal = self.move_goal
@@ -141,16 +269,17 @@ class VehicleModel:
     ) -> None:
         p, v = self.position, self.velocity
         if not kinematic:
-            k = min(1.0, dt / self.tilt_tau)
-            self.roll += (roll_cmd - self.roll) * k
-            self.pitch += (pitch_cmd - self.pitch) * k
+            auth = self.authority
+            k = min(1.0, dt * auth / self.tilt_tau)
+            self.roll += (auth * roll_cmd - self.roll) * k
+            self.pitch += (auth * pitch_cmd - self.pitch) * k
             a_fwd, a_right = G * math.tan(self.pitch), G * math.tan(self.roll)
             c, s = math.cos(self.yaw), math.sin(self.yaw)
-            ax = c * a_fwd + s * a_right - self.drag * v[0]
-            ay = s * a_fwd - c * a_right - self.drag * v[1]
+            ax = c * a_fwd + s * a_right - self.drag * (v[0] - self.wind[0])
+            ay = s * a_fwd - c * a_right - self.drag * (v[1] - self.wind[1])
             v[0] += ax * dt
             v[1] += ay * dt
-            v[2] += (vz_cmd - v[2]) * min(1.0, dt / self.climb_tau)
+            v[2] += (auth * vz_cmd - v[2]) * min(1.0, dt / self.climb_tau)
             self.yaw = math.atan2(
                 math.sin(self.yaw + yaw_rate * dt), math.cos(self.yaw + yaw_rate * dt)
             )
@@ -183,6 +312,11 @@ class _PeerLink(arsdk.ArsdkLink):
             return
         super().datagram_received(data, addr)
 
+    def _handle_frame(self, frame: arsdk.Frame, now: float) -> None:
+        if frame.type == arsdk.FRAME_DATA_WITH_ACK and frame.buffer == arsdk.BUF_C2D_EMERGENCY:
+            self.peer.emergency_rx.append(now)  # every copy, repeats included
+        super()._handle_frame(frame, now)
+
 
 class FakeBebop:
     """The fake drone: `await start()`, point the driver at `discovery_port`, `await stop()`."""
@@ -195,11 +329,17 @@ class FakeBebop:
         sim_hz: float = 50.0,
         seed: int = 1,
         discovery_port: int = 0,
+        airframe: Airframe | None = None,
+        setting_ranges: dict[str, tuple[float, float]] | None = None,
     ) -> None:
-        self.state_hz = state_hz
+        self.airframe = airframe
+        self.state_hz = state_hz if airframe is None else airframe.telemetry_hz
+        self.latency = 0.0 if airframe is None else airframe.latency
         self.sim_hz = sim_hz
         self.battery = battery
-        self.vehicle = VehicleModel()
+        self.vehicle = VehicleModel() if airframe is None else VehicleModel.for_airframe(airframe)
+        self.setting_ranges = {**BEBOP2_RANGES, **(setting_ranges or {})}
+        self.emergency_rx: list[float] = []
         self.alert = "none"
         self.silent = False
         self.drop_fraction = 0.0
@@ -314,42 +454,72 @@ class FakeBebop:
             state=arsdk.ALERT_STATES.index(self.alert),
         )
 
-    def _send_telemetry(self) -> None:
+    def _send_telemetry(self, delayed: bool = True) -> None:
+        """The odometry events, sampled now and sent after the airframe's extra latency."""
         m = self.vehicle
         v = m.velocity
-        self._send("PilotingState.SpeedChanged", speedX=v[1], speedY=v[0], speedZ=-v[2])
         yaw_ned = math.atan2(math.sin(math.pi / 2 - m.yaw), math.cos(math.pi / 2 - m.yaw))
-        self._send("PilotingState.AttitudeChanged", roll=m.roll, pitch=-m.pitch, yaw=yaw_ned)
-        self._send("PilotingState.AltitudeChanged", altitude=m.position[2])
-        self._send("PilotingState.PositionChanged", latitude=500.0, longitude=500.0, altitude=500.0)
+        events = (
+            ("PilotingState.SpeedChanged", {"speedX": v[1], "speedY": v[0], "speedZ": -v[2]}),
+            ("PilotingState.AttitudeChanged", {"roll": m.roll, "pitch": -m.pitch, "yaw": yaw_ned}),
+            ("PilotingState.AltitudeChanged", {"altitude": m.position[2]}),
+            (
+                "PilotingState.PositionChanged",
+                {"latitude": 500.0, "longitude": 500.0, "altitude": 500.0},
+            ),
+        )
+
+        def send() -> None:
+            if not self.silent:
+                for name, args in events:
+                    self._send(name, **args)
+
+        if delayed and self.latency > 0:
+            asyncio.get_running_loop().call_later(self.latency, send)
+        else:
+            send()
 
     def _send_battery(self) -> None:
         self._battery_sent = self.battery
         self._send("CommonState.BatteryStateChanged", percent=self.battery)
 
-    def _send_settings(self) -> None:
+    _SETTING_STATES = {  # setting -> its *Changed state (arsdk-xml ardrone3.xml)
+        "MaxAltitude": "PilotingSettingsState.MaxAltitudeChanged",
+        "MaxDistance": "PilotingSettingsState.MaxDistanceChanged",
+        "MaxTilt": "PilotingSettingsState.MaxTiltChanged",
+        "MaxVerticalSpeed": "SpeedSettingsState.MaxVerticalSpeedChanged",
+        "MaxRotationSpeed": "SpeedSettingsState.MaxRotationSpeedChanged",
+        "NoFlyOverMaxDistance": "PilotingSettingsState.NoFlyOverMaxDistanceChanged",
+        "ReturnHomeDelay": "GPSSettingsState.ReturnHomeDelayChanged",
+    }
+
+    def _setting_value(self, setting: str) -> float:
         m = self.vehicle
-        ranged = (  # (state, current, min, max) as a Bebop 2 reports them
-            ("PilotingSettingsState.MaxAltitudeChanged", m.max_altitude, 0.5, 150.0),
-            ("PilotingSettingsState.MaxDistanceChanged", m.max_distance, 10.0, 2000.0),
-            ("PilotingSettingsState.MaxTiltChanged", math.degrees(m.max_tilt), 5.0, 35.0),
-            ("SpeedSettingsState.MaxVerticalSpeedChanged", m.max_vertical_speed, 0.5, 6.0),
-            (
-                "SpeedSettingsState.MaxRotationSpeedChanged",
-                math.degrees(m.max_rotation_speed),
-                10.0,
-                200.0,
-            ),
-        )
-        for name, current, lo, hi in ranged:
-            self._send(name, acked=True, current=current, min=lo, max=hi)
-        self._send(
-            "PilotingSettingsState.NoFlyOverMaxDistanceChanged",
-            acked=True,
-            shouldNotFlyOver=int(m.no_fly_over),
-        )
-        delay = int(self.settings.get("ReturnHomeDelay", 60))
-        self._send("GPSSettingsState.ReturnHomeDelayChanged", acked=True, delay=delay)
+        return {
+            "MaxAltitude": m.max_altitude,
+            "MaxDistance": m.max_distance,
+            "MaxTilt": math.degrees(m.max_tilt),
+            "MaxVerticalSpeed": m.max_vertical_speed,
+            "MaxRotationSpeed": math.degrees(m.max_rotation_speed),
+            "NoFlyOverMaxDistance": int(m.no_fly_over),
+            "ReturnHomeDelay": int(self.settings.get("ReturnHomeDelay", 60)),
+        }[setting]
+
+    def _send_setting(self, setting: str) -> None:
+        """Echo one setting as its *Changed state: current (what is applied), min, max."""
+        name = self._SETTING_STATES[setting]
+        value = self._setting_value(setting)
+        if setting in self.setting_ranges:
+            lo, hi = self.setting_ranges[setting]
+            self._send(name, acked=True, current=value, min=lo, max=hi)
+        elif setting == "NoFlyOverMaxDistance":
+            self._send(name, acked=True, shouldNotFlyOver=int(value))
+        else:
+            self._send(name, acked=True, delay=int(value))
+
+    def _send_settings(self) -> None:
+        for setting in self._SETTING_STATES:
+            self._send_setting(setting)
 
     def send_malformed(self) -> int:
         """Send a burst of broken datagrams; returns how many the driver should count as malformed."""
@@ -425,6 +595,9 @@ class FakeBebop:
     def _apply_setting(self, setting: str, value: float) -> None:
         m = self.vehicle
         self.settings[setting] = value
+        if setting in self.setting_ranges:  # kept inside the range the drone reports
+            lo, hi = self.setting_ranges[setting]
+            value = max(lo, min(hi, value))
         if setting == "MaxAltitude":
             m.max_altitude = value
         elif setting == "MaxDistance":
@@ -437,7 +610,8 @@ class FakeBebop:
             m.max_vertical_speed = value
         elif setting == "MaxRotationSpeed":
             m.max_rotation_speed = math.radians(value)
-        self._send_settings()
+        if setting in self._SETTING_STATES:
+            self._send_setting(setting)
 
     # loops -------------------------------------------------------------------------------------
     async def _sim_loop(self) -> None:
@@ -472,6 +646,8 @@ class FakeBebop:
                 if flight_time > 20.0 and self.battery > 0:
                     flight_time = 0.0
                     self.battery -= 1
+                if self.airframe is not None:  # a family member's battery sags as it flies
+                    self.vehicle.charge = max(0.0, self.vehicle.charge - self.airframe.drain * step)
             if self.silent:
                 continue
             if now >= next_state:
