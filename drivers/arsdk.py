@@ -441,27 +441,46 @@ class ArsdkLink(asyncio.DatagramProtocol):
         """Fire and forget on a non-acknowledged buffer."""
         self.send_frame(FRAME_DATA, buffer, payload)
 
-    async def send_ack(self, buffer: int, payload: bytes) -> None:
-        """Send on an acknowledged buffer and wait for the ACK, retrying; DeviceTimeout if none."""
+    async def send_ack(
+        self,
+        buffer: int,
+        payload: bytes,
+        *,
+        ack_timeout: float | None = None,
+        retries: int | None = None,
+        on_retry: Callable[[int], None] | None = None,
+    ) -> None:
+        """Send on an acknowledged buffer and wait for the ACK, retrying; DeviceTimeout if none.
+
+        `ack_timeout` and `retries` override the link's policy for this send; `retries=-1`
+        repeats until acknowledged or the link closes (DeviceError), as libARNetwork's
+        ARNETWORK_IOBUFFERPARAM_INFINITE_NUMBER does for the emergency buffer.
+        `on_retry(attempt)` is called before each repeat (attempt 1 is the first repeat).
+        """
+        timeout = self.ack_timeout if ack_timeout is None else ack_timeout
+        limit = self.retries if retries is None else retries
         lock = self._locks.setdefault(buffer, asyncio.Lock())
         async with lock:
             seq = self._next_seq(buffer)
             fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
             self._pending[buffer] = (seq, fut)
             try:
-                for attempt in range(self.retries + 1):
+                attempt = 0
+                while limit < 0 or attempt <= limit:
                     if self.transport is None:
                         raise DeviceError("link closed")
                     if attempt:
                         self.stats.retries += 1
+                        if on_retry is not None:
+                            on_retry(attempt)
                     self.send_frame(FRAME_DATA_WITH_ACK, buffer, payload, seq=seq)
                     try:
-                        await asyncio.wait_for(asyncio.shield(fut), self.ack_timeout)
+                        await asyncio.wait_for(asyncio.shield(fut), timeout)
                         return
                     except TimeoutError:
-                        continue
+                        attempt += 1
                 self.stats.ack_timeouts += 1
-                raise DeviceTimeout(f"no ACK on buffer {buffer} after {self.retries + 1} tries")
+                raise DeviceTimeout(f"no ACK on buffer {buffer} after {limit + 1} tries")
             finally:
                 self._pending.pop(buffer, None)
 

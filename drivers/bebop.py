@@ -23,7 +23,8 @@ x east, y north, z up, yaw counter-clockwise from east; `ned_to_enu` is the one 
   kp, kd, kp_z, kp_yaw      controller gains (1.0 1/s, 1.6 1/s, 1.5 1/s, 1.5 1/s)
   pcmd_rate_hz              PCMD stream rate (20)
   link_stale_s, link_lost_s no traffic for this long: STALE (stop streaming) / reconnect (0.5, 3)
-  ack_timeout_s, ack_retries   acknowledged command retry policy (0.15, 5)
+  ack_timeout_s, ack_retries   acknowledged command retry policy (0.15, 5); Emergency is
+                            repeated every 0.1 s until acknowledged or the link is lost
   command_timeout_s         how long takeoff/land may take (10)
   jump_height               m of the feedback hop (0.06)
   reconnect_max_s           cap of the reconnect backoff (5)
@@ -339,6 +340,7 @@ class BebopConfig:
 # --- the driver --------------------------------------------------------------------------------
 PoseSource = Callable[[float], Pose | None]
 CONNECT_WAIT_S = 3.0  # a command issued while connecting waits this long for the link
+EMERGENCY_ACK_TIMEOUT_S = 0.1  # libARDiscovery's Bebop emergency buffer: 100 ms, retried forever
 
 
 class BebopDriver:
@@ -377,6 +379,7 @@ class BebopDriver:
         self._counters = {"pcmd_sent": 0, "connects": 0, "pose_updates": 0, "nonfinite": 0}
         self._settings: dict[str, Any] = {}
         self._led_warned = False
+        self._emergency: asyncio.Future[None] | None = None
 
     # status ------------------------------------------------------------------------------------
     @property
@@ -534,10 +537,45 @@ class BebopDriver:
             self._led_warned = True
 
     async def emergency_stop(self) -> None:
-        """Cut the motors now (Piloting.Emergency on the high-priority buffer)."""
+        """Cut the motors now (Piloting.Emergency on the high-priority buffer).
+
+        Repeated every 100 ms until the drone acknowledges it, however long that takes, as
+        Parrot's emergency buffer does (libARDiscovery: infinite retries); each repeat is
+        logged. Returns once acknowledged; DeviceError only if the link is declared lost first.
+        A second call while one is in flight waits for the same one.
+        """
         link = await self._await_link()
         self._following = False
-        await link.send_ack(arsdk.BUF_C2D_EMERGENCY, arsdk.encode_command("Piloting.Emergency"))
+        if self._emergency is None or self._emergency.done():
+            self._emergency = asyncio.ensure_future(self._send_emergency(link))
+            self._emergency.add_done_callback(lambda f: f.cancelled() or f.exception())
+        await asyncio.shield(self._emergency)  # a cancelled caller does not stop the repeats
+
+    async def _send_emergency(self, link: arsdk.ArsdkLink) -> None:
+        tries = 1
+
+        def repeated(attempt: int) -> None:
+            nonlocal tries
+            tries = attempt + 1
+            log.warning(
+                "%s: emergency stop not acknowledged yet, sending again (try %d)", self.name, tries
+            )
+
+        try:
+            await link.send_ack(
+                arsdk.BUF_C2D_EMERGENCY,
+                arsdk.encode_command("Piloting.Emergency"),
+                ack_timeout=EMERGENCY_ACK_TIMEOUT_S,
+                retries=-1,
+                on_retry=repeated,
+            )
+        except DeviceError as exc:
+            raise DeviceError(
+                f"emergency stop: link lost before the drone acknowledged it ({tries} tries); "
+                f"it may still be flying and returns home after {self.config.return_home_delay} s"
+            ) from exc
+        if tries > 1:
+            log.warning("%s: emergency stop acknowledged after %d tries", self.name, tries)
 
     async def move_by(self, dx: float, dy: float, dz: float, dyaw: float = 0.0) -> None:
         """Relative move in the body frame (x forward, y right, z down, as moveBy defines)."""

@@ -297,14 +297,45 @@ async def test_refused_and_unanswered_commands():
         with pytest.raises(DeviceError, match="not flying"):
             await robot.jump()
         peer.deaf = True  # hears nothing, still talks: the link stays up but no ACK comes
-        t0 = time.monotonic()
         with pytest.raises(DeviceTimeout):
-            await robot.emergency_stop()
-        assert 0.4 < time.monotonic() - t0 < 1.0  # 5 tries x 0.1 s
+            await robot.takeoff(1.0)  # an ordinary command gives up after its retries
         assert robot.stats["retries"] >= 4 and robot.stats["ack_timeouts"] == 1
     robot = bebop.create_robot({"name": "x", "kind": "bebop", "uri": "127.0.0.1"})
     with pytest.raises(DeviceError, match="not connected"):
         await robot.takeoff(1.0)
+
+
+async def test_emergency_is_repeated_until_the_drone_hears_it(caplog):
+    """Parrot's emergency buffer (libARDiscovery: 100 ms ack timeout, infinite retries) repeats
+    Emergency until it is acknowledged: an outage longer than an ordinary command's retry budget
+    must not lose it, and every repeat is logged."""
+    async with flying_rig() as (peer, robot, sink):
+        await robot.takeoff(1.0)
+        retries0 = robot.stats["retries"]
+        peer.deaf = True  # hears nothing, still talks: the link is not declared lost
+        stop = asyncio.create_task(robot.emergency_stop())
+        await wait_until(lambda: robot.stats["retries"] - retries0 >= 12, 20.0, "12 repeats")
+        assert not stop.done() and peer.vehicle.state in ("hovering", "flying")
+        assert not peer.emergency_rx  # nothing reached the drone yet
+        peer.deaf = False
+        await wait_until(stop.done, 10.0, "emergency acknowledged")
+        stop.result()  # acknowledged: no exception
+        await wait_until(lambda: FlightState.EMERGENCY in sink.states, 10.0, "emergency state")
+        retry_logs = [r for r in caplog.records if "emergency" in r.getMessage().lower()]
+        assert len(retry_logs) >= 12
+        # every copy repeats the same frame: the drone acts on it once
+        assert peer.received["Piloting.Emergency"] == 1
+
+
+async def test_emergency_gives_up_only_when_the_link_is_lost():
+    async with flying_rig() as (peer, robot, sink):
+        await robot.takeoff(1.0)
+        t0 = time.monotonic()
+        peer.silent = True
+        with pytest.raises(DeviceError, match="link lost"):
+            await asyncio.wait_for(robot.emergency_stop(), 30.0)
+        assert time.monotonic() - t0 >= 1.0  # kept trying up to link_lost_s (1.2 s)
+        assert robot.stats["retries"] >= 8
 
 
 async def test_malformed_and_unknown_frames_dropped_and_counted():
