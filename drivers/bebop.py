@@ -18,9 +18,14 @@ x east, y north, z up, yaw counter-clockwise from east; `ned_to_enu` is the one 
   no_fly_over_max_distance  bool sent at connect (true)
   return_home_delay         s before return-home on link loss, sent at connect (60)
   max_tilt_deg, max_vertical_speed, max_rotation_speed_deg   PCMD scaling, sent at connect
-                            (15 deg, 1.0 m/s, 100 deg/s)
+                            (25 deg, 1.0 m/s, 100 deg/s); PCMD is scaled by what the drone
+                            echoes back as applied (*Changed current), not by the request
   max_speed, max_climb      controller limits in m/s (1.0, 0.8)
-  kp, kd, kp_z, kp_yaw      controller gains (1.0 1/s, 1.6 1/s, 1.5 1/s, 1.5 1/s)
+  kp, kd, kp_z, kp_yaw      controller gains (1.5 1/s, 4.0 1/s, 1.5 1/s, 1.5 1/s)
+  brake                     m/s^2 braking of the sqrt position law (1.0)
+  model_drag, model_tilt_tau_s, model_latency_s   airframe model of the state predictor
+                            (0.55 1/s, 0.3 s, 0.3 s: the slow end of the family)
+  wind_tau_s                s time constant of the wind/disturbance estimate (5; 0 = off)
   pcmd_rate_hz              PCMD stream rate (20)
   link_stale_s, link_lost_s no traffic for this long: STALE (stop streaming) / reconnect (0.5, 3)
   ack_timeout_s, ack_retries   acknowledged command retry policy (0.15, 5); Emergency is
@@ -148,6 +153,14 @@ class ControlParams:
     max_tilt: float = math.radians(15.0)  # rad at 100 % roll/pitch (MaxTilt)
     max_vertical_speed: float = 1.0  # m/s at 100 % gaz (MaxVerticalSpeed)
     max_rotation_speed: float = math.radians(100.0)  # rad/s at 100 % yaw (MaxRotationSpeed)
+    # PositionController only (see there): the airframe model it predicts with, chosen for the
+    # slow end of the family (over-predicting the lag is safer than under-predicting it)
+    a_dec: float = 1.0  # m/s^2 braking of the sqrt position law; 0 = linear kp law
+    drag: float = 0.55  # 1/s linear drag fed forward
+    tilt_tau: float = 0.3  # s commanded -> actual tilt
+    latency: float = 0.3  # s age of an odometry event when it arrives
+    t_dob: float = 5.0  # s time constant of the disturbance (wind) estimate; 0 = off
+    dob_limit: float = 3.0  # m/s^2 largest disturbance it compensates
 
 
 def _pct(value: float) -> int:
@@ -191,6 +204,139 @@ def position_control(
         rate = params.kp_yaw * wrap_angle(target_yaw - yaw)
         yaw_pct = -rate / params.max_rotation_speed * 100.0
     return Pcmd(1, _pct(roll), _pct(pitch), _pct(yaw_pct), _pct(gaz))
+
+
+def sqrt_speed(error: float, kp: float, a_dec: float) -> float:
+    """Speed towards a target `error` m away: kp * error near it, and beyond a / kp^2 the speed
+    from which braking at a_dec stops on it (ArduPilot AC_PosControl's sqrt_controller)."""
+    if a_dec <= 0.0:
+        return kp * error
+    linear = a_dec / (kp * kp)
+    if error <= linear:
+        return kp * error
+    return math.sqrt(2.0 * a_dec * (error - linear / 2.0))
+
+
+class PositionController:
+    """The driver's horizontal position loop, with memory (pure: times are arguments).
+
+    Odometry from a Bebop arrives late (5-10 Hz events, plus transport and processing) and the
+    tilt follows the command with a lag, so a plain PD loop tuned on one airframe overshoots on
+    a slower one. Here:
+    * the state is predicted to now from the last odometry event with the commands sent since
+      (a model with `tilt_tau`, `drag` and the event age `latency`: a Smith-style predictor);
+    * position error -> wanted speed with the sqrt law (`sqrt_speed`), clipped to max_speed;
+    * speed error * kd + drag feed-forward - estimated disturbance -> acceleration -> tilt;
+    * the disturbance (steady wind, drag or battery mismatch) is the low-passed difference
+      between the measured and the modelled speed change between events (`t_dob`).
+    Vertical and yaw are as in `position_control`.
+    """
+
+    def __init__(self, params: ControlParams) -> None:
+        self.params = params
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the command history (keeps the disturbance estimate: the wind stays)."""
+        self._t: float | None = None
+        self._a_cmd = (0.0, 0.0)
+        self._a_model = (0.0, 0.0)
+        self._hist: list[tuple[float, float, float, float]] = []  # (t, dt, ax, ay)
+        self._last_meas: tuple[float, float, float] | None = None
+        if not hasattr(self, "disturbance"):
+            self.disturbance = (0.0, 0.0)
+
+    def _observe(self, odo: Odometry) -> None:
+        p = self.params
+        if p.t_dob <= 0.0 or odo.t is None:
+            return
+        tm = odo.t - p.latency
+        last = self._last_meas
+        if last is not None and tm <= last[0] + 1e-6:
+            return
+        v = odo.velocity
+        if last is not None and 0.0 < tm - last[0] < 0.6:
+            t0, v0x, v0y = last
+            win = tm - t0
+            mx = my = 0.0
+            for ti, dti, ax, ay in self._hist:
+                if t0 < ti <= tm:
+                    f = (ti - t0) / win
+                    mx += (ax - p.drag * (v0x + f * (v[0] - v0x))) * dti
+                    my += (ay - p.drag * (v0y + f * (v[1] - v0y))) * dti
+            alpha = min(1.0, win / p.t_dob)
+            lim = p.dob_limit
+            dx, dy = self.disturbance
+            dx += alpha * ((v[0] - v0x - mx) / win - dx)
+            dy += alpha * ((v[1] - v0y - my) / win - dy)
+            self.disturbance = (max(-lim, min(lim, dx)), max(-lim, min(lim, dy)))
+        self._last_meas = (tm, v[0], v[1])
+
+    def _predict(self, odo: Odometry) -> tuple[float, float, float, float]:
+        p = self.params
+        x, y = odo.position[0], odo.position[1]
+        vx, vy = odo.velocity[0], odo.velocity[1]
+        if odo.t is None:
+            return x, y, vx, vy
+        t_meas = odo.t - p.latency
+        dx, dy = self.disturbance
+        for ti, dti, ax, ay in self._hist:
+            if ti > t_meas:
+                vx += (ax - p.drag * vx + dx) * dti
+                vy += (ay - p.drag * vy + dy) * dti
+                x += vx * dti
+                y += vy * dti
+        return x, y, vx, vy
+
+    def update(
+        self,
+        t: float,
+        odo: Odometry,
+        target: Vec3,
+        target_yaw: float | None = None,
+        target_velocity: Vec3 | None = None,
+        pose: Pose | None = None,
+    ) -> Pcmd:
+        """The PCMD for time t; `pose` (an external source) replaces the predicted position."""
+        p = self.params
+        dt = 1.0 / 20.0 if self._t is None else max(1e-3, min(0.2, t - self._t))
+        self._t = t
+        k = 1.0 - math.exp(-dt / max(p.tilt_tau, 1e-3))
+        mx, my = self._a_model
+        self._a_model = (mx + (self._a_cmd[0] - mx) * k, my + (self._a_cmd[1] - my) * k)
+        self._hist.append((t, dt, *self._a_model))
+        while self._hist and self._hist[0][0] < t - 1.0:
+            self._hist.pop(0)
+        self._observe(odo)
+        x, y, vx, vy = self._predict(odo)
+        if pose is not None:
+            x, y = pose.position[0], pose.position[1]
+        ff = target_velocity or (0.0, 0.0, 0.0)
+        ex, ey = target[0] - x, target[1] - y
+        dist = math.hypot(ex, ey)
+        speed = sqrt_speed(dist, p.kp, p.a_dec)
+        wx = ex / dist * speed + ff[0] if dist > 1e-9 else ff[0]
+        wy = ey / dist * speed + ff[1] if dist > 1e-9 else ff[1]
+        norm = math.hypot(wx, wy)
+        if norm > p.max_speed:
+            wx, wy = wx * p.max_speed / norm, wy * p.max_speed / norm
+        dx, dy = self.disturbance
+        ax = p.kd * (wx - vx) + p.drag * vx - dx
+        ay = p.kd * (wy - vy) + p.drag * vy - dy
+        a_max = GRAVITY * math.tan(p.max_tilt)
+        norm = math.hypot(ax, ay)
+        if norm > a_max:
+            ax, ay = ax * a_max / norm, ay * a_max / norm
+        self._a_cmd = (ax, ay)
+        yaw = odo.yaw if pose is None else pose.yaw
+        c, s = math.cos(yaw), math.sin(yaw)
+        pitch = math.atan2(c * ax + s * ay, GRAVITY) / p.max_tilt * 100.0
+        roll = math.atan2(s * ax - c * ay, GRAVITY) / p.max_tilt * 100.0
+        z = odo.predict(t)[2] if pose is None else pose.position[2]
+        vertical = position_control(
+            (x, y, z), (vx, vy, odo.velocity[2]), yaw, target, p, target_yaw, target_velocity
+        )
+        return Pcmd(1, _pct(roll), _pct(pitch), vertical.yaw, vertical.gaz)
 
 
 class TargetVelocity:
@@ -266,15 +412,20 @@ class BebopConfig:
     max_distance: float = 10.0
     no_fly_over_max_distance: bool = True
     return_home_delay: int = 60
-    max_tilt_deg: float = 15.0
+    max_tilt_deg: float = 25.0
     max_vertical_speed: float = 1.0
     max_rotation_speed_deg: float = 100.0
     max_speed: float = 1.0
     max_climb: float = 0.8
-    kp: float = 1.0
-    kd: float = 1.6
+    kp: float = 1.5
+    kd: float = 4.0
     kp_z: float = 1.5
     kp_yaw: float = 1.5
+    brake: float = 1.0
+    model_drag: float = 0.55
+    model_tilt_tau_s: float = 0.3
+    model_latency_s: float = 0.3
+    wind_tau_s: float = 5.0
     pcmd_rate_hz: float = 20.0
     link_stale_s: float = 0.5
     link_lost_s: float = 3.0
@@ -334,6 +485,11 @@ class BebopConfig:
             max_tilt=math.radians(self.max_tilt_deg),
             max_vertical_speed=self.max_vertical_speed,
             max_rotation_speed=math.radians(self.max_rotation_speed_deg),
+            a_dec=self.brake,
+            drag=self.model_drag,
+            tilt_tau=self.model_tilt_tau_s,
+            latency=self.model_latency_s,
+            t_dob=self.wind_tau_s,
         )
 
 
@@ -358,6 +514,7 @@ class BebopDriver:
         self._pose_source = pose_source
         self._clock = clock
         self._params = config.control_params()
+        self._controller = PositionController(self._params)
         self.odometry = Odometry()
         self._link: arsdk.ArsdkLink | None = None
         self._link_state = LinkState.DISCONNECTED
@@ -462,10 +619,9 @@ class BebopDriver:
         link = await self._await_link()
         if height <= 0:
             height = self.config.takeoff_height
-        if height > self.config.max_altitude:
-            raise DeviceError(
-                f"takeoff to {height} m exceeds max_altitude {self.config.max_altitude} m"
-            )
+        ceiling = min(self.config.max_altitude, self._settings.get("MaxAltitude") or math.inf)
+        if height > ceiling:
+            raise DeviceError(f"takeoff to {height} m exceeds max_altitude {ceiling:g} m")
         if self._flying == "emergency":
             raise DeviceError("takeoff refused: drone in emergency state")
         if self._flying not in ("hovering", "flying"):
@@ -523,8 +679,8 @@ class BebopDriver:
             raise DeviceError(f"jump refused: not flying ({self._flying})")
         self._require_link()
         up_s, down_s = 0.15, 0.5
-        up = self.config.jump_height / up_s / self.config.max_vertical_speed * 100.0
-        down = self.config.jump_height / down_s / self.config.max_vertical_speed * 100.0
+        up = self.config.jump_height / up_s / self._params.max_vertical_speed * 100.0
+        down = self.config.jump_height / down_s / self._params.max_vertical_speed * 100.0
         now = self._clock()
         self._jump_phase = (now + up_s, now + up_s + down_s, _pct(up), -_pct(down))
         await asyncio.sleep(up_s + down_s)
@@ -725,20 +881,17 @@ class BebopDriver:
 
     def _pcmd_now(self, now: float) -> Pcmd:
         if self._flying not in ("hovering", "flying"):
+            self._controller.reset()
             return HOVER
         cmd = HOVER
         if self._following and self._target is not None:
-            pose = self.current_pose()
+            external = self._pose_source(now) if self._pose_source is not None else None
             tgt = self._target
-            cmd = position_control(
-                pose.position,
-                self.odometry.velocity,
-                pose.yaw,
-                tgt.position,
-                self._params,
-                tgt.yaw,
-                self._target_velocity,
+            cmd = self._controller.update(
+                now, self.odometry, tgt.position, tgt.yaw, self._target_velocity, external
             )
+        else:
+            self._controller.reset()  # flag 0: the drone holds itself
         if self._jump_phase is not None:
             up_until, down_until, up, down = self._jump_phase
             if now < up_until:
@@ -819,9 +972,35 @@ class BebopDriver:
             if sink is not None:
                 sink.on_battery(Battery(a["percent"] / 100.0))
         elif name.endswith("Changed") and name.split(".")[0].endswith("SettingsState"):
-            self._settings[name.split(".")[1].removesuffix("Changed")] = a.get(
-                "current", next(iter(a.values()), None)
-            )
+            setting = name.split(".")[1].removesuffix("Changed")
+            self._settings[setting] = a.get("current", next(iter(a.values()), None))
+            if "current" in a:
+                self._apply_echo(setting, a["current"], a["min"], a["max"])
+
+    def _apply_echo(self, setting: str, current: float, lo: float, hi: float) -> None:
+        """Scale PCMD by what the drone says it applied (arsdk-xml: PCMD percentages are of the
+        drone's max tilt / vertical speed / rotation speed), and say when it differs."""
+        cfg = self.config
+        asked = {
+            "MaxTilt": cfg.max_tilt_deg,
+            "MaxVerticalSpeed": cfg.max_vertical_speed,
+            "MaxRotationSpeed": cfg.max_rotation_speed_deg,
+            "MaxAltitude": cfg.max_altitude,
+        }.get(setting)
+        if asked is None or current <= 0.0:
+            return
+        if abs(current - asked) > 1e-3 * max(1.0, abs(asked)):
+            log.warning(
+                "%s: drone applied %s = %g (asked %g, its range %g-%g); using %g",
+                self.name, setting, current, asked, lo, hi, current,
+            )  # fmt: skip
+        if setting == "MaxTilt":
+            self._params = replace(self._params, max_tilt=math.radians(current))
+        elif setting == "MaxVerticalSpeed":
+            self._params = replace(self._params, max_vertical_speed=current)
+        elif setting == "MaxRotationSpeed":
+            self._params = replace(self._params, max_rotation_speed=math.radians(current))
+        self._controller.params = self._params
 
 
 def create_robot(cfg: dict[str, Any], *, pose_source: PoseSource | None = None) -> BebopDriver:

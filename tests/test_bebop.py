@@ -143,7 +143,7 @@ def test_config_validation():
 
 
 @contextlib.asynccontextmanager
-async def flying_rig(pose_source=None, **peer_kw):
+async def flying_rig(pose_source=None, robot_cfg=None, **peer_kw):
     peer = FakeBebop(**peer_kw)
     await peer.start()
     robot = bebop.create_robot(
@@ -161,6 +161,7 @@ async def flying_rig(pose_source=None, **peer_kw):
             "ack_retries": 4,
             "command_timeout_s": 6.0,
             "reconnect_max_s": 0.5,
+            **(robot_cfg or {}),
         },
     )
     sink = RobotRecorder()
@@ -207,6 +208,42 @@ async def test_connect_handshake_settings_and_states():
             and status.quality > 0.9
         )
         assert robot.stats["malformed"] == 0 and robot.stats["pongs_received"] >= 3
+
+
+async def test_pcmd_scaled_by_the_settings_the_drone_applied():
+    """arsdk-xml: PCMD roll/pitch/yaw/gaz are percentages of the max tilt, rotation and vertical
+    speed the drone applies, which it echoes as *Changed (current, min, max). Here the drone's
+    ranges are narrower than what we ask, so it applies less; the driver must scale by the echo."""
+    ranges = {
+        "MaxTilt": (5.0, 20.0),
+        "MaxVerticalSpeed": (0.5, 2.0),
+        "MaxRotationSpeed": (10.0, 90.0),
+    }
+    asked = {"max_tilt_deg": 30.0, "max_vertical_speed": 4.0, "max_rotation_speed_deg": 180.0}
+    async with flying_rig(robot_cfg=asked, setting_ranges=ranges) as (peer, robot, sink):
+        assert peer.settings["MaxTilt"] == 30.0  # asked for
+        await wait_until(
+            lambda: robot.settings.get("MaxRotationSpeed") == pytest.approx(90.0), 10.0, "echo"
+        )
+        assert robot.settings["MaxTilt"] == pytest.approx(20.0)
+        assert robot.settings["MaxVerticalSpeed"] == pytest.approx(2.0)
+        await robot.takeoff(1.0)
+        # yaw: the rate the drone turns at is what the yaw gain asks for
+        pose = robot.current_pose()
+        n = len(peer.pcmd_log)
+        robot.send_setpoint(Setpoint(time.monotonic(), pose.position, pose.yaw + 0.4))
+        await wait_until(lambda: any(a["yaw"] for _, a in peer.pcmd_log[n:]), 10.0, "yaw PCMD")
+        first = next(a for _, a in peer.pcmd_log[n:] if a["yaw"])
+        applied = -first["yaw"] / 100.0 * peer.vehicle.max_rotation_speed
+        assert applied == pytest.approx(robot.config.kp_yaw * 0.4, rel=0.15)
+        # jump: the climb rate the drone applies is jump_height / 0.15 s
+        await robot.hover()
+        n = len(peer.pcmd_log)
+        await robot.jump()
+        ups = [a["gaz"] for _, a in peer.pcmd_log[n:] if a["gaz"] > 0]
+        assert ups, "no climb PCMD during the jump"
+        climb = ups[0] / 100.0 * peer.vehicle.max_vertical_speed
+        assert climb == pytest.approx(robot.config.jump_height / 0.15, rel=0.1)
 
 
 async def test_takeoff_follow_jump_land():
