@@ -622,6 +622,10 @@ class BebopDriver:
         ceiling = min(self.config.max_altitude, self._settings.get("MaxAltitude") or math.inf)
         if height > ceiling:
             raise DeviceError(f"takeoff to {height} m exceeds max_altitude {ceiling:g} m")
+        if self._flying == "unknown":  # the state of AllStates may still be on its way
+            await self._await_state(
+                tuple(arsdk.FLYING_STATES), self.config.command_timeout_s, what="takeoff"
+            )
         if self._flying == "emergency":
             raise DeviceError("takeoff refused: drone in emergency state")
         if self._flying not in ("hovering", "flying"):
@@ -629,7 +633,7 @@ class BebopDriver:
             await link.send_ack(arsdk.BUF_C2D_ACK, arsdk.encode_command("Piloting.TakeOff"))
             await self._await_state(
                 ("takingoff", "hovering", "flying", "motor_ramping", "usertakeoff"),
-                timeout=2.0,
+                timeout=self.config.command_timeout_s,
                 refusal=lambda: self._alert != alert_before and self._alert != "none",
                 what="takeoff",
             )
