@@ -2,9 +2,11 @@
 
 Runs each per-kind benchmark (benchmarks/robots_<kind>.py) in its own process, one after
 the other so they do not compete for the two cores, then prints one table and writes
-results/robots.json with every kind's full result.
+results/robots.json with every kind's full result. `bebop_family` is the Bebop position
+controller across the airframe family (benchmarks/robots_bebop_family.py: per member step
+overshoot, 5 cm settling time and circle error; worst member next to the median).
 
-    python -m benchmarks.robots [--seconds 60 | --quick] [--kinds crazyflie,mavlink,bebop]
+    python -m benchmarks.robots [--seconds 60 | --quick] [--kinds crazyflie,mavlink,bebop,bebop_family]
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-KINDS = ("crazyflie", "mavlink", "bebop")
+KINDS = ("crazyflie", "mavlink", "bebop", "bebop_family")
 
 
 def run_kind(kind: str, seconds: float, workdir: Path) -> dict:
@@ -28,6 +30,8 @@ def run_kind(kind: str, seconds: float, workdir: Path) -> dict:
     target = out / "robots_crazyflie.json" if kind == "crazyflie" else out
     cmd = [sys.executable, "-m", f"benchmarks.robots_{kind}", "--seconds", str(seconds),
            "--out", str(target)]
+    if kind == "bebop_family" and seconds <= 10.0:
+        cmd.append("--quick")
     print(f"[{kind}] running {seconds:.0f} s ...", flush=True)
     subprocess.run(cmd, cwd=REPO, check=True, stdout=subprocess.DEVNULL)
     return json.loads((out / f"robots_{kind}.json").read_text())
@@ -54,11 +58,24 @@ def main() -> None:
             results[kind] = run_kind(kind, seconds, Path(tmp))
     print(f"\n{'kind':<10} {'setpoint Hz delivered':>22} {'pose age':>28} {'driver CPU %':>13}")
     for kind, r in results.items():
+        if kind == "bebop_family":
+            continue
         rate = _get(r, "setpoint_rate_delivered_hz", "setpoint_rate_at_peer_hz")
         age = _get(r, "pose_age_ms")
         cpu = _get(r, "driver_cpu_pct", "driver_cpu_pct_of_one_core")
         age_txt = f"p50 {age.get('median')} / p99 {age.get('p99')} ms" if age else "-"
         print(f"{kind:<10} {rate!s:>22} {age_txt:>28} {cpu!s:>13}")
+    family = results.get("bebop_family")
+    if family:
+        print(f"\nbebop position controller over {family['members']} airframes "
+              f"({family['target']}):")
+        for name in ("controller", "baseline_pd"):
+            s = family[name]["summary"]
+            print(f"  {name:12s} meet {family[name]['meeting_target']:>3}/{family['members']}"
+                  f"  overshoot % median {s['overshoot_pct']['median']:.1f} worst "
+                  f"{s['overshoot_pct']['worst']:.1f}  settle s median {s['settle_s']['median']:.2f}"
+                  f" worst {s['settle_s']['worst']:.2f}  circle rms m median "
+                  f"{s['circle_rms_m']['median']:.3f} worst {s['circle_rms_m']['worst']:.3f}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"seconds": seconds, "kinds": results}, indent=2) + "\n")
     print(f"wrote {args.out}")

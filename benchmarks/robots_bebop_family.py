@@ -87,12 +87,14 @@ def fly(
         if t >= next_tel - 1e-9:  # the drone samples its state; it arrives `latency` later
             next_tel += 1.0 / af.telemetry_hz
             v = m.velocity
-            queue.append((t + af.latency, (v[1], v[0], -v[2]), m.position[2], math.pi / 2 - m.yaw))
+            queue.append(
+                (t + af.latency, (v[1], v[0], -v[2]), m.position[2], (math.pi / 2 - m.yaw, m.roll, -m.pitch))
+            )
         while queue and queue[0][0] <= t + 1e-9:
             _, ned, alt, yaw_ned = queue.pop(0)
             odo.on_speed(t, ned)
             odo.on_altitude(alt)
-            odo.on_attitude(yaw_ned)
+            odo.on_attitude(*yaw_ned)
         if t >= next_sp - 1e-9:
             next_sp += 1.0 / 50.0
             target = target_at(t)

@@ -92,6 +92,7 @@ class Odometry:
         self.velocity: Vec3 = (0.0, 0.0, 0.0)
         self.yaw = 0.0
         self.t: float | None = None
+        self.tilt: tuple[float, float] | None = None
 
     def on_speed(self, t: float, speed_ned: Vec3) -> None:
         """Integrate a SpeedChanged event received at time t."""
@@ -107,9 +108,14 @@ class Odometry:
         """Take z from AltitudeChanged (metres above take-off)."""
         self.position[2] = altitude
 
-    def on_attitude(self, yaw_ned: float) -> None:
-        """Take the heading from AttitudeChanged."""
+    def on_attitude(
+        self, yaw_ned: float, roll: float | None = None, pitch: float | None = None
+    ) -> None:
+        """Take the heading from AttitudeChanged, and the tilt the drone reports (roll right
+        wing down, pitch nose up, rad) as `tilt` = (roll, forward pitch)."""
         self.yaw = ned_yaw_to_enu(yaw_ned)
+        if roll is not None and pitch is not None:
+            self.tilt = (roll, -pitch)
 
     def predict(self, t: float) -> Vec3:
         """Position extrapolated to time t with the last velocity (at most 0.5 s ahead)."""
@@ -161,6 +167,7 @@ class ControlParams:
     latency: float = 0.3  # s age of an odometry event when it arrives
     t_dob: float = 5.0  # s time constant of the disturbance (wind) estimate; 0 = off
     dob_limit: float = 3.0  # m/s^2 largest disturbance it compensates
+    authority_memory: float = 5.0  # s memory of the tilt authority estimate; 0 = off
 
 
 def _pct(value: float) -> int:
@@ -241,10 +248,13 @@ class PositionController:
         self._t: float | None = None
         self._a_cmd = (0.0, 0.0)
         self._a_model = (0.0, 0.0)
-        self._hist: list[tuple[float, float, float, float]] = []  # (t, dt, ax, ay)
+        self._hist: list[tuple[float, float, float, float, float, float]] = []
+        # (t, dt, expected ax, ay, modelled sent ax, ay): accelerations in {R}
         self._last_meas: tuple[float, float, float] | None = None
         if not hasattr(self, "disturbance"):
             self.disturbance = (0.0, 0.0)
+            self.authority = 1.0  # actual tilt / commanded tilt (a sagging battery: < 1)
+            self._k_num = self._k_den = 0.0
 
     def _observe(self, odo: Odometry) -> None:
         p = self.params
@@ -255,11 +265,12 @@ class PositionController:
         if last is not None and tm <= last[0] + 1e-6:
             return
         v = odo.velocity
+        self._observe_tilt(odo, tm)
         if last is not None and 0.0 < tm - last[0] < 0.6:
             t0, v0x, v0y = last
             win = tm - t0
             mx = my = 0.0
-            for ti, dti, ax, ay in self._hist:
+            for ti, dti, ax, ay, _, _ in self._hist:
                 if t0 < ti <= tm:
                     f = (ti - t0) / win
                     mx += (ax - p.drag * (v0x + f * (v[0] - v0x))) * dti
@@ -272,6 +283,26 @@ class PositionController:
             self.disturbance = (max(-lim, min(lim, dx)), max(-lim, min(lim, dy)))
         self._last_meas = (tm, v[0], v[1])
 
+    def _observe_tilt(self, odo: Odometry, tm: float) -> None:
+        """Authority = reported tilt / modelled commanded tilt (least squares with forgetting,
+        pulled towards 1 when there is little to learn from, as in a still hover)."""
+        p = self.params
+        if odo.tilt is None or p.authority_memory <= 0.0:
+            return
+        sent = next(((h[4], h[5]) for h in reversed(self._hist) if h[0] <= tm), None)
+        if sent is None:
+            return
+        roll, pitch = odo.tilt
+        c, s = math.cos(odo.yaw), math.sin(odo.yaw)
+        fwd, right = GRAVITY * math.tan(pitch), GRAVITY * math.tan(roll)
+        mx, my = c * fwd + s * right, s * fwd - c * right  # reported, in {R}
+        forget = 1.0 - min(1.0, (tm - (self._last_meas or (tm - 0.2,))[0]) / p.authority_memory)
+        self._k_num = forget * self._k_num + mx * sent[0] + my * sent[1]
+        self._k_den = forget * self._k_den + sent[0] ** 2 + sent[1] ** 2
+        prior = 0.05  # (m/s^2)^2: below this much excitation the estimate stays near 1
+        k = (self._k_num + prior) / (self._k_den + prior)
+        self.authority = max(0.5, min(1.5, k))
+
     def _predict(self, odo: Odometry) -> tuple[float, float, float, float]:
         p = self.params
         x, y = odo.position[0], odo.position[1]
@@ -280,7 +311,7 @@ class PositionController:
             return x, y, vx, vy
         t_meas = odo.t - p.latency
         dx, dy = self.disturbance
-        for ti, dti, ax, ay in self._hist:
+        for ti, dti, ax, ay, _, _ in self._hist:
             if ti > t_meas:
                 vx += (ax - p.drag * vx + dx) * dti
                 vy += (ay - p.drag * vy + dy) * dti
@@ -302,9 +333,12 @@ class PositionController:
         dt = 1.0 / 20.0 if self._t is None else max(1e-3, min(0.2, t - self._t))
         self._t = t
         k = 1.0 - math.exp(-dt / max(p.tilt_tau, 1e-3))
-        mx, my = self._a_model
+        mx, my = self._a_model  # the commanded acceleration as the drone follows it
         self._a_model = (mx + (self._a_cmd[0] - mx) * k, my + (self._a_cmd[1] - my) * k)
-        self._hist.append((t, dt, *self._a_model))
+        kk = self.authority
+        self._hist.append(
+            (t, dt, kk * self._a_model[0], kk * self._a_model[1], *self._a_model)
+        )
         while self._hist and self._hist[0][0] < t - 1.0:
             self._hist.pop(0)
         self._observe(odo)
@@ -321,8 +355,9 @@ class PositionController:
         if norm > p.max_speed:
             wx, wy = wx * p.max_speed / norm, wy * p.max_speed / norm
         dx, dy = self.disturbance
-        ax = p.kd * (wx - vx) + p.drag * vx - dx
-        ay = p.kd * (wy - vy) + p.drag * vy - dy
+        kk = self.authority
+        ax = (p.kd * (wx - vx) + p.drag * vx - dx) / kk  # what to command for this actual
+        ay = (p.kd * (wy - vy) + p.drag * vy - dy) / kk
         a_max = GRAVITY * math.tan(p.max_tilt)
         norm = math.hypot(ax, ay)
         if norm > a_max:
@@ -949,7 +984,7 @@ class BebopDriver:
         elif name == "PilotingState.AltitudeChanged":
             self.odometry.on_altitude(a["altitude"])
         elif name == "PilotingState.AttitudeChanged":
-            self.odometry.on_attitude(a["yaw"])
+            self.odometry.on_attitude(a["yaw"], a["roll"], a["pitch"])
         elif name == "PilotingState.FlyingStateChanged":
             idx = a["state"]
             self._flying = (

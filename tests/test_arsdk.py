@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from drivers import arsdk
 from pointd.devices import DeviceError, DeviceTimeout
+from tests.peers import wait_until
 
 # --- golden bytes, written by hand from the arsdk-xml ids and the ARNetworkAL header ----------
 
@@ -198,6 +199,30 @@ async def test_ack_timeout_retries_then_raises():
         a.close()
     with pytest.raises(DeviceError):
         await a.send_ack(arsdk.BUF_C2D_ACK, arsdk.encode_command("Piloting.TakeOff"))
+
+
+async def test_unlimited_retries_until_closed_with_a_hook_per_retry():
+    """retries=-1 repeats until acknowledged or the link closes (libARNetwork's infinite
+    number, used by Parrot for the emergency buffer), calling on_retry for every repeat."""
+    a, b, _, _ = await _pair(ack_timeout=0.02, retries=2)
+    b.close()  # nobody answers
+    seen: list[int] = []
+    send = asyncio.create_task(
+        a.send_ack(
+            arsdk.BUF_C2D_EMERGENCY,
+            arsdk.encode_command("Piloting.Emergency"),
+            retries=-1,
+            on_retry=seen.append,
+        )
+    )
+    try:
+        await wait_until(lambda: len(seen) >= 10, 20.0, "10 repeats")  # far past retries=2
+        assert not send.done() and seen[:3] == [1, 2, 3]
+    finally:
+        a.close()
+    with pytest.raises(DeviceError):
+        await send
+    assert a.stats.ack_timeouts == 0  # it never gave up on its own
 
 
 async def test_malformed_datagrams_counted():
