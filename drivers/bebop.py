@@ -166,8 +166,9 @@ class ControlParams:
     tilt_tau: float = 0.3  # s commanded -> actual tilt
     latency: float = 0.3  # s age of an odometry event when it arrives
     t_dob: float = 5.0  # s time constant of the disturbance (wind) estimate; 0 = off
-    dob_limit: float = 3.0  # m/s^2 largest disturbance it compensates
-    authority_memory: float = 5.0  # s memory of the tilt authority estimate; 0 = off
+    dob_limit: float = 2.0  # m/s^2 largest disturbance it compensates (2 m/s wind at 1 /s)
+    lag_memory: float = 10.0  # s memory of the tilt lag / age / authority fit; 0 = off
+    lead_tau: float = 0.1  # s tilt lag left after the lead; 0 = no lead
 
 
 def _pct(value: float) -> int:
@@ -224,99 +225,261 @@ def sqrt_speed(error: float, kp: float, a_dec: float) -> float:
     return math.sqrt(2.0 * a_dec * (error - linear / 2.0))
 
 
+TAU_CANDIDATES = (0.08, 0.12, 0.18, 0.26, 0.38)  # s, commanded -> reported tilt
+LATENCY_CANDIDATES = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3)  # s, age of a report on arrival
+Accel = tuple[float, float]
+
+
+DRAG_PRIOR = 10.0  # (m/s)^2: speed variation the drag fit needs before it moves off the model
+
+
+def _solve3(m: list[list[float]], b: list[float]) -> tuple[float, float, float]:
+    """Solve a 3x3 linear system (Cramer's rule; the caller keeps it well conditioned)."""
+
+    def det(a: list[list[float]]) -> float:
+        return (
+            a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
+            - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+            + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0])
+        )
+
+    d = det(m)
+    if abs(d) < 1e-12:
+        return (0.0, 0.0, 0.0)
+    out = []
+    for k in range(3):
+        mk = [[b[i] if j == k else m[i][j] for j in range(3)] for i in range(3)]
+        out.append(det(mk) / d)
+    return (out[0], out[1], out[2])
+
+
+class LagIdentifier:
+    """Which tilt lag and report age explain the tilt the drone reports (pure).
+
+    A bank of first-order models of the commanded tilt (one per `TAU_CANDIDATES`), each read
+    `LATENCY_CANDIDATES` earlier, is compared with the tilt in AttitudeChanged (as the
+    acceleration it gives, in {R}) by least squares with forgetting: the changes between
+    reports pick the lag and age (`tau`, `latency`), the levels give the `authority` (tilt
+    reached / commanded: < 1 with a sagging battery). Until the commands have varied enough
+    (a still hover, a steady lean into the wind do not), it keeps the prior values.
+    """
+
+    EXCITATION = 2.0  # (m/s^2)^2 of summed changes before the lag fit is trusted
+    LEVEL = 0.05  # (m/s^2)^2 prior weight pulling the authority towards 1
+
+    def __init__(self, memory: float, tau: float, latency: float) -> None:
+        self.memory = memory
+        self.tau, self.latency, self.authority = tau, latency, 1.0
+        self.index = min(range(len(TAU_CANDIDATES)), key=lambda j: abs(TAU_CANDIDATES[j] - tau))
+        self._lat_index = min(
+            range(len(LATENCY_CANDIDATES)), key=lambda i: abs(LATENCY_CANDIDATES[i] - latency)
+        )
+        n = len(TAU_CANDIDATES) * len(LATENCY_CANDIDATES)
+        self._smp, self._spp = [0.0] * n, [0.0] * n  # levels
+        self._dmp, self._dpp = [0.0] * n, [0.0] * n  # changes
+        self._dmm = 0.0
+        self._t_obs: float | None = None
+        self._prev: tuple[Accel, list[Accel]] | None = None
+        self.restart()
+
+    def restart(self) -> None:
+        """Commands stopped (the drone held itself): forget the command history."""
+        self.filtered: list[Accel] = [(0.0, 0.0)] * len(TAU_CANDIDATES)
+        self.history: list[tuple[float, list[Accel]]] = []
+        self._sent: Accel = (0.0, 0.0)
+        self._prev = None
+
+    def advance(self, t: float, dt: float) -> None:
+        """Run the model bank over dt with the command held since the last tick."""
+        sx, sy = self._sent
+        out = []
+        for tau, (fx, fy) in zip(TAU_CANDIDATES, self.filtered, strict=True):
+            k = 1.0 - math.exp(-dt / tau)
+            out.append((fx + (sx - fx) * k, fy + (sy - fy) * k))
+        self.filtered = out
+        self.history.append((t, out))
+        while self.history and self.history[0][0] < t - 1.5:
+            self.history.pop(0)
+
+    def sent(self, accel: Accel) -> None:
+        """The acceleration just commanded (held until the next tick)."""
+        self._sent = accel
+
+    def model(self) -> Accel:
+        """The modelled actual acceleration now (authority included)."""
+        fx, fy = self.filtered[self.index]
+        return (self.authority * fx, self.authority * fy)
+
+    def observe(self, t_rx: float, reported: Accel) -> None:
+        """Fold in one reported tilt received at t_rx."""
+        if self.memory <= 0.0 or not self.history:
+            return
+        if t_rx - LATENCY_CANDIDATES[-1] < self.history[0][0]:
+            return  # not enough command history to compare with
+        forget = 1.0
+        if self._t_obs is not None:
+            forget = math.exp(-max(0.0, t_rx - self._t_obs) / self.memory)
+        self._t_obs = t_rx
+        nt = len(TAU_CANDIDATES)
+        now = [p for lat in LATENCY_CANDIDATES for p in self._at(t_rx - lat)]
+        mx, my = reported
+        prev = self._prev
+        self._prev = (reported, now)
+        for n, (px, py) in enumerate(now):
+            self._smp[n] = forget * self._smp[n] + mx * px + my * py
+            self._spp[n] = forget * self._spp[n] + px * px + py * py
+        if prev is not None:
+            (qx, qy), before = prev
+            dx, dy = mx - qx, my - qy
+            self._dmm = forget * self._dmm + dx * dx + dy * dy
+            for n, ((px, py), (bx, by)) in enumerate(zip(now, before, strict=True)):
+                ex, ey = px - bx, py - by
+                self._dmp[n] = forget * self._dmp[n] + dx * ex + dy * ey
+                self._dpp[n] = forget * self._dpp[n] + ex * ex + ey * ey
+        best, best_res = self._lat_index * nt + self.index, math.inf
+        for n in range(len(now)):
+            if self._dpp[n] < self.EXCITATION:
+                continue
+            k = self._gain(n)
+            res = self._dmm - 2.0 * k * self._dmp[n] + k * k * self._dpp[n]
+            if res < best_res:
+                best, best_res = n, res
+        self._lat_index, self.index = divmod(best, nt)
+        self.latency, self.tau = LATENCY_CANDIDATES[self._lat_index], TAU_CANDIDATES[self.index]
+        self.authority = self._gain(best)
+
+    def _gain(self, n: int) -> float:
+        k = (self._smp[n] + self.LEVEL) / (self._spp[n] + self.LEVEL)
+        return max(0.5, min(1.5, k))
+
+    def _at(self, t: float) -> list[Accel]:
+        for ti, filt in reversed(self.history):
+            if ti <= t:
+                return filt
+        return self.history[0][1]
+
+
 class PositionController:
     """The driver's horizontal position loop, with memory (pure: times are arguments).
 
-    Odometry from a Bebop arrives late (5-10 Hz events, plus transport and processing) and the
-    tilt follows the command with a lag, so a plain PD loop tuned on one airframe overshoots on
-    a slower one. Here:
+    Odometry from a Bebop arrives late (5-10 Hz events plus transport and processing), the
+    tilt follows the command with a lag, and both differ between airframes, batteries and
+    firmware; a PD loop tuned on one overshoots or crawls on another. So:
+    * `LagIdentifier` learns the tilt lag, the report age and the tilt authority from the
+      attitude the drone reports against what was commanded;
     * the state is predicted to now from the last odometry event with the commands sent since
-      (a model with `tilt_tau`, `drag` and the event age `latency`: a Smith-style predictor);
+      (a Smith-style predictor with that model, `drag` and the disturbance estimate);
     * position error -> wanted speed with the sqrt law (`sqrt_speed`), clipped to max_speed;
-    * speed error * kd + drag feed-forward - estimated disturbance -> acceleration -> tilt;
-    * the disturbance (steady wind, drag or battery mismatch) is the low-passed difference
-      between the measured and the modelled speed change between events (`t_dob`).
+      speed error * kd + drag feed-forward - disturbance -> the acceleration wanted;
+    * the tilt lag is cancelled down to `lead_tau` (the command leads by tau / lead_tau) and
+      divided by the authority, so every airframe answers like the same one;
+    * the disturbance (steady wind, drag mismatch) is the low-passed difference between the
+      measured and the modelled speed change between events (`t_dob`).
     Vertical and yaw are as in `position_control`.
     """
 
     def __init__(self, params: ControlParams) -> None:
         self.params = params
+        self.lag = LagIdentifier(params.lag_memory, params.tilt_tau, params.latency)
+        self.disturbance: Accel = (0.0, 0.0)
+        self.drag = params.drag
+        # least squares of the speed-change residual = wind_x, wind_y - (drag error) * speed
+        self._normal = [[0.0] * 3 for _ in range(3)]
+        self._rhs = [0.0] * 3
         self.reset()
 
+    @property
+    def authority(self) -> float:
+        """Tilt reached / tilt commanded, as learnt."""
+        return self.lag.authority
+
     def reset(self) -> None:
-        """Forget the command history (keeps the disturbance estimate: the wind stays)."""
+        """Commands stop (PCMD flag 0: the drone holds itself); what was learnt stays."""
         self._t: float | None = None
-        self._a_cmd = (0.0, 0.0)
-        self._a_model = (0.0, 0.0)
-        self._hist: list[tuple[float, float, float, float, float, float]] = []
-        # (t, dt, expected ax, ay, modelled sent ax, ay): accelerations in {R}
         self._last_meas: tuple[float, float, float] | None = None
-        if not hasattr(self, "disturbance"):
-            self.disturbance = (0.0, 0.0)
-            self.authority = 1.0  # actual tilt / commanded tilt (a sagging battery: < 1)
-            self._k_num = self._k_den = 0.0
+        self._obs_t: float | None = None
+        self.lag.restart()
+
+    def _window(self, t0: float, t1: float) -> list[tuple[float, Accel]]:
+        """(dt, modelled actual acceleration) of the ticks in (t0, t1]."""
+        j, k = self.lag.index, self.lag.authority
+        out = []
+        prev = None
+        for ti, filt in self.lag.history:  # each value holds over (previous tick, ti]
+            if prev is not None and ti > t0 and prev < t1:
+                fx, fy = filt[j]
+                out.append((min(ti, t1) - max(prev, t0), (k * fx, k * fy)))
+            prev = ti
+        return out
 
     def _observe(self, odo: Odometry) -> None:
         p = self.params
-        if p.t_dob <= 0.0 or odo.t is None:
+        if odo.t is None or odo.t == self._obs_t:
             return
-        tm = odo.t - p.latency
-        last = self._last_meas
-        if last is not None and tm <= last[0] + 1e-6:
+        self._obs_t = odo.t
+        if odo.tilt is not None:
+            roll, pitch = odo.tilt
+            c, s = math.cos(odo.yaw), math.sin(odo.yaw)
+            fwd, right = GRAVITY * math.tan(pitch), GRAVITY * math.tan(roll)
+            before = self.lag.latency
+            self.lag.observe(odo.t, (c * fwd + s * right, s * fwd - c * right))
+            if self.lag.latency != before:
+                self._last_meas = None  # the events' times moved: do not pair across
+        if p.t_dob <= 0.0:
             return
-        v = odo.velocity
-        self._observe_tilt(odo, tm)
-        if last is not None and 0.0 < tm - last[0] < 0.6:
-            t0, v0x, v0y = last
-            win = tm - t0
-            mx = my = 0.0
-            for ti, dti, ax, ay, _, _ in self._hist:
-                if t0 < ti <= tm:
-                    f = (ti - t0) / win
-                    mx += (ax - p.drag * (v0x + f * (v[0] - v0x))) * dti
-                    my += (ay - p.drag * (v0y + f * (v[1] - v0y))) * dti
-            alpha = min(1.0, win / p.t_dob)
-            lim = p.dob_limit
-            dx, dy = self.disturbance
-            dx += alpha * ((v[0] - v0x - mx) / win - dx)
-            dy += alpha * ((v[1] - v0y - my) / win - dy)
-            self.disturbance = (max(-lim, min(lim, dx)), max(-lim, min(lim, dy)))
+        tm = odo.t - self.lag.latency
+        last, v = self._last_meas, odo.velocity
         self._last_meas = (tm, v[0], v[1])
-
-    def _observe_tilt(self, odo: Odometry, tm: float) -> None:
-        """Authority = reported tilt / modelled commanded tilt (least squares with forgetting,
-        pulled towards 1 when there is little to learn from, as in a still hover)."""
-        p = self.params
-        if odo.tilt is None or p.authority_memory <= 0.0:
+        if last is None or not 0.0 < tm - last[0] < 0.6:
             return
-        sent = next(((h[4], h[5]) for h in reversed(self._hist) if h[0] <= tm), None)
-        if sent is None:
-            return
-        roll, pitch = odo.tilt
-        c, s = math.cos(odo.yaw), math.sin(odo.yaw)
-        fwd, right = GRAVITY * math.tan(pitch), GRAVITY * math.tan(roll)
-        mx, my = c * fwd + s * right, s * fwd - c * right  # reported, in {R}
-        forget = 1.0 - min(1.0, (tm - (self._last_meas or (tm - 0.2,))[0]) / p.authority_memory)
-        self._k_num = forget * self._k_num + mx * sent[0] + my * sent[1]
-        self._k_den = forget * self._k_den + sent[0] ** 2 + sent[1] ** 2
-        prior = 0.05  # (m/s^2)^2: below this much excitation the estimate stays near 1
-        k = (self._k_num + prior) / (self._k_den + prior)
-        self.authority = max(0.5, min(1.5, k))
+        t0, v0x, v0y = last
+        win = tm - t0
+        mx = my = 0.0
+        for dti, (ax, ay) in self._window(t0, tm):
+            mx += (ax - p.drag * v0x) * dti
+            my += (ay - p.drag * v0y) * dti
+        samples = (  # (regressors wind_x, wind_y, -speed; residual) per axis
+            ((1.0, 0.0, -0.5 * (v0x + v[0])), (v[0] - v0x - mx) / win),
+            ((0.0, 1.0, -0.5 * (v0y + v[1])), (v[1] - v0y - my) / win),
+        )
+        if max(abs(samples[0][1]), abs(samples[1][1])) > 2.0 * p.dob_limit:
+            return  # a glitch (a lost event, a jump in the model), not wind
+        self._fit_disturbance(samples, math.exp(-win / p.t_dob))
 
-    def _predict(self, odo: Odometry) -> tuple[float, float, float, float]:
+    def _fit_disturbance(
+        self, samples: tuple[tuple[tuple[float, float, float], float], ...], forget: float
+    ) -> None:
+        """Wind and drag error by least squares with forgetting; the drag error is pulled to 0
+        unless the speed varied enough to tell it from the wind."""
         p = self.params
+        a, b = self._normal, self._rhs
+        for i in range(3):
+            b[i] *= forget
+            for j in range(3):
+                a[i][j] *= forget
+        for phi, y in samples:
+            for i in range(3):
+                b[i] += phi[i] * y
+                for j in range(3):
+                    a[i][j] += phi[i] * phi[j]
+        prior = (1e-3, 1e-3, DRAG_PRIOR)  # wind free; the drag error stays near 0 unless seen
+        m = [[a[i][j] + (prior[i] if i == j else 0.0) for j in range(3)] for i in range(3)]
+        wx, wy, dd = _solve3(m, b)
+        lim = p.dob_limit
+        self.disturbance = (max(-lim, min(lim, wx)), max(-lim, min(lim, wy)))
+        self.drag = max(0.5 * p.drag, min(2.0 * p.drag, p.drag + dd))
+
+    def _predict(self, t: float, odo: Odometry) -> tuple[float, float, float, float]:
         x, y = odo.position[0], odo.position[1]
         vx, vy = odo.velocity[0], odo.velocity[1]
         if odo.t is None:
             return x, y, vx, vy
-        t_meas = odo.t - p.latency
         dx, dy = self.disturbance
-        for ti, dti, ax, ay, _, _ in self._hist:
-            if ti > t_meas:
-                vx += (ax - p.drag * vx + dx) * dti
-                vy += (ay - p.drag * vy + dy) * dti
-                x += vx * dti
-                y += vy * dti
+        for dti, (ax, ay) in self._window(odo.t - self.lag.latency, t):
+            vx += (ax - self.drag * vx + dx) * dti
+            vy += (ay - self.drag * vy + dy) * dti
+            x += vx * dti
+            y += vy * dti
         return x, y, vx, vy
 
     def update(
@@ -332,17 +495,9 @@ class PositionController:
         p = self.params
         dt = 1.0 / 20.0 if self._t is None else max(1e-3, min(0.2, t - self._t))
         self._t = t
-        k = 1.0 - math.exp(-dt / max(p.tilt_tau, 1e-3))
-        mx, my = self._a_model  # the commanded acceleration as the drone follows it
-        self._a_model = (mx + (self._a_cmd[0] - mx) * k, my + (self._a_cmd[1] - my) * k)
-        kk = self.authority
-        self._hist.append(
-            (t, dt, kk * self._a_model[0], kk * self._a_model[1], *self._a_model)
-        )
-        while self._hist and self._hist[0][0] < t - 1.0:
-            self._hist.pop(0)
+        self.lag.advance(t, dt)
         self._observe(odo)
-        x, y, vx, vy = self._predict(odo)
+        x, y, vx, vy = self._predict(t, odo)
         if pose is not None:
             x, y = pose.position[0], pose.position[1]
         ff = target_velocity or (0.0, 0.0, 0.0)
@@ -355,14 +510,18 @@ class PositionController:
         if norm > p.max_speed:
             wx, wy = wx * p.max_speed / norm, wy * p.max_speed / norm
         dx, dy = self.disturbance
-        kk = self.authority
-        ax = (p.kd * (wx - vx) + p.drag * vx - dx) / kk  # what to command for this actual
-        ay = (p.kd * (wy - vy) + p.drag * vy - dy) / kk
+        ux = p.kd * (wx - vx) + self.drag * vx - dx  # the actual acceleration wanted
+        uy = p.kd * (wy - vy) + self.drag * vy - dy
+        lead = max(1.0, self.lag.tau / p.lead_tau) if p.lead_tau > 0 else 1.0
+        kk = self.lag.authority
+        mx, my = self.lag.model()
+        ax = (mx + lead * (ux - mx)) / kk
+        ay = (my + lead * (uy - my)) / kk
         a_max = GRAVITY * math.tan(p.max_tilt)
         norm = math.hypot(ax, ay)
         if norm > a_max:
             ax, ay = ax * a_max / norm, ay * a_max / norm
-        self._a_cmd = (ax, ay)
+        self.lag.sent((ax, ay))
         yaw = odo.yaw if pose is None else pose.yaw
         c, s = math.cos(yaw), math.sin(yaw)
         pitch = math.atan2(c * ax + s * ay, GRAVITY) / p.max_tilt * 100.0
