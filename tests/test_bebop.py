@@ -16,7 +16,7 @@ from drivers.bebop import BebopConfig, ControlParams, Odometry, position_control
 from pointd.devices import DeviceError, DeviceTimeout, Robot
 from pointd.types import FlightState, Led, LinkState, Pose, Setpoint
 from tests.peers import RobotRecorder, wait_until
-from tests.peers.bebop_peer import FakeBebop, VehicleModel
+from tests.peers.bebop_peer import Airframe, FakeBebop, VehicleModel
 
 P = ControlParams()
 finite = st.floats(-20, 20, allow_nan=False)
@@ -90,6 +90,63 @@ def test_closed_loop_converges_with_5hz_feedback():
     assert math.dist(m.position, target) < 0.1
     assert math.dist(odo.predict(t), m.position) < 0.1
     assert abs(bebop.wrap_angle(m.yaw - 1.0)) < 0.05
+
+
+@pytest.mark.parametrize(("tau", "latency"), [(0.08, 0.0), (0.18, 0.1), (0.38, 0.25)])
+def test_lag_identifier_learns_lag_age_and_authority(tau, latency):
+    """Commands through a first-order lag `tau`, reported `latency` s late at 5 Hz with 70 %
+    authority: the bank picks that lag and age and the gain."""
+    ident = bebop.LagIdentifier(memory=10.0, tau=0.3, latency=0.3)
+    actual = [0.0, 0.0]
+    reports: list[tuple[float, tuple[float, float]]] = []
+    t, dt = 0.0, 0.05
+    for k in range(400):  # 20 s of a varying command at 20 Hz, the plant at 1 kHz
+        t = k * dt
+        ident.advance(t, dt)
+        cmd = (1.5 * math.sin(1.3 * t) + math.copysign(0.5, math.sin(0.4 * t)), math.cos(0.9 * t))
+        ident.sent(cmd)
+        for _ in range(50):
+            for i in range(2):
+                actual[i] += (0.7 * cmd[i] - actual[i]) * (0.001 / tau)
+        if k % 4 == 0:
+            reports.append((t + dt + latency, (actual[0], actual[1])))
+        while reports and reports[0][0] <= t + dt + 1e-9:
+            ident.observe(*reports.pop(0))
+    print(f"tau {tau} -> {ident.tau}, latency {latency} -> {ident.latency}, {ident.authority:.3f}")
+    assert ident.tau + ident.latency == pytest.approx(tau + latency, abs=0.08)  # the total lag
+    assert ident.latency == pytest.approx(latency, abs=0.1)
+    assert ident.authority == pytest.approx(0.7, abs=0.05)
+
+
+def test_lag_identifier_keeps_its_prior_in_a_still_hover():
+    ident = bebop.LagIdentifier(memory=10.0, tau=0.26, latency=0.2)
+    for k in range(200):
+        ident.advance(k * 0.05, 0.05)
+        ident.sent((0.8, -0.2))  # a steady lean (wind): says nothing about the lag
+        if k % 4 == 0:
+            ident.observe(k * 0.05, (0.8, -0.2))
+    assert (ident.tau, ident.latency) == (0.26, 0.2)
+
+
+@pytest.mark.parametrize(
+    "airframe",
+    [
+        Airframe(0.3, 0.3, 5.0, 0.2, (2.0, 0.0), 0.4, 0.5, 0.01),  # slow, late, windy, sagging
+        Airframe(0.8, 0.08, 10.0, 0.0, (0.0, -2.0)),  # brisk and draggy, headwind on y
+        Airframe(0.8, 0.3, 5.0, 0.2, (-1.4, 1.4), 0.4, 0.5, 0.01),
+    ],
+    ids=["slow-late-tailwind", "brisk-draggy", "slow-late-draggy"],
+)
+def test_position_loop_holds_across_the_airframe_family(airframe):
+    """The driver's controller, in simulated time on airframes unlike the nominal one
+    (benchmarks/robots_bebop_family.py runs the whole family): a 1 m step settles within 5 cm
+    in 3 s with < 20 % overshoot, as the memoryless PD loop with its old gains did not."""
+    from benchmarks.robots_bebop_family import new_controller, old_controller, step_response
+
+    new = step_response(airframe, new_controller)
+    assert new["settle_s"] <= 3.0 and new["overshoot_pct"] < 20.0, new
+    old = step_response(airframe, old_controller)
+    assert old["settle_s"] > 3.0 or old["overshoot_pct"] >= 20.0, old
 
 
 @given(st.tuples(st.floats(-0.8, 0.8), st.floats(-0.8, 0.8), st.floats(-0.5, 0.5)))
@@ -292,6 +349,36 @@ async def test_takeoff_follow_jump_land():
         await robot.land()
         assert peer.vehicle.state == "landed" and peer.vehicle.position[2] == 0.0
         assert sink.states[-2:] == [FlightState.LANDING, FlightState.LANDED]
+
+
+async def test_step_on_a_slow_windy_sagging_airframe_over_the_wire():
+    """The peer flies a hard family member (slow tilt, late 5 Hz odometry, 2 m/s wind, sagging
+    battery): after a 1 m step the drone comes to rest within 5 cm without a large overshoot.
+    A PD loop without a wind estimate hangs ~1 m downwind and never arrives."""
+    airframe = Airframe(0.4, 0.3, 5.0, 0.2, (0.0, 2.0), 0.4, 0.6, 0.005)
+    async with flying_rig(airframe=airframe) as (peer, robot, sink):
+        await robot.takeoff(1.0)
+        start = robot.current_pose().position
+        goal = (start[0] + 1.0, 0.0, 1.0)
+
+        async def stream():
+            while True:
+                robot.send_setpoint(Setpoint(time.monotonic(), goal))
+                await asyncio.sleep(0.05)
+
+        def settled() -> bool:
+            recent = [p for t, p in peer.history if t > time.monotonic() - 1.0]
+            return bool(recent) and all(math.dist(p[:2], goal[:2]) < 0.05 for p in recent)
+
+        streamer = asyncio.create_task(stream())
+        t_step = time.monotonic()
+        try:
+            await wait_until(settled, 40.0, "at rest within 5 cm of the goal")
+        finally:
+            streamer.cancel()
+        overshoot = max(p[0] - goal[0] for t, p in peer.history if t >= t_step)
+        print(f"settled after {time.monotonic() - t_step - 1.0:.2f} s, overshoot {overshoot:.3f} m")
+        assert overshoot < 0.3
 
 
 async def test_link_loss_reported_then_recovered():
