@@ -1,10 +1,15 @@
 """Parrot Bebop 2 robot driver over ARSDK3 (asyncio, no Parrot SDK).
 
-The Bebop has no position setpoint, so the driver closes the position loop itself: a pure PD
-controller (`position_control`) turns the target position in {R} into PCMD roll/pitch/yaw/gaz
-percentages in the drone's body frame, streamed at 20 Hz. Its feedback is the drone's own
-odometry (`Odometry`: integration of SpeedChanged, altitude from AltitudeChanged, heading from
-AttitudeChanged) or an external pose source.
+The Bebop has no position setpoint, so the driver closes the position loop itself:
+`PositionController` turns the target position in {R} into PCMD roll/pitch/yaw/gaz percentages
+in the drone's body frame, streamed at 20 Hz. Its feedback is the drone's own odometry
+(`Odometry`: integration of SpeedChanged, altitude from AltitudeChanged, heading and tilt from
+AttitudeChanged) or an external pose source. Real airframes differ (drag, tilt lag, odometry
+age, wind, battery), so the loop learns the tilt lag, odometry age and tilt authority from the
+attitude the drone reports (`LagIdentifier`) and the wind and drag error from its speed, and
+predicts the late odometry to now; benchmarks/robots_bebop_family.py checks it across the
+family (drag 0.3-0.8 /s, tilt lag 0.08-0.3 s, 5-10 Hz odometry 0-0.2 s late, 0-2 m/s wind,
+a sagging battery). PCMD percentages are of the settings the drone echoes as applied.
 
 Frames: the drone reports NED (x north, y east, z down, yaw clockwise from north). {R} is ENU:
 x east, y north, z up, yaw counter-clockwise from east; `ned_to_enu` is the one conversion.
@@ -23,9 +28,12 @@ x east, y north, z up, yaw counter-clockwise from east; `ned_to_enu` is the one 
   max_speed, max_climb      controller limits in m/s (1.0, 0.8)
   kp, kd, kp_z, kp_yaw      controller gains (1.5 1/s, 4.0 1/s, 1.5 1/s, 1.5 1/s)
   brake                     m/s^2 braking of the sqrt position law (1.0)
-  model_drag, model_tilt_tau_s, model_latency_s   airframe model of the state predictor
-                            (0.55 1/s, 0.3 s, 0.3 s: the slow end of the family)
-  wind_tau_s                s time constant of the wind/disturbance estimate (5; 0 = off)
+  model_drag                1/s drag fed forward before the fit corrects it (0.55)
+  model_tilt_tau_s, model_latency_s   tilt lag and odometry age assumed until the attitude
+                            reports have taught them (0.3 s, 0.3 s: the slow end of the family)
+  adapt_memory_s            s memory of that fit (10; 0 = keep the assumed values)
+  lead_tau_s                s tilt lag left after the command leads the learnt one (0.1; 0 = off)
+  wind_tau_s                s memory of the wind and drag fit (5; 0 = off)
   pcmd_rate_hz              PCMD stream rate (20)
   link_stale_s, link_lost_s no traffic for this long: STALE (stop streaming) / reconnect (0.5, 3)
   ack_timeout_s, ack_retries   acknowledged command retry policy (0.15, 5); Emergency is
@@ -159,8 +167,9 @@ class ControlParams:
     max_tilt: float = math.radians(15.0)  # rad at 100 % roll/pitch (MaxTilt)
     max_vertical_speed: float = 1.0  # m/s at 100 % gaz (MaxVerticalSpeed)
     max_rotation_speed: float = math.radians(100.0)  # rad/s at 100 % yaw (MaxRotationSpeed)
-    # PositionController only (see there): the airframe model it predicts with, chosen for the
-    # slow end of the family (over-predicting the lag is safer than under-predicting it)
+    # PositionController only (see there; position_control keeps the PD law above). The
+    # assumed lag and age are the slow end of the family: until the attitude reports teach
+    # the real ones, over-predicting the lag is safer than under-predicting it.
     a_dec: float = 1.0  # m/s^2 braking of the sqrt position law; 0 = linear kp law
     drag: float = 0.55  # 1/s linear drag fed forward
     tilt_tau: float = 0.3  # s commanded -> actual tilt
@@ -619,6 +628,8 @@ class BebopConfig:
     model_drag: float = 0.55
     model_tilt_tau_s: float = 0.3
     model_latency_s: float = 0.3
+    adapt_memory_s: float = 10.0
+    lead_tau_s: float = 0.1
     wind_tau_s: float = 5.0
     pcmd_rate_hz: float = 20.0
     link_stale_s: float = 0.5
@@ -660,7 +671,15 @@ class BebopConfig:
                 raise ValueError(f"robots.uri: bad port in {uri!r}")
             values.setdefault("discovery_port", int(port))
         conf = cls(**values)
-        for key in ("pcmd_rate_hz", "link_stale_s", "link_lost_s", "ack_timeout_s", "max_speed"):
+        for key in (
+            "pcmd_rate_hz",
+            "link_stale_s",
+            "link_lost_s",
+            "ack_timeout_s",
+            "max_speed",
+            "kd",
+            "model_tilt_tau_s",
+        ):
             if getattr(conf, key) <= 0:
                 raise ValueError(f"robots.{key}: must be > 0")
         if conf.link_lost_s <= conf.link_stale_s:
@@ -684,6 +703,8 @@ class BebopConfig:
             tilt_tau=self.model_tilt_tau_s,
             latency=self.model_latency_s,
             t_dob=self.wind_tau_s,
+            lag_memory=self.adapt_memory_s,
+            lead_tau=self.lead_tau_s,
         )
 
 

@@ -664,10 +664,22 @@ class FakeBebop:
                 self._link.send_ping()
 
 
-async def _serve(port: int, as_json: bool) -> None:
+def parse_airframe(text: str) -> Airframe:
+    """`drag,tilt_tau,telemetry_hz,latency[,wind_east,wind_north[,sag]]` -> Airframe (a sagging
+    battery starts at half charge and drains 1 %/s of flight)."""
+    values = [float(v) for v in text.split(",")]
+    if not 4 <= len(values) <= 7 or len(values) == 5:
+        raise ValueError(f"airframe {text!r}: drag,tilt_tau,telemetry_hz,latency[,wx,wy[,sag]]")
+    wind = (values[4], values[5]) if len(values) >= 6 else (0.0, 0.0)
+    sag = values[6] if len(values) == 7 else 0.0
+    battery = {"sag": sag, "charge": 0.5, "drain": 0.01} if sag > 0 else {}
+    return Airframe(values[0], values[1], values[2], values[3], wind, **battery)
+
+
+async def _serve(port: int, as_json: bool, airframe: Airframe | None = None) -> None:
     import signal
 
-    peer = FakeBebop(discovery_port=port)
+    peer = FakeBebop(discovery_port=port, airframe=airframe)
     await peer.start()
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -699,14 +711,16 @@ async def _serve(port: int, as_json: bool) -> None:
 
 
 @contextlib.contextmanager
-def peer_process(timeout: float = 15.0) -> Iterator[tuple[int, dict]]:
-    """Run the fake drone in its own process on a free port (`--port 0 --json`).
+def peer_process(timeout: float = 15.0, airframe: str = "") -> Iterator[tuple[int, dict]]:
+    """Run the fake drone in its own process on a free port (`--port 0 --json`), optionally
+    flying an `--airframe` (see `parse_airframe`).
 
     Yields (discovery port, summary); after the block the process is stopped and `summary` is
     filled with what it reports on exit (PCMDs delivered, rate, state, max height, received)."""
     repo = Path(__file__).resolve().parents[2]
+    extra = ["--airframe", airframe] if airframe else []
     proc = subprocess.Popen(
-        [sys.executable, "-m", "tests.peers.bebop_peer", "--port", "0", "--json"],
+        [sys.executable, "-m", "tests.peers.bebop_peer", "--port", "0", "--json", *extra],
         cwd=repo,
         stdout=subprocess.PIPE,
         text=True,
@@ -732,9 +746,15 @@ def main() -> None:
     parser.add_argument(
         "--json", action="store_true", help="print the port, and on exit what was delivered"
     )
+    parser.add_argument(
+        "--airframe",
+        type=parse_airframe,
+        default=None,
+        help="fly a family member: drag,tilt_tau,telemetry_hz,latency[,wind_e,wind_n[,sag]]",
+    )
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO)
-    asyncio.run(_serve(args.port, args.json))
+    asyncio.run(_serve(args.port, args.json, args.airframe))
 
 
 if __name__ == "__main__":
