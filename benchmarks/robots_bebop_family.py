@@ -7,7 +7,9 @@ pure parts: the peer's `VehicleModel` at 200 Hz, odometry events at the member's
 latency into `drivers.bebop.Odometry`, PCMD from `PositionController` at 20 Hz with setpoints
 at 50 Hz through `TargetVelocity`, as the driver does over the wire.
 
-* step: hover 12 s at the start (the wind estimate settles, as in a real hover), then a 1 m
+* the drone first holds itself for 3 s (PCMD flag 0, leaning into the wind, as after a
+  take-off), then the controller takes over.
+* step: hold the start 12 s (the wind estimate settles, as in a real hover), then a 1 m
   horizontal step; overshoot past the target along the step in % of the step, settling time =
   last time the horizontal error exceeds 5 cm (the run ends 8 s after the step).
 * circle: the target of benchmarks._robotbench.follow_circle (r 1 m, 0.3 rad/s, z 1 +- 0.2 m);
@@ -43,6 +45,7 @@ from tests.peers.bebop_peer import Airframe, VehicleModel, family
 
 REPO = Path(__file__).resolve().parents[1]
 DT = 0.005
+TAKEOVER_S = 3.0  # s of the drone's own hover before the controller takes over
 Controller = Callable[[float, Odometry, Vec3, Vec3 | None], Pcmd]
 
 
@@ -68,8 +71,11 @@ def fly(
     make: Callable[[], tuple[Controller, float]],
     target_at: Callable[[float], Vec3],
     seconds: float,
+    takeover: float = TAKEOVER_S,
 ) -> list[tuple[float, Vec3, Vec3]]:
-    """Fly one member for `seconds` of simulated time; (t, true position, target) per step."""
+    """Fly one member for `seconds` of simulated time after `takeover` s of the drone's own
+    hover (PCMD flag 0: it holds itself, leaning into the wind, as after a take-off);
+    (t from the takeover, true position, target) per step."""
     ctl, max_tilt = make()
     m = VehicleModel.for_airframe(
         af, state="hovering", position=[0.0, 0.0, 1.0], yaw=0.3, max_tilt=max_tilt
@@ -82,9 +88,9 @@ def fly(
     ff: Vec3 | None = None
     target = target_at(0.0)
     out = []
-    for k in range(int(seconds / DT)):
-        t = k * DT
-        if t >= next_tel - 1e-9:  # the drone samples its state; it arrives `latency` later
+    for k in range(int((seconds + takeover) / DT)):
+        t = k * DT - takeover
+        if t >= next_tel - takeover - 1e-9:  # the drone samples its state; it arrives late
             next_tel += 1.0 / af.telemetry_hz
             v = m.velocity
             queue.append(
@@ -95,18 +101,19 @@ def fly(
             odo.on_speed(t, ned)
             odo.on_altitude(alt)
             odo.on_attitude(*yaw_ned)
-        if t >= next_sp - 1e-9:
+        if t >= next_sp - 1e-9 and t >= 0.0:
             next_sp += 1.0 / 50.0
             target = target_at(t)
             sp = Setpoint(t, target)
             ff, prev = tv.update(prev, sp), sp
-        if t >= next_ctl - 1e-9 and odo.t is not None:
+        if t >= next_ctl - 1e-9 and t >= 0.0 and odo.t is not None:
             next_ctl += 1.0 / 20.0
             c = ctl(t, odo, target, ff)
             pcmd = {"flag": 1, "roll": c.roll, "pitch": c.pitch, "yaw": c.yaw, "gaz": c.gaz}
         m.step(t, DT, pcmd)
         m.charge = max(0.0, m.charge - af.drain * DT)
-        out.append((t, (m.position[0], m.position[1], m.position[2]), target))
+        if t >= 0.0:
+            out.append((t, (m.position[0], m.position[1], m.position[2]), target))
     return out
 
 

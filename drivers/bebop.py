@@ -239,6 +239,8 @@ LATENCY_CANDIDATES = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3)  # s, age of a repor
 Accel = tuple[float, float]
 
 
+TAKEOVER_SPEED = 0.2  # m/s: slower than this the drone's own lean is taken as the wind
+TAKEOVER_WEIGHT = 10  # that lean counts as this many speed-change measurements
 DRAG_PRIOR = 10.0  # (m/s)^2: speed variation the drag fit needs before it moves off the model
 
 
@@ -312,6 +314,11 @@ class LagIdentifier:
 
     def sent(self, accel: Accel) -> None:
         """The acceleration just commanded (held until the next tick)."""
+        self._sent = accel
+
+    def seed(self, accel: Accel) -> None:
+        """Start the model bank from a tilt already held (the drone's own hover)."""
+        self.filtered = [accel] * len(TAU_CANDIDATES)
         self._sent = accel
 
     def model(self) -> Accel:
@@ -407,7 +414,24 @@ class PositionController:
         self._t: float | None = None
         self._last_meas: tuple[float, float, float] | None = None
         self._obs_t: float | None = None
+        self._t_start: float | None = None
         self.lag.restart()
+
+    def _take_over(self, t: float, odo: Odometry) -> None:
+        """Taking over from the drone's own hover, which leans into the wind: start the model
+        from that lean and take it as a first measurement of the wind."""
+        self._t_start = t
+        if odo.tilt is None or math.hypot(odo.velocity[0], odo.velocity[1]) > TAKEOVER_SPEED:
+            return
+        roll, pitch = odo.tilt
+        c, s = math.cos(odo.yaw), math.sin(odo.yaw)
+        fwd, right = GRAVITY * math.tan(pitch), GRAVITY * math.tan(roll)
+        ax, ay = c * fwd + s * right, s * fwd - c * right
+        k = self.lag.authority
+        self.lag.seed((ax / k, ay / k))
+        lean = (((1.0, 0.0, 0.0), -ax), ((0.0, 1.0, 0.0), -ay))
+        for _ in range(TAKEOVER_WEIGHT):
+            self._fit_disturbance(lean, 1.0)
 
     def _window(self, t0: float, t1: float) -> list[tuple[float, Accel]]:
         """(dt, modelled actual acceleration) of the ticks in (t0, t1]."""
@@ -504,6 +528,8 @@ class PositionController:
         p = self.params
         dt = 1.0 / 20.0 if self._t is None else max(1e-3, min(0.2, t - self._t))
         self._t = t
+        if self._t_start is None:
+            self._take_over(t, odo)
         self.lag.advance(t, dt)
         self._observe(odo)
         x, y, vx, vy = self._predict(t, odo)
