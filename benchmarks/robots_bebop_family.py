@@ -81,7 +81,7 @@ def fly(
         af, state="hovering", position=[0.0, 0.0, 1.0], yaw=0.3, max_tilt=max_tilt
     )
     odo, tv = Odometry(), TargetVelocity(1.0)
-    queue: list[tuple[float, Vec3, float, float]] = []
+    queue: list[tuple[float, Vec3, float, tuple[float, float, float]]] = []
     next_tel = next_ctl = next_sp = 0.0
     pcmd: dict | None = None
     prev: Setpoint | None = None
@@ -94,13 +94,18 @@ def fly(
             next_tel += 1.0 / af.telemetry_hz
             v = m.velocity
             queue.append(
-                (t + af.latency, (v[1], v[0], -v[2]), m.position[2], (math.pi / 2 - m.yaw, m.roll, -m.pitch))
+                (
+                    t + af.latency,
+                    (v[1], v[0], -v[2]),
+                    m.position[2],
+                    (math.pi / 2 - m.yaw, m.roll, -m.pitch),
+                )
             )
         while queue and queue[0][0] <= t + 1e-9:
-            _, ned, alt, yaw_ned = queue.pop(0)
+            _, ned, alt, attitude = queue.pop(0)
             odo.on_speed(t, ned)
             odo.on_altitude(alt)
-            odo.on_attitude(*yaw_ned)
+            odo.on_attitude(*attitude)
         if t >= next_sp - 1e-9 and t >= 0.0:
             next_sp += 1.0 / 50.0
             target = target_at(t)
