@@ -293,10 +293,13 @@ def test_password_over_tls_operator_commands_others_refused(start, pki):
 def test_pointctl_uses_the_local_socket_by_default(start, tmp_path, monkeypatch):
     monkeypatch.setenv("RUNTIME_DIRECTORY", str(tmp_path / "rt"))
     monkeypatch.delenv("POINTD_CONNECT", raising=False)
-    assert security.default_endpoint("tcp/127.0.0.1:1") == "tcp/127.0.0.1:1"  # no socket yet
+    monkeypatch.delenv("XDG_RUNTIME_DIR", raising=False)
+    none = security.default_endpoint()  # no socket yet: no endpoint, never TCP on its own
+    assert none.endpoint is None and "no command socket" in none.problem
+    assert str(tmp_path / "rt" / "pointd.sock") in none.problem and "--connect" in none.problem
     d = start(socket=None)
     assert d.sock == tmp_path / "rt" / "pointd.sock"
-    assert security.default_endpoint("tcp/127.0.0.1:1") == d.local
+    assert security.default_endpoint().endpoint == d.local
     r = CliRunner().invoke(cli, ["--timeout", "0.5", "land", "sim1"])
     assert r.exit_code == EXIT_OK, r.output
     assert d.calls == ["land"]
@@ -419,8 +422,13 @@ def test_only_operators_on_secure_links_or_the_socket_may_command(users, cns, ne
     subjects = {s["id"]: s for s in acl["subjects"]}
     rules = {r["id"]: r for r in acl["rules"]}
     assert acl["default_permission"] == "deny"
-    assert not any("cmd" in k for k in rules["read"]["key_exprs"])
-    commanders = [s for p in acl["policies"] if "command" in p["rules"] for s in p["subjects"]]
+    assert not any("cmd" in k for r in ("read-in", "read-out") for k in rules[r]["key_exprs"])
+    # nobody remote may speak for a node: no ingress put, delete, token or queryable anywhere
+    speaking = {"put", "delete", "liveliness_token", "declare_queryable", "reply"}
+    for rule in acl["rules"]:
+        if "ingress" in rule["flows"]:
+            assert not speaking & set(rule["messages"]), rule
+    commanders = [s for p in acl["policies"] if "command-in" in p["rules"] for s in p["subjects"]]
     for sid in commanders:
         subject = subjects[sid]
         links = subject.get("link_protocols")
@@ -447,7 +455,9 @@ def test_runtime_dir_and_default_endpoint(monkeypatch, tmp_path):
     monkeypatch.setenv("RUNTIME_DIRECTORY", f"{tmp_path}:/elsewhere")
     assert security.socket_path() == tmp_path / "pointd.sock"
     (tmp_path / "pointd.sock").write_text("not a socket")
-    assert security.default_endpoint("tcp/127.0.0.1:7448") == "tcp/127.0.0.1:7448"
+    monkeypatch.delenv("XDG_RUNTIME_DIR", raising=False)
+    if not Path("/run/pointd/pointd.sock").exists():
+        assert security.default_endpoint().endpoint is None
     monkeypatch.delenv("RUNTIME_DIRECTORY")
     assert security.socket_path() == Path("/run/pointd/pointd.sock")
 

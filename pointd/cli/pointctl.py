@@ -1,13 +1,23 @@
 """pointctl: control a running pointd over Zenoh (client mode) and systemd.
 
 With no arguments it reaches the daemon on this machine through its local command socket
-(`unixsock-stream/$RUNTIME_DIRECTORY/pointd.sock`, /run/pointd by default, see pointd.runtime.security) or,
-when there is none, tcp/127.0.0.1:7448; `--connect ENDPOINT` reaches one elsewhere, logging in with
-a client certificate (`--cert/--key/--ca`, mTLS) and/or `--user/--password`, `--node NAME` picks one of several daemons. The node is found from the liveliness
-tokens `pointd/*/alive`, so it works the same for a daemon started by hand or by systemd.
+($POINTD_SOCKET, $RUNTIME_DIRECTORY, /run/pointd, then $XDG_RUNTIME_DIR/pointd; see
+pointd.runtime.security.socket_candidates); it never falls back to loopback TCP on its own, since
+whoever took that port first would receive the commands. `--connect ENDPOINT` reaches a daemon
+elsewhere, logging in with a client certificate (`--cert/--key/--ca`, mTLS) and/or
+`--user/--password`; `status` says which endpoint was used and why. `--node NAME` picks one of
+several daemons, found from the liveliness tokens `pointd/*/alive`. `estop` needs no node: it
+goes to every daemon it can reach and reports each.
+
+Everything read back is untrusted: replies and state are size- and depth-checked, state is
+checked against the daemon's signature (its key comes with the status reply) and what fails is
+counted and skipped, never a traceback. `--timeout` bounds every step (opening the session,
+finding the node, the reply): a stopped daemon is "unknown" (exit 4) after about that long.
 
 Exit codes follow systemctl: `status` returns 0 running, 3 not running, 4 unknown (reachable
-but no answer); commands return 0 done, 1 refused (the reason is printed), 3 / 4 as above.
+but no answer, or the socket or the login was refused: the message says which); commands
+return 0 done, 1 refused (the reason is printed; for estop: some robot could not be stopped),
+3 / 4 as above.
 """
 
 from __future__ import annotations
@@ -27,8 +37,17 @@ import click
 import zenoh
 
 from pointd.runtime.config import DEFAULT_ENDPOINT
-from pointd.runtime.security import client_config, default_endpoint
-from pointd.runtime.wire import dumps, key
+from pointd.runtime.security import client_config, default_endpoint, probe
+from pointd.runtime.wire import (
+    MAX_STATE_BYTES,
+    MAX_STATE_DEPTH,
+    CommandMeta,
+    PayloadError,
+    Verifier,
+    dumps,
+    key,
+    loads_object,
+)
 
 log = logging.getLogger(__name__)
 
@@ -41,33 +60,67 @@ class NotRunning(Exception):
 
 
 class Unknown(Exception):
-    """A daemon may be there but did not answer in time."""
+    """A daemon may be there but did not answer in time, or refused us the session."""
 
 
 @dataclass
 class Ctx:
     """Options shared by every subcommand."""
 
-    connect: str
+    connect: str | None
     node: str | None
     timeout: float
     unit: str
     zenoh_config: str | None = None
     login: dict[str, str | None] = field(default_factory=dict)
+    why: str = "--connect"
+    problem: str | None = None
+    started: float = field(default_factory=time.monotonic)
+
+    def left(self, floor: float = 0.05) -> float:
+        """Seconds left of --timeout (at least `floor`, so a last step still gets a chance)."""
+        return max(self.timeout - (time.monotonic() - self.started), floor)
 
 
 @contextmanager
-def session(
-    endpoint: str, base_file: str | None = None, **login: str | None
-) -> Iterator[zenoh.Session]:
-    """A client-mode Zenoh session to `endpoint`; NotRunning if nothing listens there.
+def session(ctx: Ctx) -> Iterator[zenoh.Session]:
+    """A client-mode Zenoh session to the context's endpoint, opened within --timeout.
 
-    `login` is `ca`, `cert`, `key`, `user`, `password` for `pointd.runtime.security.client_config`.
+    NotRunning if nothing listens there; Unknown if the socket or the login is refused or the
+    listener does not complete the handshake in time (a stopped daemon).
     """
+    if ctx.connect is None:
+        if ctx.problem is not None and ctx.problem.startswith("permission denied"):
+            raise Unknown(ctx.problem)
+        raise NotRunning(ctx.problem or "no endpoint")
+    endpoint = ctx.connect
+    state, detail = probe(endpoint, ctx.left())
+    if state == "absent":
+        raise NotRunning(f"no pointd at {endpoint} ({detail})")
+    if state == "denied":
+        raise Unknown(f"{detail}: ask to be added to the daemon's socket_group")
+    if state == "unknown":
+        raise Unknown(f"{endpoint}: {detail}")
     try:
-        s = zenoh.open(client_config(endpoint, base_file=base_file, **login))
+        zcfg = client_config(endpoint, base_file=ctx.zenoh_config, **ctx.login)
+        zcfg.insert_json5("transport/unicast/open_timeout", json.dumps(int(ctx.left() * 1000)))
+    except (ValueError, zenoh.ZError) as exc:
+        raise Unknown(f"bad client settings for {endpoint}: {exc}") from None
+    began = time.monotonic()
+    try:
+        s = zenoh.open(zcfg)
     except zenoh.ZError as exc:
-        raise NotRunning(f"no pointd reachable at {endpoint} ({str(exc).split('!')[0]})") from None
+        took = time.monotonic() - began
+        reason = str(exc).split("!")[0].split(" at /")[0]
+        if took >= 0.8 * ctx.timeout:
+            raise Unknown(
+                f"{endpoint} accepts connections but did not open a session within"
+                f" {ctx.timeout} s (a stopped or overloaded daemon?)"
+            ) from None
+        raise Unknown(
+            f"{endpoint} refused the session ({reason}): check the TLS certificate (--ca,"
+            " --cert, --key) or the login (--user, --password)"
+        ) from None
     try:
         yield s
     finally:
@@ -87,7 +140,7 @@ def find_nodes(s: zenoh.Session, timeout: float) -> list[str]:
 
 def resolve_node(s: zenoh.Session, ctx: Ctx) -> str:
     """The node to talk to: --node, or the only one alive; NotRunning if none."""
-    nodes = find_nodes(s, ctx.timeout)
+    nodes = find_nodes(s, ctx.left())
     if ctx.node is not None:
         if ctx.node not in nodes:
             raise NotRunning(f"pointd node {ctx.node!r} is not running (alive: {nodes or 'none'})")
@@ -99,42 +152,138 @@ def resolve_node(s: zenoh.Session, ctx: Ctx) -> str:
     return nodes[0]
 
 
+def decode_reply(reply: zenoh.Reply) -> dict:
+    """A reply as {"ok": ..., ...}, whatever the replier sent (bounded, never raises)."""
+    sample = reply.ok if reply.ok is not None else reply.err
+    try:
+        body = loads_object(
+            sample.payload.to_bytes(),
+            max_bytes=MAX_STATE_BYTES,
+            max_depth=MAX_STATE_DEPTH,
+            what="reply",
+        )
+    except PayloadError as exc:
+        return {"ok": False, "error": f"undecodable reply: {exc}"}
+    if reply.ok is None:
+        body["ok"] = False
+    elif not isinstance(body.get("ok"), bool):
+        return {"ok": False, "error": "reply without an ok field"}
+    return body
+
+
 def call(s: zenoh.Session, node: str, name: str, args: dict, timeout: float) -> dict:
     """Send one command; returns the decoded reply ({"ok": ..., ...}); Unknown on timeout."""
-    for reply in s.get(key(node, "cmd", name), payload=dumps(args), timeout=timeout):
-        sample = reply.ok if reply.ok is not None else reply.err
-        try:
-            body = json.loads(sample.payload.to_bytes())
-        except (ValueError, AttributeError):
-            return {"ok": False, "error": "undecodable reply"}
-        if reply.ok is None and isinstance(body, dict):
-            body.setdefault("ok", False)
-        return body if isinstance(body, dict) else {"ok": False, "error": repr(body)}
+    meta = CommandMeta.here(timeout).encode()
+    for reply in s.get(
+        key(node, "cmd", name), payload=dumps(args), attachment=meta, timeout=timeout
+    ):
+        return decode_reply(reply)
     raise Unknown(
         f"pointd {node} did not answer {name!r} within {timeout} s"
         " (access control drops commands from users who may not send them)"
     )
 
 
+def _fail(exc: Exception) -> int:
+    if isinstance(exc, NotRunning):
+        click.echo(f"pointd: not running: {exc}", err=True)
+        return EXIT_NOT_RUNNING
+    click.echo(f"pointd: unknown: {exc}", err=True)
+    return EXIT_UNKNOWN
+
+
 def run_command(ctx: Ctx, name: str, args: dict, *, as_json: bool = False) -> int:
     """Connect, resolve the node, send `name`, print the outcome; returns the exit code."""
     try:
-        with session(ctx.connect, ctx.zenoh_config, **ctx.login) as s:
+        with session(ctx) as s:
             node = resolve_node(s, ctx)
-            reply = call(s, node, name, args, ctx.timeout)
-    except NotRunning as exc:
-        click.echo(f"pointd: not running: {exc}", err=True)
-        return EXIT_NOT_RUNNING
-    except Unknown as exc:
-        click.echo(f"pointd: unknown: {exc}", err=True)
-        return EXIT_UNKNOWN
+            reply = call(s, node, name, args, ctx.left())
+    except (NotRunning, Unknown) as exc:
+        if as_json:
+            click.echo(json.dumps({"ok": False, "error": str(exc)}, indent=2))
+        return _fail(exc)
     if as_json:
         click.echo(json.dumps(reply, indent=2, sort_keys=True))
     elif not reply.get("ok"):
         click.echo(f"{name}: refused: {reply.get('error', 'no reason given')}", err=True)
     else:
         click.echo(format_result(name, reply.get("result")))
+        if name == "status":
+            click.echo(f"  via:    {ctx.connect} ({ctx.why})")
     return EXIT_OK if reply.get("ok") else EXIT_REFUSED
+
+
+def estop_all(ctx: Ctx, robot: str | None, *, as_json: bool = False) -> int:
+    """Emergency-stop every daemon reachable (or --node): one query to `pointd/*/cmd/estop`.
+
+    The query goes to every queryable whatever the liveliness tokens say, so a forged or
+    unknown node cannot block it. Each daemon's reply is printed; a node that is alive but did
+    not answer is reported too. Exit 0 only when every robot of every daemon was stopped.
+    """
+    args = {} if robot is None else {"robot": robot}
+    results: dict[str, dict] = {}
+    try:
+        with session(ctx) as s:
+            target = key(ctx.node or "*", "cmd", "estop")
+            meta = CommandMeta.here(ctx.left()).encode()
+            for reply in s.get(
+                target,
+                payload=dumps(args),
+                attachment=meta,
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                timeout=ctx.left(),
+            ):
+                sample = reply.ok if reply.ok is not None else reply.err
+                node = _node_of(getattr(sample, "key_expr", None))
+                body = decode_reply(reply)
+                results.setdefault(node or f"?{len(results)}", body)
+            try:
+                alive = find_nodes(s, ctx.left(0.3))
+            except zenoh.ZError:
+                alive = []
+    except (NotRunning, Unknown) as exc:
+        return _fail(exc)
+    silent = [n for n in alive if n not in results and (ctx.node is None or n == ctx.node)]
+    if as_json:
+        out = {"replies": results, "no_answer": silent}
+        click.echo(json.dumps(out, indent=2, sort_keys=True))
+    for node, body in sorted(results.items()):
+        if as_json:
+            break
+        if body.get("ok"):
+            click.echo(f"estop {node}: ok {_estop_detail(body.get('result'))}".rstrip())
+        else:
+            detail = _estop_detail(body.get("result"))
+            click.echo(
+                f"estop {node}: FAILED: {body.get('error', '?')} {detail}".rstrip(), err=True
+            )
+    for node in silent:
+        if not as_json:
+            click.echo(f"estop {node}: no answer within {ctx.timeout} s", err=True)
+    if not results:
+        if not silent:
+            click.echo(f"pointd: not running: no pointd answered behind {ctx.connect}", err=True)
+            return EXIT_NOT_RUNNING
+        return EXIT_UNKNOWN
+    if silent or not all(b.get("ok") for b in results.values()):
+        return EXIT_REFUSED
+    return EXIT_OK
+
+
+def _node_of(key_expr: object) -> str | None:
+    parts = str(key_expr).split("/") if key_expr is not None else []
+    return parts[1] if len(parts) >= 2 and parts[0] == "pointd" else None
+
+
+def _estop_detail(result: Any) -> str:
+    if not isinstance(result, dict) or not isinstance(result.get("devices"), dict):
+        return ""
+    return "(" + ", ".join(f"{r}: {v}" for r, v in sorted(result["devices"].items())) + ")"
+
+
+def _d(v: Any) -> dict:
+    return v if isinstance(v, dict) else {}
 
 
 def _link(v: Any) -> str:
@@ -143,76 +292,107 @@ def _link(v: Any) -> str:
 
 def _battery(v: Any) -> str:
     frac = v.get("fraction") if isinstance(v, dict) else v
-    return f"{frac:.0%}" if isinstance(frac, int | float) else "-"
+    ok = isinstance(frac, int | float) and not isinstance(frac, bool) and frac == frac
+    return f"{frac:.0%}" if ok and abs(frac) < 1e6 else "-"
+
+
+def _num(v: Any, spec: str = ".2f") -> str:
+    ok = isinstance(v, int | float) and not isinstance(v, bool) and abs(v) < 1e15
+    return format(v, spec) if ok else "?"
 
 
 def _vec(v: Any) -> str:
     if isinstance(v, dict):
         v = v.get("position")
     if isinstance(v, list) and v and all(isinstance(x, int | float) for x in v):
-        return "(" + ", ".join(f"{x:+.2f}" for x in v) + ")"
-    return "-" if v is None else str(v)
+        return "(" + ", ".join(_num(x, "+.2f") for x in v[:6]) + ")"
+    return "-" if v is None else _short(v)
+
+
+def _short(v: Any, n: int = 40) -> str:
+    text = str(v) if not isinstance(v, dict | list) else json.dumps(v)[: n + 1]
+    return text if len(text) <= n else text[: n - 3] + "..."
 
 
 def format_result(name: str, result: Any) -> str:
     """Human text for a command result (status gets a summary, others compact JSON)."""
     if name != "status" or not isinstance(result, dict):
         return f"{name}: ok" + ("" if not result else f" {json.dumps(result, sort_keys=True)}")
-    d = result.get("daemon", {})
-    snap = result.get("snapshot") or {}
-    users = snap.get("users") or {}
-    robots = snap.get("robots") or {}
+    d = _d(result.get("daemon"))
+    snap = _d(result.get("snapshot"))
+    users = _d(snap.get("users"))
+    robots = _d(snap.get("robots"))
 
-    def user(n: str) -> str:
-        u = users.get(n, {})
-        held = f" -> {u['engaged_robot']}" if u.get("engaged_robot") else ""
-        return f"{n} ({u.get('state', '?')}{held})" if u else n
+    def user(n: Any) -> str:
+        u = _d(users.get(n)) if isinstance(n, str) else {}
+        held = f" -> {_short(u['engaged_robot'])}" if u.get("engaged_robot") else ""
+        return f"{_short(n)} ({_short(u.get('state', '?'))}{held})" if u else _short(n)
 
-    def robot(n: str) -> str:
-        r = robots.get(n, {})
-        return f"{n} ({r.get('flight_state', '?')}, {_battery(r.get('battery'))})" if r else n
+    def robot(n: Any) -> str:
+        r = _d(robots.get(n)) if isinstance(n, str) else {}
+        flight = _short(r.get("flight_state", "?"))
+        return f"{_short(n)} ({flight}, {_battery(r.get('battery'))})" if r else _short(n)
 
-    return "\n".join(
-        [
-            f"pointd {d.get('node', '?')}: running (pid {d.get('pid', '?')}, "
-            f"up {d.get('uptime_s', 0):.0f} s, {d.get('ticks', 0)} ticks at "
-            f"{d.get('tick_hz', '?')} Hz, {d.get('overruns', 0)} overruns)",
-            f"  users:  {', '.join(user(n) for n in d.get('users', [])) or '-'}",
-            f"  robots: {', '.join(robot(n) for n in d.get('robots', [])) or '-'}",
-        ]
-    )
+    def names(v: Any) -> list:
+        return v if isinstance(v, list) else []
+
+    lines = [
+        f"pointd {_short(d.get('node', '?'))}: running (pid {_short(d.get('pid', '?'))}, "
+        f"up {_num(d.get('uptime_s', 0), '.0f')} s, {_short(d.get('ticks', 0))} ticks at "
+        f"{_short(d.get('tick_hz', '?'))} Hz, {_short(d.get('overruns', 0))} overruns)",
+        f"  users:  {', '.join(user(n) for n in names(d.get('users'))) or '-'}",
+        f"  robots: {', '.join(robot(n) for n in names(d.get('robots'))) or '-'}",
+    ]
+    rec = d.get("recording")
+    if isinstance(rec, dict):
+        if rec.get("errors"):
+            lines.append(f"  recording: FAILED: {_short(rec['errors'][0], 200)}")
+        elif rec.get("active"):
+            lines.append(f"  recording: {_short(rec.get('path'), 200)}")
+        else:
+            lines.append("  recording: off")
+    return "\n".join(lines)
 
 
-def render_state(state: dict) -> str:
-    """The live view of `watch`: one line per user, robot and localization estimate."""
+def render_state(state: dict, dropped: int = 0) -> str:
+    """The live view of `watch`: one line per user, robot and localization estimate.
+
+    `state` is untrusted: any field may be missing or of the wrong type; it shows as ? or -.
+    """
 
     def fmt(v: Any) -> str:
         if isinstance(v, float):
-            return f"{v:.3f}"
+            return _num(v, ".3f")
         return _vec(v)
 
-    out = [f"pointd {state.get('daemon', {}).get('node', '')}  t={state.get('t', 0):.2f}"]
+    daemon = _d(state.get("daemon"))
+    out = [f"pointd {_short(daemon.get('node', ''))}  t={_num(state.get('t', 0))}"]
     out.append("USERS")
-    for name, u in (state.get("users") or {}).items():
+    for name, u in _d(state.get("users")).items():
+        u = _d(u)
         out.append(
-            f"  {name:<10} {fmt(u.get('state')):<12} ws={fmt(u.get('workspace')):<9} "
+            f"  {_short(name):<10} {fmt(u.get('state')):<12} ws={fmt(u.get('workspace')):<9} "
             f"robot={fmt(u.get('engaged_robot')):<8} target={_vec(u.get('target'))} "
             f"link={_link(u.get('link'))} batt={_battery(u.get('battery'))}"
         )
     out.append("ROBOTS")
-    for name, r in (state.get("robots") or {}).items():
+    for name, r in _d(state.get("robots")).items():
+        r = _d(r)
         out.append(
-            f"  {name:<10} {fmt(r.get('state')):<12} {fmt(r.get('flight_state')):<10} "
+            f"  {_short(name):<10} {fmt(r.get('state')):<12} {fmt(r.get('flight_state')):<10} "
             f"pos={_vec(r.get('pose'))} link={_link(r.get('link'))} "
             f"batt={_battery(r.get('battery'))}"
         )
     out.append("LOCALIZATION")
-    for name, loc in (state.get("localization") or {}).items():
+    for name, loc in _d(state.get("localization")).items():
+        loc = _d(loc)
         residual = loc.get("residual_deg", loc.get("residual"))
         out.append(
-            f"  {name:<10} residual={fmt(residual)} estimate={_vec(loc.get('estimate'))} "
+            f"  {_short(name):<10} residual={fmt(residual)} estimate={_vec(loc.get('estimate'))} "
             f"good={fmt(loc.get('good_enough'))}"
         )
+    if dropped:
+        out.append(f"({dropped} samples dropped: unsigned, forged, replayed or malformed)")
     return "\n".join(out)
 
 
@@ -232,8 +412,8 @@ def _systemctl(*argv: str) -> int:
     "--connect",
     default=None,
     envvar="POINTD_CONNECT",
-    help="Zenoh endpoint of the daemon (env POINTD_CONNECT; default: the local socket, "
-    f"else {DEFAULT_ENDPOINT}).",
+    help="Zenoh endpoint of the daemon (env POINTD_CONNECT; default: the local command socket, "
+    f"never TCP on its own; e.g. {DEFAULT_ENDPOINT} for a daemon without access control).",
 )
 @click.option(
     "--node",
@@ -277,13 +457,22 @@ def cli(
     if (login_user is None) != (password is None):
         raise click.UsageError("--user and --password go together")
     login = {"ca": ca, "cert": cert, "key": key, "user": login_user, "password": password}
+    if timeout <= 0:
+        raise click.UsageError("--timeout must be positive")
+    if connect:
+        chosen, why, problem = connect, "--connect / POINTD_CONNECT", None
+    else:
+        found = default_endpoint()
+        chosen, why, problem = found.endpoint, found.why, found.problem
     ctx.obj = Ctx(
-        connect=connect or default_endpoint(DEFAULT_ENDPOINT),
+        connect=chosen,
         node=node,
         timeout=timeout,
         unit=unit,
         zenoh_config=zenoh_config,
         login={k: v for k, v in login.items() if v is not None},
+        why=why,
+        problem=problem,
     )
 
 
@@ -301,37 +490,65 @@ def status(ctx: Ctx, as_json: bool) -> None:
 @click.option("--rate", default=5.0, show_default=True, type=float, help="Redraws per second.")
 @click.pass_obj
 def watch(ctx: Ctx, count: int, rate: float) -> None:
-    """Live view of users, robots and localization."""
+    """Live view of users, robots and localization (signed state only)."""
     tty = sys.stdout.isatty()
     seen = 0
     last_draw = -1e9
     try:
-        with session(ctx.connect, ctx.zenoh_config, **ctx.login) as s:
+        with session(ctx) as s:
             node = resolve_node(s, ctx)
+            verifier = _verifier(s, node, ctx)
             sub = s.declare_subscriber(key(node, "state"))
             deadline = time.monotonic() + max(ctx.timeout, 2.0)
             while count == 0 or seen < count:
                 sample = sub.try_recv()
                 if sample is None:
                     if seen == 0 and time.monotonic() > deadline:
-                        raise Unknown(f"no state from {node} within {ctx.timeout} s")
+                        raise Unknown(f"no state from {node} within {max(ctx.timeout, 2.0)} s")
                     time.sleep(0.02)
+                    continue
+                state = _check_state(sample, verifier)
+                if state is None:
                     continue
                 now = time.monotonic()
                 if now - last_draw < 1.0 / rate:
                     continue
                 last_draw = now
-                state = json.loads(sample.payload.to_bytes())
-                click.echo(("\x1b[H\x1b[2J" if tty else "") + render_state(state))
+                dropped = sum(verifier.dropped.values())
+                click.echo(("\x1b[H\x1b[2J" if tty else "") + render_state(state, dropped))
                 seen += 1
-    except NotRunning as exc:
-        click.echo(f"pointd: not running: {exc}", err=True)
-        sys.exit(EXIT_NOT_RUNNING)
-    except Unknown as exc:
-        click.echo(f"pointd: unknown: {exc}", err=True)
-        sys.exit(EXIT_UNKNOWN)
+    except (NotRunning, Unknown) as exc:
+        sys.exit(_fail(exc))
     except KeyboardInterrupt:
         pass
+
+
+def _verifier(s: zenoh.Session, node: str, ctx: Ctx) -> Verifier:
+    """The checker for `node`'s samples, with the public key from its status reply."""
+    reply = call(s, node, "status", {}, ctx.left(0.5))
+    pub = _d(_d(_d(reply.get("result")).get("daemon")).get("bus")).get("public_key")
+    if not reply.get("ok") or not isinstance(pub, str):
+        raise Unknown(f"pointd {node} gave no signing key in its status reply: {reply}")
+    try:
+        return Verifier(pub)
+    except ValueError:
+        raise Unknown(f"pointd {node} gave an unusable signing key {pub!r}") from None
+
+
+def _check_state(sample: zenoh.Sample, verifier: Verifier) -> dict | None:
+    """The sample's state if signed by the daemon and well-formed, else None (counted)."""
+    att = sample.attachment
+    if len(sample.payload) > MAX_STATE_BYTES:
+        verifier.dropped["too large"] = verifier.dropped.get("too large", 0) + 1
+        return None
+    data = sample.payload.to_bytes()
+    if not verifier.verify(str(sample.key_expr), data, None if att is None else att.to_bytes()):
+        return None
+    try:
+        return loads_object(data, max_bytes=MAX_STATE_BYTES, max_depth=MAX_STATE_DEPTH)
+    except PayloadError:
+        verifier.dropped["malformed"] = verifier.dropped.get("malformed", 0) + 1
+        return None
 
 
 def _simple(name: str, doc: str, *params: click.Parameter) -> None:
@@ -376,7 +593,21 @@ _simple(
     _user(),
 )
 _simple("calibrate", "Calibrate the user's yaw to their current heading.", _user())
-_simple("estop", "Emergency stop ROBOT (default: every robot): motors off or land now.", _robot())
+
+
+@cli.command()
+@click.argument("robot", required=False)
+@click.option("--json", "as_json", is_flag=True, help="JSON replies.")
+@click.pass_obj
+def estop(ctx: Ctx, robot: str | None, as_json: bool) -> None:
+    """Emergency stop ROBOT (default: every robot of every daemon reached): motors off now.
+
+    Exit 0 when every daemon answered and stopped every robot; 1 when some robot could not be
+    stopped or some daemon did not answer; 3 when no daemon was reached.
+    """
+    sys.exit(estop_all(ctx, robot, as_json=as_json))
+
+
 _simple(
     "localize",
     "Localize from motion: hovering robots fly their patterns, the user follows one.",
@@ -405,10 +636,32 @@ def start(ctx: Ctx) -> None:
     sys.exit(_systemctl("systemctl", "start", ctx.unit))
 
 
+def _daemon_info(ctx: Ctx) -> tuple[str, dict] | None:
+    """(node, daemon status) of the daemon reachable now, or None."""
+    try:
+        with session(ctx) as s:
+            node = resolve_node(s, ctx)
+            reply = call(s, node, "status", {}, ctx.left())
+    except (NotRunning, Unknown, click.UsageError):
+        return None
+    return (node, _d(_d(reply.get("result")).get("daemon"))) if reply.get("ok") else None
+
+
 @cli.command()
 @click.pass_obj
 def stop(ctx: Ctx) -> None:
-    """Stop the daemon through systemd (robots hover or land per on_stop)."""
+    """Stop the daemon: through systemd if it runs under it, else over the bus.
+
+    Robots in the air hover or land per on_stop; the reply lists them.
+    """
+    info = _daemon_info(ctx)
+    ctx.started = time.monotonic()
+    if info is not None and not info[1].get("systemd"):
+        sys.exit(run_command(ctx, "stop", {}))
+    if shutil.which("systemctl") is None:
+        if info is None:
+            click.echo("pointd: not running (and systemctl is not on this machine)", err=True)
+            sys.exit(EXIT_NOT_RUNNING)
     sys.exit(_systemctl("systemctl", "stop", ctx.unit))
 
 
@@ -424,9 +677,36 @@ def restart(ctx: Ctx) -> None:
 @click.option("-n", "--lines", default=100, show_default=True, type=int)
 @click.pass_obj
 def logs(ctx: Ctx, follow: bool, lines: int) -> None:
-    """Show the daemon's journal."""
-    argv = ["journalctl", "-u", ctx.unit, "-n", str(lines), "--no-pager"]
-    sys.exit(_systemctl(*argv, *(["-f"] if follow else [])))
+    """Show the daemon's log: its journal under systemd, else the daemon's own recent log."""
+    info = _daemon_info(ctx)
+    ctx.started = time.monotonic()
+    if info is None or info[1].get("systemd"):
+        if shutil.which("journalctl") is None:
+            click.echo("pointd: not running, and no journal on this machine", err=True)
+            sys.exit(EXIT_NOT_RUNNING)
+        argv = ["journalctl", "-u", ctx.unit, "-n", str(lines), "--no-pager"]
+        sys.exit(_systemctl(*argv, *(["-f"] if follow else [])))
+    node = info[0]
+    after = 0
+    try:
+        with session(ctx) as s:
+            while True:
+                reply = call(s, node, "logs", {"lines": lines, "after": after}, ctx.timeout)
+                if not reply.get("ok"):
+                    click.echo(f"logs: refused: {reply.get('error')}", err=True)
+                    sys.exit(EXIT_REFUSED)
+                result = _d(reply.get("result"))
+                for entry in result.get("lines") or []:
+                    click.echo(_short(entry, 2000))
+                if isinstance(result.get("last"), int):
+                    after = result["last"]
+                if not follow:
+                    break
+                time.sleep(0.5)
+    except (NotRunning, Unknown) as exc:
+        sys.exit(_fail(exc))
+    except KeyboardInterrupt:
+        pass
 
 
 def main() -> None:

@@ -248,6 +248,15 @@ class Engine:
         self._events.append(Event(t, "command", {"name": name, "args": _jsonable(args)}))
         return {"ok": True, **reply}
 
+    def take_actions(self) -> list[Action]:
+        """The actions queued by commands, now instead of at the next tick.
+
+        The daemon calls this right after `command()` so it can carry them out at once and
+        tell the operator what the device layer said (a reply that is true of the device).
+        """
+        out, self._pending = self._pending, []
+        return out
+
     def _cmd_status(self, fx: Effects, args: dict, t: float) -> dict:
         return {"snapshot": self.snapshot(t)}
 

@@ -10,12 +10,21 @@ setpoint goes out as soon as its IMU sample arrives, via `Engine.step_user`), pi
 watchdog (only from the tick, so a stalled loop stops the pings), and hands the tick to the
 observers (Zenoh bus, recorder). On stop (SIGTERM/SIGINT or the `stop` event) the engine's
 shutdown actions (hover or land) are executed and awaited with a timeout, devices are
-cancelled, observers closed, and `run()` returns 0.
+cancelled, observers closed, and `run()` returns 0; the log says which robots were in the
+air and what was left of them (hovering, or a landing that did not finish).
+
+Operator commands from the bus go through `serve()`: it runs the engine command, carries out
+the actions it queued at once and waits for the device layer (within the command's deadline),
+so the reply is true of the devices: `ok` only when the drivers accepted, otherwise the reason
+(`connecting`, `not connected`, `refused: ...`); an estop lists the robots it could not stop.
+`serve()` also answers the daemon's own commands: `logs` (its recent log, for a daemon not
+under systemd) and `stop`.
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 import inspect
 import logging
 import os
@@ -37,10 +46,12 @@ from pointd.core.actions import (
     Vibrate,
 )
 from pointd.core.engine import CommandError, Engine, Event
+from pointd.core.interaction import AIRBORNE, RobotMode
 from pointd.core.types import Battery, ButtonEvent, FlightState, LinkState, LinkStatus, Pose, Sample
 from pointd.runtime.config import Config, build_imus, build_robots
 from pointd.runtime.devices import DeviceError, ImuSource, Robot
 from pointd.runtime.sdnotify import Notifier
+from pointd.runtime.wire import REQUEST
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +59,43 @@ SHUTDOWN_TIMEOUT_S = 5.0
 BACKOFF_INITIAL_S = 0.5
 BACKOFF_MAX_S = 10.0
 BACKOFF_RESET_AFTER_S = 30.0
+ACCEPT_S = 0.5
+"""How long a command reply waits for the device layer to accept (or refuse) an action; an
+action still running then (a take-off climbing) is reported `in progress`. An estop waits for
+the whole deadline: it must say whether the motors are off."""
+LOG_LINES = 1000
+_FLIGHT_ACTIONS = (Takeoff, Land, Hover, EmergencyStop)
+
+
+class PartialFailure(CommandError):
+    """A command that the device layer refused in part; `result` says what happened to each."""
+
+    def __init__(self, message: str, result: dict) -> None:
+        super().__init__(message)
+        self.result = result
+
+
+class LogRing(logging.Handler):
+    """The daemon's last `LOG_LINES` log lines, numbered, for `pointctl logs` without systemd."""
+
+    def __init__(self, size: int = LOG_LINES) -> None:
+        super().__init__(logging.INFO)
+        self.lines: collections.deque[tuple[int, str]] = collections.deque(maxlen=size)
+        self.seq = 0
+        self.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            text = self.format(record)
+        except Exception:  # noqa: BLE001 - a bad log call must not break the daemon
+            return
+        self.seq += 1
+        self.lines.append((self.seq, text))
+
+    def since(self, after: int, lines: int) -> dict:
+        """Lines numbered after `after`, at most the last `lines` of them."""
+        out = [text for seq, text in self.lines if seq > after][-lines:] if lines > 0 else []
+        return {"lines": out, "last": self.seq}
 
 
 @runtime_checkable
@@ -212,6 +260,7 @@ class Supervisor:
         self._device_tasks: list[asyncio.Task] = []
         self._stop: asyncio.Event | None = None
         self._status_at = -1e9
+        self.log_ring = LogRing()
         # Ticks follow the first user's IMU stream (a few ms after each sample) unless "free".
         self._lead = config.user_names[0] if config.user_names else None
         self.phase_lock: PhaseLock | None = (
@@ -278,10 +327,130 @@ class Supervisor:
         reply["daemon"] = self.daemon_status()
         return reply
 
+    async def serve(self, name: str, args: dict) -> dict:
+        """An operator command from the bus, answered with what the device layer did.
+
+        Raises CommandError (PartialFailure with per-robot results) when refused.
+        """
+        if name == "logs":
+            return self._logs(args)
+        if name == "stop":
+            return self._stop_command()
+        request = REQUEST.get()
+        deadline = request.deadline if request is not None else time.monotonic() + 1.0
+        if name == "takeoff":
+            self._require_link(args)
+        reply = self.command(name, args)
+        started: dict[str, tuple[Action, asyncio.Task | None, BaseException | None]] = {}
+        for action in self.engine.take_actions():
+            task, error = self._launch(action)
+            self._fast_actions.append(action)  # observers see it with the next tick
+            robot = getattr(action, "robot", None)
+            if isinstance(action, _FLIGHT_ACTIONS) and robot is not None:
+                started[robot] = (action, task, error)
+        if not started:
+            return reply
+        wait = deadline - time.monotonic()
+        if name != "estop":
+            wait = min(wait, ACCEPT_S)
+        pending = [t for _, t, _ in started.values() if t is not None and not t.done()]
+        if pending and wait > 0:
+            await asyncio.wait(pending, timeout=wait)
+        devices = {robot: self._verdict(robot, *entry) for robot, entry in started.items()}
+        reply = {**reply, "devices": devices}
+        failed = {r: v for r, v in devices.items() if v not in ("done", "in progress")}
+        if name == "estop":
+            stopped = sorted(r for r, v in devices.items() if v == "done")
+            log.warning(
+                "EMERGENCY STOP: stopped %s%s",
+                ", ".join(stopped) or "none",
+                "".join(f"; NOT stopped {r} ({v})" for r, v in sorted(failed.items())),
+            )
+            if failed:
+                why = ", ".join(f"{r} ({v})" for r, v in sorted(failed.items()))
+                raise PartialFailure(f"estop could not stop {why}", reply)
+        elif failed:
+            why = "; ".join(f"{r}: {v}" for r, v in sorted(failed.items()))
+            raise PartialFailure(f"{name}: {why}", reply)
+        return reply
+
+    def _require_link(self, args: dict) -> None:
+        """Refuse a take-off the device layer cannot carry out now: `connecting`, `not connected`."""
+        robots = self.engine.core.robots
+        name = args.get("robot")
+        if name is None and len(robots) == 1:
+            name = next(iter(robots))
+        track = robots.get(name) if isinstance(name, str) else None
+        if track is None:
+            return  # the engine names the problem
+        link = track.link
+        if link is None:
+            raise CommandError(f"robot {name}: not connected (no link report yet)")
+        if link.state == LinkState.CONNECTING:
+            raise CommandError(f"robot {name}: connecting")
+        if link.state != LinkState.CONNECTED:
+            detail = f": {link.detail}" if link.detail else ""
+            raise CommandError(f"robot {name}: not connected (link {link.state}{detail})")
+
+    def _verdict(
+        self, robot: str, action: Action, task: asyncio.Task | None, error: BaseException | None
+    ) -> str:
+        """What the device layer did with one action: done, in progress, or why not."""
+        if task is not None and task.done() and not task.cancelled():
+            error = task.exception()
+        elif task is not None and not task.done():
+            return "in progress" if not isinstance(action, EmergencyStop) else "no answer in time"
+        if error is None:
+            return "done"
+        if isinstance(error, KeyError):
+            return "no such device"
+        track = self.engine.core.robots.get(robot)
+        link = None if track is None else track.link
+        if link is None or link.state != LinkState.CONNECTED:
+            state = "no link report" if link is None else f"link {link.state}"
+            return f"not connected ({state}): {error}"
+        return f"refused: {error}"
+
+    def _logs(self, args: dict) -> dict:
+        lines, after = args.get("lines", 100), args.get("after", 0)
+        if not isinstance(lines, int) or not isinstance(after, int) or isinstance(lines, bool):
+            raise CommandError("logs: 'lines' and 'after' must be integers")
+        return self.log_ring.since(after, min(max(lines, 0), LOG_LINES))
+
+    def _stop_command(self) -> dict:
+        airborne = self.airborne()
+        log.warning(
+            "stop requested over the bus; robots in the air: %s (on_stop %s)",
+            ", ".join(airborne) or "none",
+            self.config.on_stop,
+        )
+        asyncio.get_running_loop().call_soon(self.request_stop)
+        return {"stopping": True, "airborne": airborne, "on_stop": self.config.on_stop}
+
+    def airborne(self) -> list[str]:
+        """Robots the engine believes are in the air (or taking off)."""
+        return sorted(
+            r.name
+            for r in self.engine.core.robots.values()
+            if r.mode in AIRBORNE or r.mode == RobotMode.TAKING_OFF
+        )
+
+    def _recording_status(self) -> dict | None:
+        for obs in self.observers:
+            if hasattr(obs, "errors") and hasattr(obs, "path") and hasattr(obs, "active"):
+                return {
+                    "path": None if obs.path is None else str(obs.path),
+                    "active": bool(obs.active),
+                    "errors": list(obs.errors),
+                }
+        return None
+
     def daemon_status(self) -> dict:
         """A JSON-able summary of the runtime itself (not the engine)."""
         now = self.clock()
         return {
+            "systemd": bool(os.environ.get("INVOCATION_ID") and os.environ.get("NOTIFY_SOCKET")),
+            "recording": self._recording_status(),
             "node": self.config.node,
             "pid": os.getpid(),
             "running": self.running,
@@ -359,20 +528,24 @@ class Supervisor:
 
     def dispatch(self, action: Action) -> asyncio.Task | None:
         """Carry out an action without blocking; failures become `action_failed` events."""
+        return self._launch(action)[0]
+
+    def _launch(self, action: Action) -> tuple[asyncio.Task | None, BaseException | None]:
+        """dispatch(), also returning the error of an action that failed at once."""
         try:
             aw = self._call(action)
         except KeyError as exc:
             log.debug("no device %s for %r", exc, action)
-            return None
+            return None, exc
         except Exception as exc:
             self._action_failed(action, exc)
-            return None
+            return None, exc
         if aw is None:
-            return None
+            return None, None
         task = asyncio.ensure_future(aw)
         self._tasks.add(task)
         task.add_done_callback(lambda t, a=action: self._action_done(t, a))
-        return task
+        return task, None
 
     def _action_done(self, task: asyncio.Task, action: Action) -> None:
         self._tasks.discard(task)
@@ -479,6 +652,8 @@ class Supervisor:
         loop = asyncio.get_running_loop()
         self._stop = stop = stop if stop is not None else asyncio.Event()
         installed = _install_signals(loop, stop)
+        root = logging.getLogger()
+        root.addHandler(self.log_ring)
         try:
             for obs in self.observers:
                 start = getattr(obs, "start", None)
@@ -502,23 +677,47 @@ class Supervisor:
             self.running = False
             self.notifier.stopping("stopping: " + self.config.on_stop)
             await self._shutdown()
+            root.removeHandler(self.log_ring)
             for sig in installed:
                 loop.remove_signal_handler(sig)
         return 0
 
     async def _shutdown(self) -> None:
         t = self.clock()
+        airborne = self.airborne()
+        if airborne:
+            log.warning(
+                "stopping with robots in the air: %s; on_stop = %s",
+                ", ".join(airborne),
+                self.config.on_stop,
+            )
         try:
             actions = self.engine.shutdown(t)
         except Exception:
             log.exception("engine shutdown failed; hovering every robot")
             actions = [Hover(name) for name in self.robots]
-        pending = [task for task in map(self.dispatch, actions) if task is not None]
+        launched = [(action, self.dispatch(action)) for action in actions]
+        pending = [task for _, task in launched if task is not None]
+        not_done: set[asyncio.Task] = set()
         if pending:
-            done, not_done = await asyncio.wait(pending, timeout=SHUTDOWN_TIMEOUT_S)
+            _, not_done = await asyncio.wait(pending, timeout=SHUTDOWN_TIMEOUT_S)
             for task in not_done:
                 log.warning("shutdown action %s did not finish in time", task.get_name())
                 task.cancel()
+        if airborne:
+            unfinished = []
+            for action, task in launched:
+                what = f"{getattr(action, 'robot', '?')} ({type(action).__name__}"
+                if task in not_done:
+                    unfinished.append(f"{what} did not finish)")
+                elif task is not None and not task.cancelled() and task.exception() is not None:
+                    unfinished.append(f"{what} failed: {task.exception()})")
+            hovering = airborne if self.config.on_stop == "hover" else []
+            log.warning(
+                "left in the air: %s%s",
+                ", ".join(hovering) or ("none" if not unfinished else "unknown"),
+                "".join(f"; {u}" for u in unfinished),
+            )
         events = self._events + self.engine.drain_events()
         self._events = []
         leftovers = [*self._device_tasks, *self._tasks]

@@ -23,6 +23,7 @@ import grp
 import json
 import logging
 import os
+import socket as socket_module
 import stat
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -45,19 +46,14 @@ LOCAL_LINK = "unixsock-stream"
 SOCKET_MODE = 0o660
 DIR_MODE = 0o750
 
-_READ_MESSAGES = (
-    "put",
-    "delete",
-    "declare_subscriber",
-    "query",
-    "reply",
-    "declare_queryable",
-    "liveliness_token",
-    "liveliness_query",
-    "declare_liveliness_subscriber",
-)
-_COMMAND_MESSAGES = ("query", "reply", "declare_queryable")
-_FLOWS = ["ingress", "egress"]
+# What a remote session may send the daemon (ingress) and receive from it (egress). Nobody but
+# the daemon itself (its own session is not subject to access control) may put, delete,
+# declare a liveliness token or declare a queryable anywhere under pointd/: a reader can
+# subscribe and ask, never speak for a node.
+_READ_INGRESS = ("declare_subscriber", "query", "liveliness_query", "declare_liveliness_subscriber")
+_READ_EGRESS = ("put", "delete", "reply", "liveliness_token")
+_COMMAND_INGRESS = ("query",)
+_COMMAND_EGRESS = ("reply",)
 
 
 @dataclass(frozen=True)
@@ -212,7 +208,7 @@ def runtime_dir() -> Path:
     """The daemon's runtime directory.
 
     $RUNTIME_DIRECTORY (systemd), else /run/pointd for root, else $XDG_RUNTIME_DIR/pointd for
-    a daemon started by hand by an ordinary user (both sides compute the same path).
+    a daemon started by hand by an ordinary user.
     """
     env = os.environ.get("RUNTIME_DIRECTORY", "")
     if env:
@@ -235,40 +231,204 @@ def local_endpoint(path: str | Path | None = None) -> str:
     return f"{LOCAL_LINK}/{path if path is not None else socket_path()}"
 
 
-def default_endpoint(fallback: str) -> str:
-    """pointctl's default: the local socket when it exists, else `fallback` (loopback TCP)."""
-    path = socket_path()
+def socket_candidates() -> list[Path]:
+    """Where a client looks for the command socket, in order.
+
+    $POINTD_SOCKET, $RUNTIME_DIRECTORY, the system service's /run/pointd, the user's own
+    $XDG_RUNTIME_DIR/pointd: a client run by a member of the socket group (not the daemon's
+    user) must still find the system daemon, and a user's own daemon its socket.
+    """
+    out = []
+    if os.environ.get("POINTD_SOCKET"):
+        out.append(Path(os.environ["POINTD_SOCKET"]))
+    if os.environ.get("RUNTIME_DIRECTORY"):
+        out.append(Path(os.environ["RUNTIME_DIRECTORY"].split(":")[0]) / SOCKET_NAME)
+    out.append(Path(DEFAULT_RUNTIME_DIR) / SOCKET_NAME)
+    if os.environ.get("XDG_RUNTIME_DIR"):
+        out.append(Path(os.environ["XDG_RUNTIME_DIR"]) / "pointd" / SOCKET_NAME)
+    return list(dict.fromkeys(out))
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    """The endpoint a client will use and why; `problem` says why it cannot be used."""
+
+    endpoint: str | None
+    why: str
+    problem: str | None = None
+
+
+def default_endpoint() -> Endpoint:
+    """pointctl's endpoint when none is given: the first command socket found, never TCP.
+
+    Falling back to loopback TCP would hand an estop to whoever took that port first; a
+    daemon that takes commands elsewhere is reached with an explicit `--connect`.
+    """
+    denied = None
+    for path in socket_candidates():
+        try:
+            mode = path.stat().st_mode
+        except PermissionError:
+            denied = denied or path
+            continue
+        except OSError:
+            continue
+        if stat.S_ISSOCK(mode):
+            return Endpoint(local_endpoint(path), f"the local command socket {path}")
+    looked = ", ".join(str(p) for p in socket_candidates())
+    if denied is not None:
+        return Endpoint(
+            None,
+            f"the command socket under {denied.parent}",
+            f"permission denied: {denied.parent} is not open to uid {os.geteuid()}; ask to be"
+            " added to the daemon's socket_group",
+        )
+    return Endpoint(
+        None,
+        "no command socket",
+        f"no command socket (looked at {looked}); for a daemon that takes commands"
+        " elsewhere pass --connect ENDPOINT",
+    )
+
+
+def probe(endpoint: str, timeout: float) -> tuple[str, str]:
+    """Is anything listening at `endpoint`? ("open"|"absent"|"denied"|"unknown", detail).
+
+    A plain connect() tells apart what a Zenoh open cannot: nothing there (not running), a
+    socket we may not use (permission), or a listener that does not answer (stopped daemon).
+    Links other than unix sockets and tcp/tls are not probed ("open").
+    """
+    proto, _, addr = endpoint.partition("/")
+    addr = addr.split("#")[0].split("?")[0]
     try:
-        if stat.S_ISSOCK(path.stat().st_mode):
-            return local_endpoint(path)
-    except OSError:
-        pass
-    return fallback
+        if proto == LOCAL_LINK:
+            family, target = socket_module.AF_UNIX, addr
+        elif proto in ("tcp", "tls"):
+            host, _, port = addr.rpartition(":")
+            family, target = (
+                socket_module.AF_INET6 if ":" in host else socket_module.AF_INET,
+                (
+                    host.strip("[]"),
+                    int(port),
+                ),
+            )
+        else:
+            return "open", "not probed"
+    except ValueError:
+        return "open", "not probed"
+    with socket_module.socket(family, socket_module.SOCK_STREAM) as sock:
+        sock.settimeout(max(timeout, 0.05))
+        try:
+            sock.connect(target)
+        except PermissionError:
+            return "denied", f"permission denied on {addr} (uid {os.geteuid()})"
+        except FileNotFoundError:
+            return "absent", f"no socket at {addr}"
+        except ConnectionRefusedError:
+            return "absent", f"nothing listens at {addr}"
+        except TimeoutError:
+            return "unknown", f"{addr} did not accept within {timeout} s"
+        except OSError as exc:
+            return "absent", f"{addr}: {exc.strerror or exc}"
+    return "open", f"{addr} accepts connections"
 
 
-def prepare_socket(path: Path) -> None:
-    """Create the socket's directory (0750 if we create it) before Zenoh binds there.
+class AlreadyRunning(RuntimeError):
+    """Another daemon already serves this command socket."""
 
-    The directory is what closes the window between Zenoh's bind() and `secure_socket()`:
-    outsiders cannot traverse it. An existing directory (systemd's RuntimeDirectory) is kept.
+
+def pid_path(path: Path) -> Path:
+    """The pid file kept next to the socket while the daemon runs."""
+    return path.with_name(path.name + ".pid")
+
+
+def check_not_running(path: Path) -> None:
+    """AlreadyRunning if a live daemon answers on the socket at `path` (then Zenoh's lock would
+    fail with an opaque EAGAIN); a stale socket left by a kill is fine."""
+    if probe(local_endpoint(path), 1.0)[0] != "open":
+        return
+    try:
+        pid = int(pid_path(path).read_text().strip())
+    except (OSError, ValueError):
+        pid = None
+    who = f"pid {pid}" if pid is not None else "pid unknown"
+    raise AlreadyRunning(
+        f"pointd is already running ({who}) on {path}; stop it first (pointctl stop) or give"
+        " this one another bus.security.socket"
+    )
+
+
+def prepare_socket(path: Path, group: str | None = None) -> None:
+    """Create the socket's directory and open it to `group` before Zenoh binds there.
+
+    A directory we create is 0750 (0711 when it cannot be given to `group`: then anyone may
+    traverse it but the socket's own 0660 mode decides who connects). An existing directory
+    (systemd's RuntimeDirectory, owned by the service user) gets the same treatment if we own
+    it. The bind happens under umask 0177 (see `open_daemon_session`), so the socket is never
+    open to more than its owner before `secure_socket()`.
     """
     parent = path.parent
-    if not parent.exists():
-        parent.mkdir(mode=DIR_MODE, parents=True)
+    try:
+        if not parent.exists():
+            parent.mkdir(mode=DIR_MODE, parents=True)
+    except OSError as exc:
+        raise OSError(
+            exc.errno,
+            f"cannot create the command socket's directory {parent} ({exc.strerror}); run under"
+            " systemd (RuntimeDirectory=), set RUNTIME_DIRECTORY, or set bus.security.socket",
+        ) from None
     mode = stat.S_IMODE(parent.stat().st_mode)
     if mode & 0o002:
         log.warning("socket directory %s is world-writable (%o)", parent, mode)
+    if group is None or parent.stat().st_uid != os.geteuid():
+        return
+    gid = grp.getgrnam(group).gr_gid
+    try:
+        if parent.stat().st_gid != gid:
+            os.chown(parent, -1, gid)
+        os.chmod(parent, DIR_MODE)
+    except PermissionError:
+        # not a member of `group`: let members traverse, the socket's mode is the check
+        os.chmod(parent, 0o711)
+        log.info("%s: cannot give it to group %s; made it 0711", parent, group)
 
 
 def secure_socket(path: Path, group: str | None = None) -> None:
     """Make the bound socket 0660 (owner and group only) and hand it to `group` if given."""
     if group is not None:
-        os.chown(path, -1, grp.getgrnam(group).gr_gid)
+        try:
+            os.chown(path, -1, grp.getgrnam(group).gr_gid)
+        except PermissionError:
+            raise PermissionError(
+                f"cannot hand the command socket {path} to group {group!r}: the daemon (uid"
+                f" {os.geteuid()}) is not a member; add the group to its SupplementaryGroups="
+            ) from None
     os.chmod(path, SOCKET_MODE)
-    log.info("command socket %s (mode %o)", path, SOCKET_MODE)
+    pid_path(path).write_text(f"{os.getpid()}\n")
+    log.info(
+        "command socket %s (mode %o%s)", path, SOCKET_MODE, f", group {group}" if group else ""
+    )
+
+
+def release_socket(path: Path) -> None:
+    """Remove the pid file at stop (Zenoh removes the socket itself)."""
+    try:
+        pid_path(path).unlink()
+    except OSError:
+        pass
 
 
 # -- Zenoh configuration ------------------------------------------------------------------
+
+
+def _rule(rid: str, flow: str, messages: Sequence[str], keys: Sequence[str]) -> dict[str, Any]:
+    return {
+        "id": rid,
+        "permission": "allow",
+        "flows": [flow],
+        "messages": list(messages),
+        "key_exprs": list(keys),
+    }
 
 
 def access_control(cfg: SecurityConfig) -> dict[str, Any]:
@@ -293,24 +453,16 @@ def access_control(cfg: SecurityConfig) -> dict[str, Any]:
         )
         commanders.append("operator_certs")
     rules = [
-        {
-            "id": "read",
-            "permission": "allow",
-            "flows": _FLOWS,
-            "messages": list(_READ_MESSAGES),
-            "key_exprs": list(cfg.readable),
-        },
-        {
-            "id": "command",
-            "permission": "allow",
-            "flows": _FLOWS,
-            "messages": list(_COMMAND_MESSAGES),
-            "key_exprs": list(COMMAND_KEYS),
-        },
+        _rule("read-in", "ingress", _READ_INGRESS, cfg.readable),
+        _rule("read-out", "egress", _READ_EGRESS, cfg.readable),
+        _rule("command-in", "ingress", _COMMAND_INGRESS, COMMAND_KEYS),
+        _rule("command-out", "egress", _COMMAND_EGRESS, COMMAND_KEYS),
     ]
-    policies = [{"id": "readers", "rules": ["read"], "subjects": ["anyone"]}]
+    policies = [{"id": "readers", "rules": ["read-in", "read-out"], "subjects": ["anyone"]}]
     if commanders:
-        policies.append({"id": "commanders", "rules": ["command"], "subjects": commanders})
+        policies.append(
+            {"id": "commanders", "rules": ["command-in", "command-out"], "subjects": commanders}
+        )
     return {
         "enabled": True,
         "default_permission": "deny",
@@ -403,8 +555,13 @@ def open_daemon_session(cfg: SecurityConfig | None, zcfg: zenoh.Config) -> zenoh
     if cfg is None or not cfg.enabled or not cfg.local_socket:
         return zenoh.open(zcfg)
     path = socket_path(cfg)
-    prepare_socket(path)
-    session = zenoh.open(zcfg)
+    check_not_running(path)
+    prepare_socket(path, cfg.socket_group)
+    old = os.umask(0o177)  # the socket is bound owner-only, then opened by secure_socket()
+    try:
+        session = zenoh.open(zcfg)
+    finally:
+        os.umask(old)
     try:
         secure_socket(path, cfg.socket_group)
     except OSError:
