@@ -214,6 +214,22 @@ def analyze(recordings: tuple[str, ...], out: str, group: str | None, subject: s
     sys.exit(analyze_cli(recordings, out, group, subject))
 
 
+@cli.command()
+@click.argument("recording", type=click.Path(exists=True, dir_okay=False))
+@click.option("-o", "--out", default=None, type=click.Path(dir_okay=False), help="Output file.")
+def recover(recording: str, out: str | None) -> None:
+    """Rewrite a recording cut short by a kill so MCAP readers and Foxglove open it."""
+    from pointd.record.recorder import recover as recover_file
+
+    try:
+        done = recover_file(recording, out)
+    except (ValueError, OSError) as exc:
+        click.echo(f"pointd recover: {exc}", err=True)
+        sys.exit(1)
+    ended = "cut short; its last chunk is lost" if done.truncated else "complete"
+    click.echo(f"{done.path}: {done.messages} messages ({recording} was {ended})")
+
+
 @cli.command(name="check-config")
 @click.argument("path", type=click.Path(dir_okay=False))
 @click.option("--no-devices", is_flag=True, help="Do not construct the devices.")

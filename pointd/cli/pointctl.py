@@ -235,8 +235,9 @@ def estop_all(ctx: Ctx, robot: str | None, *, as_json: bool = False) -> int:
                 timeout=ctx.left(),
             ):
                 sample = reply.ok if reply.ok is not None else reply.err
-                node = _node_of(getattr(sample, "key_expr", None))
                 body = decode_reply(reply)
+                node = _node_of(getattr(sample, "key_expr", None)) or body.get("node")
+                node = node if isinstance(node, str) else None
                 results.setdefault(node or f"?{len(results)}", body)
             try:
                 alive = find_nodes(s, ctx.left(0.3))

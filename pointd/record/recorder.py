@@ -49,6 +49,12 @@ Positions are metres, {H} the user frame at the feet (z up), {R} the robot's odo
 
 `read_recording(path, progress=None)` reads a file (also one cut short by a kill) into a
 `Recording` of `Message`s in file order with per-topic access.
+
+A daemon killed with SIGKILL leaves a file without summary or footer whose last chunk is still
+open (the writer streams into it and fills in its length when it is finished), which the
+standard `mcap` readers and Foxglove refuse. `recover(path)` (`pointd recover FILE`) rewrites
+every message of the complete chunks, at most `flush_s` short of the kill, into a valid file;
+at start-up the daemon's recorder names any unfinished recording in its folder and says so.
 """
 
 from __future__ import annotations
@@ -136,6 +142,13 @@ class Recorder(Telemetry):
             n += 1
             path = folder / f"pointd-{config.node}-{stamp}-{n}.mcap"
         meta = {"node": config.node, "source": config.source, "kind": "daemon"}
+        for old in unfinished_recordings(folder, f"pointd-{config.node}-*.mcap"):
+            log.warning(
+                "recording %s was left unfinished (the daemon was killed?): MCAP readers and"
+                " Foxglove cannot open it until `pointd recover %s` rewrites it",
+                old,
+                old,
+            )
         return cls(path, flush_s=rec.flush_s, engine_config=config.engine, metadata=meta)
 
     @property
@@ -435,3 +448,89 @@ def read_recording(path: str | Path, progress: Callable[[float], None] | None = 
     if progress is not None:
         progress(1.0)
     return rec
+
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def is_finished(path: str | Path) -> bool:
+    """True when the file ends with the MCAP footer magic (closed by its writer)."""
+    try:
+        with Path(path).open("rb") as fh:
+            fh.seek(0, 2)
+            if fh.tell() < 2 * len(MCAP_MAGIC):
+                return False
+            fh.seek(-len(MCAP_MAGIC), 2)
+            return fh.read() == MCAP_MAGIC
+    except OSError:
+        return False
+
+
+def unfinished_recordings(folder: str | Path, pattern: str = "*.mcap") -> list[Path]:
+    """Recordings in `folder` that were never finished (a kill), oldest first."""
+    try:
+        found = sorted(Path(folder).glob(pattern))
+    except OSError:
+        return []
+    return [p for p in found if not p.name.endswith(".recovered.mcap") and not is_finished(p)]
+
+
+@dataclass(frozen=True)
+class Recovered:
+    """What `recover` wrote: the new file, how many messages, and whether the source ended early."""
+
+    path: Path
+    messages: int
+    truncated: bool
+
+
+def recover(src: str | Path, dst: str | Path | None = None) -> Recovered:
+    """Rewrite a recording cut short by a kill as a valid MCAP file, message for message.
+
+    Schemas, channels (with their metadata), messages (log/publish time, sequence) and
+    metadata records of every complete chunk are copied; the open chunk at the end is lost
+    (at most `flush_s` of data). `dst` defaults to `<src stem>.recovered.mcap`; it must not
+    exist. Raises ValueError when `src` is not an MCAP file at all.
+    """
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Metadata, Schema
+    from mcap.records import Message as McapMessage
+    from mcap.stream_reader import StreamReader
+    from mcap.writer import Writer
+
+    src = Path(src)
+    out = Path(dst) if dst is not None else src.with_name(src.stem + ".recovered.mcap")
+    if out.exists():
+        raise FileExistsError(f"{out} exists already")
+    with src.open("rb") as fh:
+        if fh.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise ValueError(f"{src} is not an MCAP file")
+        fh.seek(0)
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        count, truncated = 0, False
+        tmp = out.with_name(out.name + ".part")
+        with tmp.open("wb") as dest:
+            writer = Writer(dest)
+            writer.start(profile="", library="pointd recover")
+            try:
+                for r in StreamReader(fh, skip_magic=False).records:
+                    if isinstance(r, Schema) and r.id not in schemas:
+                        schemas[r.id] = writer.register_schema(r.name, r.encoding, r.data)
+                    elif isinstance(r, Channel) and r.id not in channels:
+                        channels[r.id] = writer.register_channel(
+                            r.topic, r.message_encoding, schemas.get(r.schema_id, 0), r.metadata
+                        )
+                    elif isinstance(r, McapMessage) and r.channel_id in channels:
+                        writer.add_message(
+                            channels[r.channel_id], r.log_time, r.data, r.publish_time, r.sequence
+                        )
+                        count += 1
+                    elif isinstance(r, Metadata):
+                        writer.add_metadata(r.name, dict(r.metadata))
+            except (McapError, EOFError, ValueError, struct.error):
+                truncated = True
+            writer.finish()
+        tmp.rename(out)
+    log.info("recovered %d messages from %s into %s", count, src, out)
+    return Recovered(out, count, truncated)

@@ -221,12 +221,13 @@ class Bus:
 
     def _on_query(self, query: zenoh.Query) -> None:
         try:
-            ok, body, meta = self._answer(query)
+            name, ok, body = self._answer(query)
             if ok:
-                query.reply(query.key_expr, dumps({"ok": True, "result": body}))
+                reply_key = key(self.node, "cmd", name) if name in KNOWN_COMMANDS else None
+                query.reply(reply_key or query.key_expr, dumps({"ok": True, "result": body}))
             else:
                 error, result = body if isinstance(body, tuple) else (body, None)
-                reply: dict[str, Any] = {"ok": False, "error": error}
+                reply: dict[str, Any] = {"ok": False, "error": error, "node": self.node}
                 if result is not None:
                     reply["result"] = result
                 query.reply_err(dumps(reply))
@@ -235,17 +236,24 @@ class Bus:
         finally:
             query.drop()
 
-    def _answer(self, query: zenoh.Query) -> tuple[bool, Any, CommandMeta]:
-        """(ok, result or error, meta) for one query, logged for the audit trail."""
+    def _command_name(self, key_expr: str) -> str:
+        """The command a query asks for: `pointd/<node>/cmd/<name>`, the node part possibly a
+        wildcard (pointctl's estop asks `pointd/*/cmd/estop`, reaching every daemon)."""
+        parts = key_expr.split("/")
+        if len(parts) == 4 and parts[0] == "pointd" and parts[2] == "cmd":
+            if parts[1] == self.node or "*" in parts[1]:
+                return parts[3]
+        return key_expr
+
+    def _answer(self, query: zenoh.Query) -> tuple[str, bool, Any]:
+        """(command, ok, result or error) for one query, logged for the audit trail."""
         rx = time.monotonic()
         att = query.attachment
         meta = CommandMeta.decode(None if att is None else att.to_bytes()[:2048])
-        key_expr = str(query.key_expr)
-        prefix = key(self.node, "cmd") + "/"
-        name = key_expr[len(prefix) :] if key_expr.startswith(prefix) else key_expr
+        name = self._command_name(str(query.key_expr))
         ok, body = self._serve(name, query.payload, meta, rx)
         self._audit(name, meta, ok, body)
-        return ok, body, meta
+        return name, ok, body
 
     def _audit(self, name: str, meta: CommandMeta, ok: bool, body: Any) -> None:
         if name == "status" and ok:
