@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import pwd
 import re
 import socket
 import struct
@@ -186,9 +187,10 @@ class CommandMeta:
         try:
             user = os.getlogin()
         except OSError:
-            import pwd
-
-            user = pwd.getpwuid(os.geteuid()).pw_name
+            try:
+                user = pwd.getpwuid(os.geteuid()).pw_name
+            except KeyError:
+                user = f"uid {os.geteuid()}"
         return cls(f"{user}@{socket.gethostname()} pid {os.getpid()}", time.time(), timeout_s)
 
     def encode(self) -> bytes:
