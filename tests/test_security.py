@@ -531,3 +531,31 @@ def test_pointd_run_with_security_end_to_end(tmp_path):
         assert proc.wait(10) == 0
         log.close()
     assert not sock.exists()
+
+
+# -- refusals say what they are -----------------------------------------------------------
+
+
+def test_a_tls_refusal_is_reported_as_such_not_as_not_running(start, pki):
+    d = start(network_commands=True, operator_cns=("operator-1",))
+    runner = CliRunner()
+    impostor = {**pki.leaf("impostor"), "ca": pki.ca()}  # signed by another CA
+    opts = ["--ca", impostor["ca"], "--cert", impostor["cert"], "--key", impostor["key"]]
+    r = runner.invoke(cli, ["--connect", d.tls, "--timeout", "2", *opts, "status"])
+    assert r.exit_code == EXIT_UNKNOWN, r.output
+    assert "refused the session" in r.output and "not running" not in r.output
+    assert d.calls == []
+
+
+def test_pointctl_never_falls_back_to_tcp_on_its_own(tmp_path, monkeypatch):
+    """No socket found: pointctl says where it looked and how to reach a daemon elsewhere; it
+    does not hand the command to whoever listens on the default TCP port."""
+    monkeypatch.setenv("RUNTIME_DIRECTORY", str(tmp_path / "empty"))
+    for name in ("POINTD_CONNECT", "POINTD_SOCKET", "XDG_RUNTIME_DIR"):
+        monkeypatch.delenv(name, raising=False)
+    if Path("/run/pointd/pointd.sock").exists():
+        pytest.skip("a system pointd runs on this machine; its socket would be found")
+    r = CliRunner().invoke(cli, ["--timeout", "0.5", "estop"])
+    assert r.exit_code == 3, r.output
+    assert "no command socket" in r.output and "--connect" in r.output
+    assert "tcp/" not in r.output.split("--connect")[0]  # no endpoint was tried
