@@ -15,6 +15,11 @@ the other robots hovering) it measures
     engine CPU per tick (thread time inside Engine.tick, ms) and per fast-path call.
 Targets: jitter p99 < 2 ms, sample-to-setpoint p99 < 5 ms, 10x30 within half a core.
 
+A third case repeats 1 x 1 with a hostile client on the command socket (an operator's login,
+the worst place for it: a reader's queries never reach the daemon): one 10 MB command per
+second, plus ten 900-deep nested ones and ten 60 KB ones. Target: 0 overruns, every hostile
+command refused.
+
 Usage: python benchmarks/loop.py [--seconds 10] [--quick] [--no-fast-path] [--out results/loop.json]
 """
 
@@ -27,6 +32,9 @@ import math
 import os
 import platform
 import socket
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -37,6 +45,72 @@ from pointd.runtime.bus import Bus
 from pointd.runtime.config import parse_config
 from pointd.runtime.daemon import Supervisor
 from pointd.runtime.sdnotify import Notifier
+from pointd.runtime.security import client_config, local_endpoint, socket_path
+from pointd.runtime.wire import CommandMeta
+
+
+class Hostile:
+    """A client on the command socket flooding it with oversized and deeply nested commands.
+
+    It runs in a process of its own (`--hostile-client`), as an attacker would: building and
+    sending 10 MB from inside the daemon's process would charge the daemon for the copying.
+    """
+
+    def __init__(self, endpoint: str, seconds: float) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "benchmarks.loop", "--hostile-client", endpoint,
+             "--seconds", str(seconds)],
+            stdout=subprocess.PIPE,
+            text=True,
+        )  # fmt: skip
+
+    def stop(self) -> dict:
+        out, _ = self.proc.communicate(timeout=60)
+        return json.loads(out.strip().splitlines()[-1])
+
+
+def hostile_client(endpoint: str, seconds: float) -> dict:
+    """Each second: one 10 MB command, ten 900-deep ones (all must be refused) and ten 60 KB
+    status requests (within the limit: answered)."""
+    import zenoh
+
+    s = zenoh.open(client_config(endpoint))
+    huge = b'{"robot": "r0", "pad": "' + b"x" * 10_000_000 + b'"}'
+    deep = b'{"robot": "r0", "x": ' + b"[" * 900 + b"]" * 900 + b"}"
+    wide = b'{"x": [' + b"0," * 30_000 + b"0]}"
+    sent = refused = answered = size = 0
+    reply_s: list[float] = []
+
+    def ask(name: str, payload: bytes) -> bool:
+        nonlocal sent, size
+        t0 = time.monotonic()
+        meta = CommandMeta("loop benchmark hostile client", time.time(), 5.0).encode()
+        ok = False
+        for reply in s.get(
+            f"pointd/bench/cmd/{name}", payload=payload, attachment=meta, timeout=5.0
+        ):
+            ok = reply.ok is not None
+        reply_s.append(time.monotonic() - t0)
+        sent += 1
+        size += len(payload)
+        return ok
+
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        t0 = time.monotonic()
+        refused += not ask("status", huge)
+        for _ in range(10):
+            refused += not ask("takeoff", deep)
+            answered += ask("status", wide)
+        time.sleep(max(0.0, 1.0 - (time.monotonic() - t0)))
+    s.close()
+    return {
+        "commands": sent,
+        "hostile": sent - answered,
+        "refused": refused,
+        "megabytes": round(size / 1e6, 1),
+        "reply_ms": {"p50": pct(reply_s, 50), "max": pct(reply_s, 100)},
+    }
 
 
 class TimedEngine(Engine):
@@ -205,7 +279,11 @@ def make_config(users: int, robots: int, tick_phase: str = "input") -> dict:
         "node": "bench",
         "tick_hz": 50,
         "tick_phase": tick_phase,
-        "bus": {"listen": [f"tcp/127.0.0.1:{_free_port()}"], "state_hz": 20},
+        "bus": {
+            "listen": [f"tcp/127.0.0.1:{_free_port()}"],
+            "state_hz": 20,
+            "security": {"socket": str(Path(tempfile.mkdtemp(prefix="pointd-bench-")) / "s.sock")},
+        },
         "recording": {"enabled": False},
         # Users hold still on their target: without this they would land their robots by
         # pointing half-way through the measurement, and stop the setpoint streams.
@@ -224,7 +302,12 @@ def pct(values: list[float], q: float) -> float:
 
 
 async def run_case(
-    users: int, robots: int, seconds: float, tick_phase: str = "input", fast_path: bool = True
+    users: int,
+    robots: int,
+    seconds: float,
+    tick_phase: str = "input",
+    fast_path: bool = True,
+    hostile: bool = False,
 ) -> dict:
     config = parse_config(make_config(users, robots, tick_phase))
     engine = TimedEngine(config.engine)
@@ -264,7 +347,13 @@ async def run_case(
                 sup.command("release", {"user": f"u{i}"})
             except ValueError:
                 pass
+    attacker = None
+    if hostile:
+        endpoint = local_endpoint(socket_path(config.bus.security))
     await asyncio.sleep(1.0)  # settle
+    overruns0 = sup.overruns
+    if hostile:
+        attacker = Hostile(endpoint, seconds)
     probe.measuring = True
     engine.cpu.clear()
     engine.fast_cpu.clear()
@@ -272,6 +361,8 @@ async def run_case(
     await asyncio.sleep(seconds)
     cpu1, wall1 = time.process_time(), time.monotonic()
     probe.measuring = False
+    overruns = sup.overruns - overruns0
+    hostile_stats = None if attacker is None else await asyncio.to_thread(attacker.stop)
     stop.set()
     assert await task == 0
     periods = np.diff(np.asarray(probe.ticks))
@@ -290,10 +381,12 @@ async def run_case(
         "robots": robots,
         "tick_phase": tick_phase,
         "fast_path": fast_path,
+        "hostile": hostile_stats,
         "engaged": engaged,
         "seconds": round(wall1 - wall0, 2),
         "ticks": len(probe.ticks),
         "overruns": sup.overruns,
+        "overruns_measured": overruns,
         "jitter_ms": {"p50": pct(jitter, 50), "p99": pct(jitter, 99), "max": pct(jitter, 100)},
         "phase_error_ms": {"p50": pct(lateness, 50), "p99": pct(lateness, 99)},
         "sample_to_setpoint_ms": {
@@ -325,6 +418,14 @@ async def run_case(
             "jitter_p99_lt_2ms": pct(jitter, 99) < 2.0,
             "sample_to_setpoint_p99_lt_5ms": pct(probe.latency, 99) < 5.0,
             "cpu_lt_half_core": cores < 0.5,
+            **(
+                {}
+                if hostile_stats is None
+                else {
+                    "hostile_zero_overruns": overruns == 0,
+                    "hostile_all_refused": hostile_stats["refused"] == hostile_stats["hostile"],
+                }
+            ),
         },
     }
 
@@ -338,17 +439,31 @@ def main() -> None:
     ap.add_argument(
         "--no-fast-path", action="store_true", help="setpoints only at the tick (the old way)"
     )
+    ap.add_argument("--hostile-client", metavar="ENDPOINT", help=argparse.SUPPRESS)
     args = ap.parse_args()
     seconds = 3.0 if args.quick else args.seconds
+    if args.hostile_client:
+        print(json.dumps(hostile_client(args.hostile_client, seconds)))
+        return
     results = {
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
         "cases": [],
     }
-    for users, robots in ((1, 1), (10, 30)):
-        r = asyncio.run(run_case(users, robots, seconds, args.tick_phase, not args.no_fast_path))
+    for users, robots, hostile in ((1, 1, False), (10, 30, False), (1, 1, True)):
+        r = asyncio.run(
+            run_case(users, robots, seconds, args.tick_phase, not args.no_fast_path, hostile)
+        )
         results["cases"].append(r)
+        if hostile:
+            h = r["hostile"]
+            print(
+                f"hostile client: {h['commands']} commands ({h['megabytes']} MB), "
+                f"{h['refused']} of {h['hostile']} hostile ones refused, reply p50 {h['reply_ms']['p50']:.1f} / max "
+                f"{h['reply_ms']['max']:.1f} ms"
+            )
         print(
-            f"{users:>2} users x {robots:>2} robots ({r['engaged']} engaged, {r['ticks']} ticks): "
+            f"{users:>2} users x {robots:>2} robots{' (hostile)' if hostile else ''} "
+            f"({r['engaged']} engaged, {r['ticks']} ticks): "
             f"jitter p50 {r['jitter_ms']['p50']:.3f} / p99 {r['jitter_ms']['p99']:.3f} ms, "
             f"sample->setpoint p50 {r['sample_to_setpoint_ms']['p50']:.2f} / "
             f"p99 {r['sample_to_setpoint_ms']['p99']:.2f} ms "
@@ -358,7 +473,7 @@ def main() -> None:
             f"(<= {r['setpoints_per_sample_max']:.2f} per sample), "
             f"engine {r['engine_cpu_per_tick_ms']['mean']:.3f} ms/tick "
             f"+ {r['engine_cpu_per_fast_call_ms']['mean']:.3f} ms/sample, "
-            f"process {r['process_cpu_cores']:.2f} cores, overruns {r['overruns']}"
+            f"process {r['process_cpu_cores']:.2f} cores, overruns {r['overruns']} ({r['overruns_measured']} measured)"
         )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
