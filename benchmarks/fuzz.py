@@ -124,6 +124,7 @@ HARNESSES: dict[str, tuple[str, str]] = {
     "config_toml": ("tests.test_fuzz_config", "fuzz_config_toml"),
     "config_tables": ("tests.test_fuzz_config", "fuzz_config_tables"),
     "command_payloads": ("tests.test_fuzz_commands", "fuzz_command_payloads"),
+    "state_payloads": ("tests.test_fuzz_commands", "fuzz_state_payloads"),
     "engine_commands": ("tests.test_fuzz_commands", "fuzz_engine_commands"),
     "safety_sessions": ("tests.test_safety_invariants", "run_sessions"),
 }

@@ -1,9 +1,12 @@
 """Fuzz the operator command path: Zenoh payloads and `Engine.command` (issue 6, "Bad input").
 
 * `fuzz_command_payloads`: 10,000 query payloads (mutated JSON and random bytes)
-  and key expressions go through `Bus._answer`, the function the Zenoh queryable
+  and key expressions go through `Bus._serve`, the function the Zenoh queryable
   calls, with a real event loop in another thread running the engine, as in the
-  daemon. It must always answer `(ok, body)`: on success a dict that `bus.dumps`
+  daemon. Among them the cases that found the intake bugs: nesting deep but within
+  the limit (must be parsed), past it (refused before decoding), objects past the
+  size limit (refused unread), and late commands, sent past their deadline (must be
+  dropped: the engine never sees them). It must always answer `(ok, body)`: on success a dict that `bus.dumps`
   turns into strict JSON, on refusal a reason string; a reason of the form
   "<name> failed: <Exception>" means the engine raised something other than
   `CommandError` and is counted (tests/test_found_bugs.py asserts there are none).
@@ -20,6 +23,7 @@ import json
 import math
 import random
 import threading
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -31,6 +35,7 @@ from hypothesis import strategies as st
 from benchmarks.fuzz import Mutator, quiet
 from pointd.core.engine import COMMANDS, CommandError, Engine
 from pointd.runtime.bus import Bus, dumps, key, parse_args
+from pointd.runtime.wire import MAX_COMMAND_BYTES, MAX_COMMAND_DEPTH, CommandMeta
 from tests.test_safety_invariants import ROBOT, USER, Session
 
 N_INPUTS = 10_000
@@ -133,7 +138,13 @@ def running_bus(engine: Engine) -> Iterator[Bus]:
     bus = Bus(NODE)
     clock = iter(range(10**9))
     bus._loop = loop
-    bus._handler = lambda name, args: engine.command(name, args, next(clock) * 0.02)
+    bus.handled = 0
+
+    def handler(name: str, args: dict) -> dict:
+        bus.handled += 1
+        return engine.command(name, args, next(clock) * 0.02)
+
+    bus._handler = handler
     try:
         yield bus
     finally:
@@ -150,6 +161,9 @@ class _Payload:
 
     def to_bytes(self) -> bytes:
         return self._data
+
+    def __len__(self) -> int:
+        return len(self._data)
 
 
 PAYLOAD_SEEDS = [
@@ -169,12 +183,21 @@ PAYLOAD_SEEDS = [
 ]
 
 
-def _answer(bus: Bus, name: str, data: bytes | None, counts: dict) -> None:
-    ok, body = bus._answer(key(NODE, "cmd", name), None if data is None else _Payload(data))
+def _answer(
+    bus: Bus, name: str, data: bytes | None, counts: dict, meta: CommandMeta | None = None
+) -> str | None:
+    """One payload through the bus; the refusal reason (None when answered ok)."""
+    meta = meta if meta is not None else CommandMeta("fuzz", time.time(), 2.0)
+    payload = None if data is None else _Payload(data)
+    ok, body = bus._serve(
+        bus._command_name(key(NODE, "cmd", name)), payload, meta, time.monotonic()
+    )
     if ok:
         check_reply(name, body)
         counts["ok"] += 1
-        return
+        return None
+    if isinstance(body, tuple):  # (reason, partial result)
+        body = body[0]
     assert isinstance(body, str) and body, body
     json.loads(dumps({"ok": False, "error": body}))
     if " failed: " in body:  # the engine raised something other than CommandError
@@ -182,6 +205,40 @@ def _answer(bus: Bus, name: str, data: bytes | None, counts: dict) -> None:
         counts.setdefault("first_internal", f"{name} {data!r}: {body}")
     else:
         counts["refused"] += 1
+    return body
+
+
+def _nested(depth: int, leaf: bytes = b"0") -> bytes:
+    return b"[" * depth + leaf + b"]" * depth
+
+
+def _intake_case(bus: Bus, rng: random.Random, counts: dict) -> None:
+    """One of the inputs that found the intake bugs, with the outcome it must have."""
+    kind = rng.choice(("deep_ok", "deep", "huge", "late"))
+    counts[f"{kind}_fed"] = counts.get(f"{kind}_fed", 0) + 1
+    if kind == "deep_ok":  # deep but within the limit: parsed, the engine decides
+        depth = rng.randint(1, MAX_COMMAND_DEPTH - 1)
+        data = b'{"robot": "r", "extra": ' + _nested(depth) + b"}"
+        why = _answer(bus, "status", data, counts)
+        assert why is None or "nests" not in why, why
+    elif kind == "deep":  # past the limit, parseable or not (the 900-deep takeoff)
+        depth = rng.choice((MAX_COMMAND_DEPTH + 1, 900, 20_000))
+        data = b'{"robot": "r", "extra": ' + _nested(depth) + b"}"
+        before = bus.handled
+        why = _answer(bus, rng.choice(("takeoff", "status")), data, counts)
+        assert why is not None and "nests deeper" in why and bus.handled == before, why
+    elif kind == "huge":  # past the size limit: refused before it is read
+        pad = b"x" * rng.choice((MAX_COMMAND_BYTES, 1_000_000, 9_000_000))
+        data = b'{"robot": "r", "pad": "' + pad + b'"}'
+        before = bus.handled
+        why = _answer(bus, "status", data, counts)
+        assert why is not None and "allowed" in why and bus.handled == before, why
+    else:  # sent past its deadline: dropped, never run
+        late = CommandMeta("fuzz", time.time() - rng.uniform(1.1, 60.0), 1.0)
+        before = bus.handled
+        why = _answer(bus, rng.choice(("takeoff", "land", "status")), b"{}", counts, late)
+        assert why is not None and "expired" in why and bus.handled == before, why
+    counts[f"{kind}_as_expected"] = counts.get(f"{kind}_as_expected", 0) + 1
 
 
 def fuzz_command_payloads(n: int, seed: int) -> dict:
@@ -201,10 +258,52 @@ def fuzz_command_payloads(n: int, seed: int) -> dict:
                 data = rng.choice((b"[", b'{"a":')) * rng.randint(2000, 50_000)  # deep nesting
             name = rng.choice(NAMES) if rng.random() < 0.3 else rng.choice(("status", "workspace"))
             counts["fed"] += 1
+            if rng.random() < 0.03:
+                _intake_case(bus, rng, counts)
+                continue
             try:
                 _answer(bus, name, data if rng.random() < 0.98 else None, counts)
             except RecursionError:  # a parse_args bug: asserted in tests/test_found_bugs.py
                 counts["parse_escaped"] += 1
+    return counts
+
+
+STATE_SEEDS = [
+    b'{"t": 1.0, "daemon": {"node": "n"}, "users": {"u": {"state": "idle", "link": {"state":'
+    b' "connected"}, "battery": {"fraction": 0.5}}}, "robots": {"r": {"pose": {"position":'
+    b' [1, 2, 3]}, "flight_state": "flying"}}, "localization": {"r": {"residual_deg": 1.5}}}',
+    b'{"t": "x"}',
+    b"[1, 2]",
+    b"\xff\xfe",
+    b'{"users": [], "robots": "r", "localization": {"r": 3}}',
+    b'{"daemon": 1, "users": {"u": {"battery": {"fraction": 1e308}}}}',
+]
+
+
+def fuzz_state_payloads(n: int, seed: int) -> dict:
+    """`n` state samples as `pointctl watch` decodes and draws them: mutated snapshots, deep
+    and huge ones; each is refused (PayloadError) or drawn, never anything else."""
+    from pointd.cli.pointctl import render_state
+    from pointd.runtime.wire import MAX_STATE_BYTES, MAX_STATE_DEPTH, PayloadError, loads_object
+
+    gen = Mutator(STATE_SEEDS, seed=seed, max_random=64)
+    rng = random.Random(seed + 3)
+    counts = {"fed": 0, "drawn": 0, "refused": 0}
+    for _ in range(n):
+        data = gen.generate()
+        roll = rng.random()
+        if roll < 0.02:
+            data = b'{"users": ' + _nested(rng.choice((MAX_STATE_DEPTH - 2, 5_000))) + b"}"
+        elif roll < 0.03:
+            data = b'{"t": "' + b"x" * rng.choice((1000, MAX_STATE_BYTES + 1)) + b'"}'
+        counts["fed"] += 1
+        try:
+            state = loads_object(data, max_bytes=MAX_STATE_BYTES, max_depth=MAX_STATE_DEPTH)
+        except PayloadError:
+            counts["refused"] += 1
+            continue
+        assert render_state(state).startswith("pointd ")
+        counts["drawn"] += 1
     return counts
 
 
@@ -229,6 +328,14 @@ def test_command_payload_fuzz():
     outcomes = counts["ok"] + counts["refused"] + counts["internal_errors"]
     assert outcomes + counts["parse_escaped"] == N_INPUTS
     assert counts["ok"] > 500 and counts["refused"] > N_INPUTS // 2
+    for kind in ("deep_ok", "deep", "huge", "late"):  # each intake case ran, as it must
+        assert counts[f"{kind}_fed"] > 20 and counts[f"{kind}_as_expected"] == counts[f"{kind}_fed"]
+
+
+def test_state_payload_fuzz():
+    counts = fuzz_state_payloads(N_INPUTS, seed=6)
+    assert counts["fed"] == N_INPUTS == counts["drawn"] + counts["refused"]
+    assert counts["drawn"] > 100 and counts["refused"] > 100
 
 
 def test_engine_command_fuzz():

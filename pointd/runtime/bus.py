@@ -239,7 +239,7 @@ class Bus:
     def _command_name(self, key_expr: str) -> str:
         """The command a query asks for: `pointd/<node>/cmd/<name>`, the node part possibly a
         wildcard (pointctl's estop asks `pointd/*/cmd/estop`, reaching every daemon)."""
-        parts = key_expr.split("/")
+        parts = key_expr.split("/", 3)
         if len(parts) == 4 and parts[0] == "pointd" and parts[2] == "cmd":
             if parts[1] == self.node or "*" in parts[1]:
                 return parts[3]
