@@ -17,7 +17,7 @@ Targets: jitter p99 < 2 ms, sample-to-setpoint p99 < 5 ms, 10x30 within half a c
 
 A third case repeats 1 x 1 with a hostile client on the command socket (an operator's login,
 the worst place for it: a reader's queries never reach the daemon): one 10 MB command per
-second, plus ten 900-deep nested ones and ten 60 KB ones. Target: 0 overruns, every hostile
+second, plus ten 900-deep nested ones and ten 15 KB ones (within the limit: answered). Target: 0 overruns, every hostile
 command refused.
 
 Usage: python benchmarks/loop.py [--seconds 10] [--quick] [--no-fast-path] [--out results/loop.json]
@@ -70,14 +70,14 @@ class Hostile:
 
 
 def hostile_client(endpoint: str, seconds: float) -> dict:
-    """Each second: one 10 MB command, ten 900-deep ones (all must be refused) and ten 60 KB
+    """Each second: one 10 MB command, ten 900-deep ones (all must be refused) and ten 15 KB
     status requests (within the limit: answered)."""
     import zenoh
 
     s = zenoh.open(client_config(endpoint))
     huge = b'{"robot": "r0", "pad": "' + b"x" * 10_000_000 + b'"}'
     deep = b'{"robot": "r0", "x": ' + b"[" * 900 + b"]" * 900 + b"}"
-    wide = b'{"x": [' + b"0," * 30_000 + b"0]}"
+    wide = b'{"x": [' + b"0," * 7_500 + b"0]}"
     sent = refused = answered = size = 0
     reply_s: list[float] = []
 

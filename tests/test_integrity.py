@@ -246,7 +246,7 @@ async def test_a_deeply_nested_command_is_refused_and_not_executed(rig):
         big = b'{"robot": "r0", "pad": "' + b"x" * 9_000_000 + b'"}'
         t0 = time.monotonic()
         reply = await asyncio.to_thread(get, s, "takeoff", big, 10.0)
-        assert reply["_err"] and "more than the 65536 allowed" in reply["error"], reply
+        assert reply["_err"] and "more than the 16384 allowed" in reply["error"], reply
         took = time.monotonic() - t0
     finally:
         await asyncio.to_thread(s.close)

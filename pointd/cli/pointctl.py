@@ -499,6 +499,7 @@ def watch(ctx: Ctx, count: int, rate: float) -> None:
         with session(ctx) as s:
             node = resolve_node(s, ctx)
             verifier = _verifier(s, node, ctx)
+            last_good = time.monotonic()
             sub = s.declare_subscriber(key(node, "state"))
             deadline = time.monotonic() + max(ctx.timeout, 2.0)
             while count == 0 or seen < count:
@@ -510,7 +511,13 @@ def watch(ctx: Ctx, count: int, rate: float) -> None:
                     continue
                 state = _check_state(sample, verifier)
                 if state is None:
+                    if time.monotonic() - last_good > 2.0:  # restarted: a new key
+                        dropped = verifier.dropped
+                        verifier = _verifier(s, node, ctx)
+                        verifier.dropped = dropped
+                        last_good = time.monotonic()
                     continue
+                last_good = time.monotonic()
                 now = time.monotonic()
                 if now - last_draw < 1.0 / rate:
                     continue

@@ -37,7 +37,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import (
 
 from pointd.core.engine import CommandError
 
-MAX_COMMAND_BYTES = 64 * 1024
+MAX_COMMAND_BYTES = 16 * 1024
 """A command's arguments are a handful of names and numbers; anything larger is refused unread."""
 MAX_COMMAND_DEPTH = 8
 MAX_STATE_BYTES = 4 * 1024 * 1024
