@@ -20,7 +20,7 @@ from click.testing import CliRunner
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pointd.cli.pointctl import EXIT_OK, EXIT_REFUSED, cli, render_state
+from pointd.cli.pointctl import EXIT_OK, EXIT_REFUSED, cli, format_result, render_state
 from pointd.core.types import LinkState, LinkStatus
 from pointd.runtime import security
 from pointd.runtime.bus import Bus
@@ -232,6 +232,18 @@ _state_keys = st.sampled_from(["t", "daemon", "users", "robots", "localization",
 @given(state=st.dictionaries(_state_keys, _json, max_size=5))
 def test_render_state_takes_any_json_object(state):
     assert render_state(state).startswith("pointd ")
+
+
+_status_keys = st.sampled_from(["node", "pid", "users", "robots", "recording", "uptime_s", "x"])
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    daemon=st.dictionaries(_status_keys, _json | st.fixed_dictionaries({"errors": _json})),
+    snapshot=st.dictionaries(_state_keys, _json, max_size=4),
+)
+def test_status_text_takes_any_reply(daemon, snapshot):
+    assert format_result("status", {"daemon": daemon, "snapshot": snapshot}).startswith("pointd ")
 
 
 # -- 4, 6: bounded intake ----------------------------------------------------------------

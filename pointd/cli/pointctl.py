@@ -346,8 +346,9 @@ def format_result(name: str, result: Any) -> str:
     ]
     rec = d.get("recording")
     if isinstance(rec, dict):
-        if rec.get("errors"):
-            lines.append(f"  recording: FAILED: {_short(rec['errors'][0], 200)}")
+        errors = rec.get("errors")
+        if isinstance(errors, list) and errors:
+            lines.append(f"  recording: FAILED: {_short(errors[0], 200)}")
         elif rec.get("active"):
             lines.append(f"  recording: {_short(rec.get('path'), 200)}")
         else:
