@@ -244,10 +244,13 @@ def test_sim_passes_its_options_to_the_runner(monkeypatch):
 
     calls = []
     fake = types.ModuleType("pointd.sim.runner")
-    fake.run_cli = lambda *a: calls.append(a) or 0
+    fake.run_cli = lambda *a, **kw: calls.append(a + (kw,)) or 0
     monkeypatch.setitem(sys.modules, "pointd.sim.runner", fake)
     r = CliRunner().invoke(cli, ["sim", "landing", "--json", "--seed", "7", "--record", "x.mcap"])
     assert r.exit_code == 0
     assert calls[0][:6] == ("landing", True, False, None, 7, "x.mcap")
     r = CliRunner().invoke(cli, ["sim"])
     assert calls[-1][:6] == ("study3d", False, False, None, 0, None)
+    assert calls[-1][-1] == {"placement": None}
+    r = CliRunner().invoke(cli, ["sim", "--placement", "1,2,0,90"])
+    assert calls[-1][-1]["placement"] == pytest.approx((1.0, 2.0, 0.0, 1.5707963))
