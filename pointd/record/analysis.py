@@ -546,10 +546,14 @@ def analyze_session(data: SessionData) -> SessionAnalysis:
                     if e["kind"] == "engaged" and e["data"].get("robot") == robot
                 ]
                 start = float(engaged[0]) if engaged else -math.inf
-                order = [(n, data.targets[n]) for n in data.order]
+                order = [(n, data.targets[n]) for n in data.order if n in data.targets]
                 clears = zone_clears(track.times, track.positions, order, start=start)
                 segmentation = "zone rule"
-            segments = target_segments(track, robot, data.targets, clears)
+            missing = sorted({n for n, _ in clears} - set(data.targets))
+            if missing:  # clears of targets whose positions were never recorded: no segments
+                segmentation = f"none (no position recorded for target {', '.join(missing)})"
+            else:
+                segments = target_segments(track, robot, data.targets, clears)
             landed = [
                 e["t"]
                 for e in data.events

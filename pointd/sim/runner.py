@@ -338,6 +338,27 @@ def _map_scenario(sc: Scenario, robot_names: tuple[str, ...]) -> Scenario:
     return scenarios.with_overrides(sc, robots=robots, follow=follow)
 
 
+def _scenario_message(sc: Scenario, seed: int, t: float, frames: dict[str, object]) -> dict:
+    """The /sim/scenario record of a `--config` run (what `pointd analyze` segments by):
+    the scenario's targets and order, with the configured robots' frames."""
+    from pointd.sim.session import scenario_record
+
+    msg = scenario_record(sc, seed, t)
+    for r in msg["robots"]:
+        frame = frames.get(r["name"])
+        r["frame"] = None if frame is None else list(frame)
+        r["known"] = frame is not None
+    return msg
+
+
+def _record_truth(rec: object, world: LiveWorld) -> None:
+    """Each simulated robot's true position, as the plain loop records it."""
+    for name, dev in world.devices.items():
+        model = getattr(dev, "robot", None)
+        if model is not None and hasattr(model, "true_position_h"):
+            rec.on_truth(world.t, name, model.true_position_h, getattr(model, "true_position", None))
+
+
 def run_with_config(
     scenario: str,
     config_path: str,
@@ -403,9 +424,15 @@ def run_with_config(
     stop = asyncio.Event()
     wall0 = time.perf_counter()
 
+    if rec is not None:
+        frames = {r.name: r.frame for r in ec.robots}
+        rec.log("/sim/scenario", world.t, _scenario_message(sc, seed, world.t, frames))
+
     def on_tick(t: float, _engine: Engine) -> None:
         events, tap.pending = tap.pending, []
         world.on_tick(events)
+        if rec is not None:
+            _record_truth(rec, world)
         if not participant.done:
             participant.update()
         if participant.done or world.elapsed() >= sc.time_limit_s:

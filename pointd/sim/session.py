@@ -12,6 +12,25 @@ from pointd.record.recorder import Recorder, TappedEngine
 from pointd.record.telemetry import Telemetry, _jsonable, _vec
 
 
+def scenario_record(sc: Any, seed: int, t: float) -> dict:
+    """The /sim/scenario message: targets, order, landing spot and robots, which
+    `pointd analyze` needs to segment a simulated session (plain or `--config`)."""
+    return {
+        "t": t,
+        "name": sc.name,
+        "description": sc.description,
+        "targets": {x.name: list(x.position) for x in sc.targets},
+        "order": list(sc.order),
+        "landing_spot": _vec(sc.landing_spot),
+        "follow": sc.follow,
+        "seed": seed,
+        "robots": [
+            {"name": r.name, "start_h": list(r.start_h), "frame": list(r.frame), "known": r.known}
+            for r in sc.robots
+        ],
+    }
+
+
 class SimSession:
     """Records and/or serves `pointd sim`'s plain loop: taps the World's engine, adds truth.
 
@@ -61,30 +80,7 @@ class SimSession:
         """Route the world's engine through the telemetry and write the scenario record."""
         self.world = world
         world.engine = TappedEngine(world.engine, self.telemetry, clock=lambda: world.t)
-        sc = self.scenario
-        self.telemetry.log(
-            "/sim/scenario",
-            world.t,
-            {
-                "t": world.t,
-                "name": sc.name,
-                "description": sc.description,
-                "targets": {t.name: list(t.position) for t in sc.targets},
-                "order": list(sc.order),
-                "landing_spot": _vec(sc.landing_spot),
-                "follow": sc.follow,
-                "seed": self.seed,
-                "robots": [
-                    {
-                        "name": r.name,
-                        "start_h": list(r.start_h),
-                        "frame": list(r.frame),
-                        "known": r.known,
-                    }
-                    for r in sc.robots
-                ],
-            },
-        )
+        self.telemetry.log("/sim/scenario", world.t, scenario_record(self.scenario, self.seed, world.t))
 
     def after_step(self) -> None:
         """Record the robots' true positions at the step just taken."""
