@@ -19,7 +19,9 @@ def test_config_sim_recording_carries_targets_and_truth(tmp_path: Path) -> None:
     from pointd.sim.runner import run_with_config
 
     out = tmp_path / "cfg.mcap"
-    run_with_config("study3d", str(SIM_TOML), 0, lambda _line: None, time_limit_s=2.0, record=str(out))
+    run_with_config(
+        "study3d", str(SIM_TOML), 0, lambda _line: None, time_limit_s=2.0, record=str(out)
+    )
     data = analysis.load_session(out)
     assert set(data.targets) >= {"T1", "T2", "T3"}
     assert data.order[:3] == ("T1", "T2", "T3")

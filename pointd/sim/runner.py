@@ -356,7 +356,9 @@ def _record_truth(rec: object, world: LiveWorld) -> None:
     for name, dev in world.devices.items():
         model = getattr(dev, "robot", None)
         if model is not None and hasattr(model, "true_position_h"):
-            rec.on_truth(world.t, name, model.true_position_h, getattr(model, "true_position", None))
+            rec.on_truth(
+                world.t, name, model.true_position_h, getattr(model, "true_position", None)
+            )
 
 
 def run_with_config(

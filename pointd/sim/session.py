@@ -80,7 +80,9 @@ class SimSession:
         """Route the world's engine through the telemetry and write the scenario record."""
         self.world = world
         world.engine = TappedEngine(world.engine, self.telemetry, clock=lambda: world.t)
-        self.telemetry.log("/sim/scenario", world.t, scenario_record(self.scenario, self.seed, world.t))
+        self.telemetry.log(
+            "/sim/scenario", world.t, scenario_record(self.scenario, self.seed, world.t)
+        )
 
     def after_step(self) -> None:
         """Record the robots' true positions at the step just taken."""
@@ -99,5 +101,3 @@ class SimSession:
         if self.live is not None:
             self.live.close()
         self.telemetry.close()
-
-
