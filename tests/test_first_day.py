@@ -5,8 +5,16 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
+from click.testing import CliRunner
 
+from pointd.cli.main import cli
+from pointd.core.actions import Takeoff
+from pointd.core.engine import CommandError, Engine, EngineConfig, RobotSpec, UserSpec
+from pointd.core.pointing import BodyModel
+from pointd.core.types import ButtonEvent, Sample
 from pointd.record import analysis
+from pointd.runtime.config import ConfigError, load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_TOML = ROOT / "config" / "sim.toml"
@@ -42,3 +50,65 @@ def test_clears_of_unrecorded_targets_are_no_crash() -> None:
     )
     res = analysis.analyze_session(data)
     assert res.segments == [] and "T1" in res.segmentation
+
+
+# -- 2. heights, speeds and positions against the geofence and the vehicle ---------------------
+
+
+def _write(tmp_path: Path, text: str, name: str = "c.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+ROBOT_CF = """
+[[robots]]
+name = "cf1"
+kind = "crazyflie"
+uri = "radio://0/80/2M"
+"""
+
+
+@pytest.mark.parametrize(
+    ("extra", "key", "words"),
+    [
+        ("[safety]\ngeofence_max = [5.0, 5.0, 2.5]\n" + ROBOT_CF + "takeoff_height = 10.0\n",
+         "robots[0].takeoff_height", "geofence"),
+        (ROBOT_CF + "takeoff_height = 2.2\nmax_height = 2.0\n",
+         "robots[0].takeoff_height", "ceiling"),
+        (ROBOT_CF + "frame = { x = 9.0, y = 0.0 }\n", "robots[0].frame", "outside the geofence"),
+        (ROBOT_CF + "frame = { x = 0.5, y = 0.0 }\n", "robots[0].frame", "keep_out"),
+        (ROBOT_CF + "frame = { x = 2.0, y = 0.0, z = 2.0 }\n", "robots[0].takeoff_height", "3 m"),
+        (ROBOT_CF + "max_speed = 4.0\n", "robots[0].max_speed", "safety.max_speed"),
+        ("[interaction]\nground_follow_height = 3.0\n", "interaction.ground_follow_height",
+         "geofence"),
+    ],
+)  # fmt: skip
+def test_check_config_refuses_what_the_fence_or_vehicle_forbids(
+    tmp_path: Path, extra: str, key: str, words: str
+) -> None:
+    path = _write(tmp_path, extra)
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert str(err.value).startswith(key + ":") and words in str(err.value)
+    res = CliRunner().invoke(cli, ["check-config", "--no-devices", str(path)])
+    assert res.exit_code == 2 and key in res.output and "Traceback" not in res.output
+
+
+def test_takeoff_above_the_ceiling_is_refused_at_run_time() -> None:
+    """A robot whose frame, learnt at run time, puts its hover point above the fence."""
+    body = BodyModel()
+    cfg = EngineConfig(
+        (UserSpec("u", body),),
+        (RobotSpec("r", takeoff_height=1.0, frame=(2.0, 0.0, 2.0, 0.0)),),
+    )
+    engine = Engine(cfg)
+    with pytest.raises(CommandError, match="geofence"):
+        engine.command("takeoff", {"robot": "r"}, 0.0)
+    assert not [a for a in engine.tick(0.02) if isinstance(a, Takeoff)]
+    # the wearable's button does not fly it either
+    engine.on_sample("u", Sample(0.03, (1.0, 0.0, 0.0, 0.0)))
+    engine.on_button("u", ButtonEvent(0.03, True, 0))
+    assert not [a for a in engine.tick(0.04) if isinstance(a, Takeoff)]
+    kinds = [e.kind for e in engine.drain_events()]
+    assert "takeoff_refused" in kinds and "refused" in kinds

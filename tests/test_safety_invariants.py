@@ -180,6 +180,7 @@ def _random_config(rng: random.Random) -> tuple[EngineConfig, BodyModel, tuple]:
     frame = (rng.uniform(-2, 2), rng.uniform(-2, 2), 0.0, rng.uniform(-math.pi, math.pi))
     eye_z = model_body.shoulder_height + model_body.shoulder_to_eye
     height = rng.choice((rng.uniform(0.5, 2.2), eye_z + rng.uniform(-0.15, 0.15)))
+    height = min(height, hi[2] - 0.1)  # the engine refuses a take-off above the fence ceiling
     robot = RobotSpec(ROBOT, takeoff_height=height, frame=frame)
     cfg = EngineConfig((UserSpec(USER, model_body),), (robot,), safety, interaction)
     return cfg, true_body, frame

@@ -11,6 +11,7 @@ LED and haptic mapping in `pointd.core.feedback`.
 
 Event kinds (data is JSON-able): user_state, robot_state, imu_stale, imu_fresh,
 imu_jump, reconnected, robot_lost, link_restored, returned, takeoff_failed,
+takeoff_refused,
 airborne, selecting, localizing, identified, engaged, jumped, workspace,
 refused, clutch, landing_countdown, landing_tick, landing_cancelled, landing,
 land_above, landed, released, hold, cancelled, emergency_stop, calibrated,
@@ -257,6 +258,9 @@ class Engine:
             raise CommandError(f"robot {r.name} is {r.mode}, not landed")
         if not r.link_ok():
             raise CommandError(f"robot {r.name} link is down")
+        why = self.core.takeoff_refusal(r)
+        if why is not None:
+            raise CommandError(f"robot {r.name}: {why}")
         self.core.takeoff(fx, r, t)
         return {"robot": r.name, "height": r.spec.takeoff_height}
 

@@ -400,6 +400,76 @@ def _parse_robot(data: object, path: str) -> tuple[RobotSpec, DeviceConfig]:
     return spec, DeviceConfig(name=name, kind=kind, table=_freeze(dict(t)))
 
 
+#: Each kind's own ceiling key in its [[robots]] table and that driver's default for it
+#: (drivers/crazyflie.py `max_height`, drivers/bebop.py `max_altitude`, sent to the drone).
+VEHICLE_CEILINGS = {"crazyflie": ("max_height", 2.5), "bebop": ("max_altitude", 3.0)}
+#: Speed keys a driver table may carry (m/s); none may exceed safety.max_speed.
+SPEED_KEYS = ("max_speed", "takeoff_speed", "max_climb", "max_vertical_speed")
+
+
+def _check_limits(
+    safety: SafetyConfig,
+    ic: InteractionConfig,
+    robots: list[RobotSpec],
+    devices: list[DeviceConfig],
+) -> None:
+    """Every height, speed and position of the file against the geofence and the vehicle.
+
+    A take-off point is the robot's frame origin in {H} (its `frame`; without one the robot
+    is assumed to start on the user's floor), so its hover height there is frame.z +
+    takeoff_height; it must lie inside the geofence, outside the keep-out zone and under the
+    vehicle's own ceiling. The engine checks the same again before each take-off.
+    """
+    lo, hi = safety.geofence_min, safety.geofence_max
+    fence = f"safety.geofence_min/max z {lo[2]:g}..{hi[2]:g} m"
+    if ic.ground_follow_height is not None and not lo[2] <= ic.ground_follow_height <= hi[2]:
+        raise _fail(
+            "interaction.ground_follow_height",
+            f"{ic.ground_follow_height:g} m is outside the geofence ({fence})",
+        )
+    for i, (spec, dev) in enumerate(zip(robots, devices, strict=True)):
+        path = f"robots[{i}]"
+        x, y, z0 = (spec.frame[0], spec.frame[1], spec.frame[2]) if spec.frame else (0.0, 0.0, 0.0)
+        z = z0 + spec.takeoff_height
+        where = f" (frame.z {z0:g} + takeoff_height)" if spec.frame else ""
+        if not lo[2] <= z <= hi[2]:
+            raise _fail(
+                f"{path}.takeoff_height",
+                f"{spec.takeoff_height:g} m hovers at {z:g} m{where}, outside the geofence "
+                f"({fence}); lower takeoff_height or change the fence",
+            )
+        if spec.frame is not None:
+            if not (lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1]):
+                raise _fail(
+                    f"{path}.frame",
+                    f"the robot takes off at ({x:g}, {y:g}), outside the geofence "
+                    f"x {lo[0]:g}..{hi[0]:g}, y {lo[1]:g}..{hi[1]:g} m",
+                )
+            if math.hypot(x, y) < safety.keep_out_radius:
+                raise _fail(
+                    f"{path}.frame",
+                    f"the robot takes off {math.hypot(x, y):.2f} m from the user, inside "
+                    f"safety.keep_out_radius ({safety.keep_out_radius:g} m)",
+                )
+        if spec.kind in VEHICLE_CEILINGS:
+            key, default = VEHICLE_CEILINGS[spec.kind]
+            ceiling = _number(dev.table.get(key, default), f"{path}.{key}", positive=True)
+            if spec.takeoff_height > ceiling:
+                raise _fail(
+                    f"{path}.takeoff_height",
+                    f"{spec.takeoff_height:g} m is above the vehicle's own ceiling "
+                    f"{key} = {ceiling:g} m",
+                )
+        for key in SPEED_KEYS:
+            if key in dev.table:
+                v = _number(dev.table[key], f"{path}.{key}", positive=True)
+                if v > safety.max_speed:
+                    raise _fail(
+                        f"{path}.{key}",
+                        f"{v:g} m/s exceeds safety.max_speed ({safety.max_speed:g} m/s)",
+                    )
+
+
 def _unique(names: list[str], section: str) -> None:
     seen: set[str] = set()
     for i, name in enumerate(names):
@@ -469,6 +539,7 @@ def parse_config(data: dict, *, source: str | None = None) -> Config:
     _unique([u.name for u in users], "users")
     _unique([r.name for r in robots], "robots")
     _disjoint(users, robots)
+    _check_limits(safety, interaction, robots, robot_devs)
     engine = EngineConfig(
         users=tuple(users),
         robots=tuple(robots),

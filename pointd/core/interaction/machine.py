@@ -249,8 +249,9 @@ class Interaction(RobotFlows, LocalizationFlow, FollowingFlow):
         if u.phase in (UserPhase.IDLE, UserPhase.READY) and button == ic.trigger_button:
             landed = [r for r in self.available(u.name) if r.mode == RobotMode.LANDED]
             if not self._any_airborne(u.name) and landed:
-                for r in landed:
-                    self.takeoff(fx, r, t)
+                if not [r for r in landed if self.takeoff(fx, r, t)]:
+                    self.buzz(fx, u, "refused", t, reason="no robot may take off")
+                    return
                 self.set_phase(fx, u, UserPhase.READY, t)
                 return
             self.start_interaction(fx, u, t)

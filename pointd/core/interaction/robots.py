@@ -43,12 +43,35 @@ class RobotFlows:
         r.filter.reset()
         self.set_mode(fx, r, mode, t)
 
-    def takeoff(self, fx: Effects, r: RobotTrack, t: float) -> None:
-        """Ask a landed robot to take off."""
+    def takeoff_refusal(self, r: RobotTrack) -> str | None:
+        """Why `r` may not take off now, or None: its hover height must lie in the geofence.
+
+        The hover height in {H} is the frame's z plus `takeoff_height` (a robot without a
+        known frame is taken to start on the user's floor). A robot outside the fence
+        horizontally may take off: the safety filter brings its first setpoint inside.
+        """
+        s = self.config.safety
+        lo, hi = s.geofence_min, s.geofence_max
+        frame = next(iter(r.frames.values()), None)
+        z = (frame[2] if frame is not None else 0.0) + r.spec.takeoff_height
+        if not lo[2] <= z <= hi[2]:
+            return (
+                f"take-off height {r.spec.takeoff_height:g} m would hover at {z:g} m, outside "
+                f"the geofence ({lo[2]:g}..{hi[2]:g} m)"
+            )
+        return None
+
+    def takeoff(self, fx: Effects, r: RobotTrack, t: float) -> bool:
+        """Ask a landed robot to take off; False (a `takeoff_refused` event) if it may not."""
+        why = self.takeoff_refusal(r)
+        if why is not None:
+            fx.event(t, "takeoff_refused", robot=r.name, reason=why)
+            return False
         p = r.position_r()
         r.home_r = None if p is None else p.copy()
         fx.act(Takeoff(r.name, r.spec.takeoff_height))
         self.set_mode(fx, r, RobotMode.TAKING_OFF, t)
+        return True
 
     def land_robot(self, fx: Effects, r: RobotTrack, t: float) -> None:
         """Land a robot where it is now, detaching its user."""
