@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import numpy as np
@@ -112,3 +113,71 @@ def test_takeoff_above_the_ceiling_is_refused_at_run_time() -> None:
     assert not [a for a in engine.tick(0.04) if isinstance(a, Takeoff)]
     kinds = [e.kind for e in engine.drain_events()]
     assert "takeoff_refused" in kinds and "refused" in kinds
+
+
+# -- 3. Bluetooth failures: one line that says what is missing and what to do ------------------
+
+
+def test_scan_without_bluetooth_is_one_line(monkeypatch: pytest.MonkeyPatch) -> None:
+    import drivers.ble.base as base
+
+    async def no_dbus(**_kw: object) -> list:
+        raise FileNotFoundError(2, "No such file or directory")
+
+    monkeypatch.setattr(base, "scan", no_dbus)
+    res = CliRunner().invoke(cli, ["scan", "--timeout", "0.1"])
+    assert res.exit_code == 1 and "Traceback" not in res.output
+    lines = res.output.strip().splitlines()
+    assert len(lines) == 1 and "systemctl start bluetooth" in lines[0]
+
+
+def test_scan_bad_transport_is_a_usage_error() -> None:
+    res = CliRunner().invoke(cli, ["scan", "--timeout", "0.1", "--transport", "blue"])
+    assert res.exit_code == 2 and "bumble:usb:0" in res.output and "Traceback" not in res.output
+
+
+def test_scan_unreachable_bumble_transport_is_one_line() -> None:
+    res = CliRunner().invoke(
+        cli, ["scan", "--timeout", "0.5", "--transport", "bumble:tcp-client:127.0.0.1:1"]
+    )
+    assert res.exit_code == 1 and "Traceback" not in res.output
+    assert len(res.output.strip().splitlines()) == 1 and "reachable" in res.output
+
+
+def test_usb_error_names_the_dongle_and_the_fix() -> None:
+    from drivers.ble.hints import ble_problem
+
+    class USBErrorAccess(Exception):
+        pass
+
+    line = ble_problem(USBErrorAccess("LIBUSB_ERROR_ACCESS [-3]"), "bumble:usb:0")
+    assert "bumble:usb:0" in line and "udev" in line
+
+
+async def test_wearable_retry_says_what_is_missing() -> None:
+    """The daemon's wearable keeps retrying, but each failure names the fix."""
+    import asyncio
+
+    from drivers.ble.metawear import create_imu
+    from tests.peers import wait_until
+
+    imu = create_imu(
+        {"name": "alice", "kind": "metawear", "address": "C0:FF:EE:00:00:01",
+         "transport": "bumble:tcp-client:127.0.0.1:1"}
+    )  # fmt: skip
+    details: list[str] = []
+
+    class Sink:
+        def on_sample(self, *_a: object) -> None: ...
+        def on_button(self, *_a: object) -> None: ...
+        def on_battery(self, *_a: object) -> None: ...
+        def on_link(self, status: object) -> None:
+            details.append(str(getattr(status, "detail", "")))
+
+    task = asyncio.create_task(imu.run(Sink()))
+    try:
+        await wait_until(lambda: any("reachable" in d for d in details), 20.0, "a hint")
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task

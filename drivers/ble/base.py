@@ -29,6 +29,7 @@ from bleak.backends.device import BLEDevice
 from bleak.exc import BleakError
 from bleak_retry_connector import calculate_backoff_time, establish_connection
 
+from drivers.ble.hints import ble_problem
 from pointd.core.types import Battery, ButtonEvent, LinkState, LinkStatus, Sample
 from pointd.runtime.devices import DeviceError, DeviceTimeout, ImuSink, honour_cancellation
 
@@ -464,8 +465,8 @@ class BleImuSource:
                     reason = "link lost"
                 except Exception as exc:  # a failure is a link state, never a crash
                     expected = isinstance(exc, (BleakError, DeviceError, OSError, TimeoutError))
-                    logger.warning("%s: %s", self.name, exc, exc_info=not expected)
-                    reason = str(exc) or type(exc).__name__
+                    reason = ble_problem(exc, self.target.transport)
+                    logger.warning("%s: %s", self.name, reason, exc_info=not expected)
                     await self._drop_client()
                     self._connected = False
                     self._client = None

@@ -20,6 +20,7 @@ from pointd.runtime.config import Config, ConfigError, build_devices, load_confi
 
 log = logging.getLogger(__name__)
 
+EXIT_FAILED = 1
 EXIT_CONFIG = 2
 
 
@@ -152,7 +153,17 @@ def sim(
 @click.option("--json", "json_out", is_flag=True, help="Print the results as JSON.")
 def scan(timeout: float, transport: str | None, json_out: bool) -> None:
     """Scan for MetaWear and Myo wearables over BLE (use the address in [users.imu])."""
+    from drivers.ble.base import parse_transport
     from drivers.ble.base import scan as ble_scan
+    from drivers.ble.hints import ble_problem
+
+    try:
+        parse_transport(transport or "bluez")
+    except ValueError:
+        raise click.BadParameter(
+            f"{transport!r}: use bluez or bumble:<spec> (e.g. bumble:usb:0, bumble:tcp-client:HOST:PORT)",
+            param_hint="--transport",
+        ) from None
 
     def field(r: Any, name: str) -> Any:
         return r.get(name) if isinstance(r, dict) else getattr(r, name, None)
@@ -161,7 +172,14 @@ def scan(timeout: float, transport: str | None, json_out: bool) -> None:
         if sys.stderr.isatty():
             click.echo(f"\rscanning {fraction:4.0%}  {seen} seen", err=True, nl=False)
 
-    results = asyncio.run(ble_scan(timeout=timeout, backend=transport, on_progress=progress))
+    try:
+        results = asyncio.run(ble_scan(timeout=timeout, backend=transport, on_progress=progress))
+    except Exception as exc:  # no Bluetooth, no dongle, no permission: one line, not a trace
+        log.debug("scan failed", exc_info=True)
+        if sys.stderr.isatty():
+            click.echo("", err=True)
+        click.echo(f"pointd scan: {ble_problem(exc, transport)}", err=True)
+        sys.exit(EXIT_FAILED)
     if sys.stderr.isatty():
         click.echo("", err=True)
     rows = [{k: field(r, k) for k in ("address", "rssi", "kind", "name")} for r in results]
