@@ -181,3 +181,34 @@ async def test_wearable_retry_says_what_is_missing() -> None:
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await task
+
+
+# -- 10. config errors keep the key path, generic typos are ours, "did you mean" ----------------
+
+
+SIM_ROBOT = '[[robots]]\nname = "sim1"\nkind = "sim"\n'
+CF_ROBOT = '[[robots]]\nname = "cf"\nkind = "crazyflie"\nuri = "radio://0/80/2M"\n'
+
+
+@pytest.mark.parametrize(
+    ("text", "start", "words"),
+    [
+        (SIM_ROBOT + 'odometry_sigma = "fast"\n', "robots[0].odometry_sigma:", "'fast'"),
+        (SIM_ROBOT + "takeof_height = 1.0\n", "robots[0].takeof_height:", "did you mean takeoff_height?"),
+        (CF_ROBOT + "takeof_height = 1.0\n", "robots[0].takeof_height:", "did you mean takeoff_height?"),
+        (CF_ROBOT + "max_sped = 1.0\n", "robots[0].max_sped:", "did you mean max_speed?"),
+        ("tick_hx = 5\n", "tick_hx:", "did you mean tick_hz?"),
+        ("[safety]\ngeofence_mx = [1.0, 1.0, 2.0]\n", "safety.geofence_mx:", "did you mean geofence_max?"),
+    ],
+)  # fmt: skip
+def test_config_errors_name_the_key_and_suggest(
+    tmp_path: Path, text: str, start: str, words: str
+) -> None:
+    from pointd.runtime.config import build_devices
+
+    path = _write(tmp_path, text)
+    with pytest.raises(ConfigError) as err:
+        build_devices(load_config(path))
+    msg = str(err.value)
+    assert msg.startswith(start) and words in msg, msg
+    assert "driver refused the table" not in msg

@@ -15,7 +15,10 @@ config/pointd.toml for every key with its meaning.
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import functools
 import importlib
+import importlib.util
 import logging
 import math
 import os
@@ -39,7 +42,11 @@ DEFAULT_PORT = 7448
 DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 """Where a daemon listens and pointctl connects unless told otherwise."""
 
-IMU_KINDS = {"metawear": "drivers.ble.metawear", "myo": "drivers.ble.myo", "sim": "pointd.sim.devices"}
+IMU_KINDS = {
+    "metawear": "drivers.ble.metawear",
+    "myo": "drivers.ble.myo",
+    "sim": "pointd.sim.devices",
+}
 ROBOT_KINDS = {
     "crazyflie": "drivers.crazyflie",
     "mavlink": "drivers.mavlink",
@@ -148,7 +155,16 @@ def _table(value: object, path: str) -> dict[str, Any]:
 def _check_keys(table: Mapping[str, Any], allowed: set[str], path: str) -> None:
     for key in table:
         if key not in allowed:
-            raise _fail(_join(path, key), f"unknown key (known: {', '.join(sorted(allowed))})")
+            raise _fail(
+                _join(path, key),
+                f"unknown key{_did_you_mean(key, allowed)} (known: {', '.join(sorted(allowed))})",
+            )
+
+
+def _did_you_mean(word: str, candidates: object) -> str:
+    """ "; did you mean X?" for the closest candidate, or "" if none is close."""
+    close = difflib.get_close_matches(word, sorted(candidates), n=1, cutoff=0.75)  # type: ignore[arg-type]
+    return f"; did you mean {close[0]}?" if close else ""
 
 
 def _join(path: str, key: str) -> str:
@@ -394,6 +410,12 @@ def _parse_robot(data: object, path: str) -> tuple[RobotSpec, DeviceConfig]:
         _string(t["uri"], f"{path}.uri")
     elif kind != "sim":
         raise _fail(f"{path}.uri", "missing")
+    driver_words = _driver_words(ROBOT_KINDS[kind])
+    for key in t:  # a typo of a generic key is ours to name, not the driver's
+        if key not in ROBOT_KEYS and key not in driver_words:
+            hint = _did_you_mean(key, ROBOT_KEYS)
+            if hint:
+                raise _fail(f"{path}.{key}", f"unknown key{hint}")
     height = _number(t.get("takeoff_height", 1.0), f"{path}.takeoff_height", positive=True)
     frame = _parse_frame(t["frame"], f"{path}.frame") if "frame" in t else None
     spec = RobotSpec(name=name, kind=kind, takeoff_height=height, frame=frame)
@@ -665,11 +687,55 @@ def _factory(modules: Mapping[str, str], kind: str, attr: str, path: str) -> Any
     return factory
 
 
+_WORD_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+
+
+@functools.cache
+def _driver_words(module: str) -> frozenset[str]:
+    """Every identifier in a driver module's source (read, not imported: no optional stack
+    is loaded), so a key the driver knows is never taken for a typo of a generic one."""
+    try:
+        spec = importlib.util.find_spec(module)
+    except (ImportError, ValueError):
+        return frozenset()
+    if spec is None or spec.origin is None or not spec.origin.endswith(".py"):
+        return frozenset()
+    try:
+        source = Path(spec.origin).read_text()
+    except OSError:
+        return frozenset()
+    return frozenset(_WORD_RE.findall(source))
+
+
+def _named_key(message: str, table: Mapping[str, Any]) -> str | None:
+    """The table key a driver's error message is about: named in it, else whose string
+    value it quotes ("could not convert string to float: 'fast'")."""
+    head = re.split(r"\[|\(known|\bknown:", message)[0]  # not the driver's list of known keys
+    named = [
+        (m.start(), k)
+        for k in table
+        if k not in ("name", "kind")
+        and (m := re.search(rf"(?<![\w.]){re.escape(k)}(?![\w])", head))
+    ]
+    if named:
+        return min(named)[1]
+    quoted = [k for k, v in table.items() if isinstance(v, str) and repr(v) in message]
+    return quoted[0] if len(quoted) == 1 else None
+
+
 def _construct(factory: Any, dev: DeviceConfig, path: str) -> Any:
     try:
         return factory(dev.driver_table())
     except (ValueError, TypeError, KeyError) as exc:
-        raise _fail(path, f"{dev.kind} driver refused the table: {exc}") from None
+        message = str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc)
+        key = _named_key(message, dev.table)
+        if key is None:
+            raise _fail(path, f"{dev.kind} driver refused the table: {message}") from None
+        reason = re.sub(rf"^{re.escape(key)}:\s*", "", message)
+        if "unknown" in reason:
+            words = _driver_words(getattr(factory, "__module__", "") or "") | ROBOT_KEYS
+            reason += _did_you_mean(key, words - {key})
+        raise _fail(f"{path}.{key}", f"{reason} ({dev.kind} driver)") from None
 
 
 def _build(
