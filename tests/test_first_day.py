@@ -212,3 +212,40 @@ def test_config_errors_name_the_key_and_suggest(
     msg = str(err.value)
     assert msg.startswith(start) and words in msg, msg
     assert "driver refused the table" not in msg
+
+
+# -- 8 and 16. replay: exact or refused, non-MCAP input, --check counts and verdict ------------
+
+
+@pytest.fixture(scope="module")
+def short_recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from pointd.sim import scenarios
+    from pointd.sim.runner import run_scenario
+
+    path = tmp_path_factory.mktemp("rec") / "s.mcap"
+    sc = scenarios.with_overrides(scenarios.study3d(), time_limit_s=6.0)
+    run_scenario("study3d", scenario=sc, record=str(path))
+    return path
+
+
+def test_replay_at_another_speed_is_refused(short_recording: Path) -> None:
+    res = CliRunner().invoke(cli, ["replay", str(short_recording), "--speed", "5"])
+    assert res.exit_code == 2 and "--speed 1" in res.output and "Traceback" not in res.output
+
+
+def test_replay_of_a_non_mcap_file_fails(tmp_path: Path) -> None:
+    junk = _write(tmp_path, "not a recording\n", "junk.mcap")
+    for extra in ([], ["--check"]):
+        res = CliRunner().invoke(cli, ["replay", str(junk), *extra])
+        assert res.exit_code == 2 and "not an MCAP" in res.output, res.output
+
+
+def test_replay_check_prints_integer_counts_and_a_verdict(short_recording: Path) -> None:
+    import json
+
+    res = CliRunner().invoke(cli, ["replay", str(short_recording), "--check"])
+    assert res.exit_code == 0, res.output
+    body = res.output[res.output.index("{") : res.output.rindex("}") + 1]
+    counts = json.loads(body)
+    assert isinstance(counts["compared"], int) and isinstance(counts["mismatched"], int)
+    assert "replay check passed" in res.output

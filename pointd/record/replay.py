@@ -419,21 +419,38 @@ def run_cli(
         if sys.stderr.isatty():
             print(f"\rreading {fraction:4.0%}", end="", file=sys.stderr, flush=True)
 
-    if speed <= 0:
-        print("pointd replay: --speed must be positive", file=sys.stderr)
+    if speed != 1.0 and not check:
+        # The Supervisor's engine runs on the wall clock (hold times, countdowns, timeouts):
+        # inputs played faster or slower would make a different session, not this one.
+        print(
+            f"pointd replay: --speed {speed:g} would not replay the same session (the engine's "
+            "hold times and countdowns run on the wall clock); use --speed 1, or --check for "
+            "an exact replay as fast as possible",
+            file=sys.stderr,
+        )
         return 2
     try:
         config = load_config(config_path) if config_path else None
         recording = read_recording(path, progress=progress)
         if sys.stderr.isatty():
             print("", file=sys.stderr)
+        if not recording.messages:
+            raise ValueError(f"{path}: no messages (not an MCAP recording?)")
         if check:
             engine = Engine(config.engine) if config is not None else None
             worst = compare(recording, replay_engine(recording, engine))
+            for key in ("mismatched", "compared"):
+                worst[key] = int(worst[key])
             print(json.dumps(worst, indent=2))
             same = (
                 worst["mismatched"] == 0
                 and max(worst["origin"], worst["direction"], worst["target"]) < 1e-9
+            )
+            print(
+                f"replay check {'passed' if same else 'FAILED'}: {worst['compared']} ticks compared, "
+                f"{worst['mismatched']} mismatched, largest difference "
+                f"{max(worst['origin'], worst['direction'], worst['target']):.3g}",
+                file=sys.stderr,
             )
             return 0 if same else 1
         cfg = replay_config(recording, None if config is None else config.engine)
