@@ -80,7 +80,7 @@ uri = "radio://0/80/2M"
         (ROBOT_CF + "frame = { x = 9.0, y = 0.0 }\n", "robots[0].frame", "outside the geofence"),
         (ROBOT_CF + "frame = { x = 0.5, y = 0.0 }\n", "robots[0].frame", "keep_out"),
         (ROBOT_CF + "frame = { x = 2.0, y = 0.0, z = 2.0 }\n", "robots[0].takeoff_height", "3 m"),
-        (ROBOT_CF + "max_speed = 4.0\n", "robots[0].max_speed", "safety.max_speed"),
+        (ROBOT_CF + "max_speed = -4.0\n", "robots[0].max_speed", "> 0"),
         ("[interaction]\nground_follow_height = 3.0\n", "interaction.ground_follow_height",
          "geofence"),
     ],
@@ -249,3 +249,42 @@ def test_replay_check_prints_integer_counts_and_a_verdict(short_recording: Path)
     counts = json.loads(body)
     assert isinstance(counts["compared"], int) and isinstance(counts["mismatched"], int)
     assert "replay check passed" in res.output
+
+
+# -- 13. battery: warn, refuse take-off, land at critical, per robot ---------------------------
+
+
+def test_battery_low_warns_refuses_takeoff_and_critical_lands() -> None:
+    from pointd.core.actions import Land
+    from pointd.core.types import Battery
+    from tests.test_interaction import FRAME, World, airborne_world
+
+    w = World({"cf1": FRAME})
+    w.engine.on_robot_battery("cf1", Battery(0.2))
+    with pytest.raises(CommandError, match="battery at 20%"):
+        w.engine.command("takeoff", {"robot": "cf1"}, w.t)
+    w.step(None)
+    assert [e.kind for e in w.events].count("battery_low") == 1
+    w.run(0.5, None)
+    assert [e.kind for e in w.events].count("battery_low") == 1  # once, not every tick
+    w = airborne_world()
+    assert w.state()["robots"]["cf1"]["state"] == "autonomous"
+    w.engine.on_robot_battery("cf1", Battery(0.05))
+    w.run(0.2, lambda w: w.robot_h("cf1"))
+    assert w.of(Land) and "battery_critical" in [e.kind for e in w.events]
+    # a wearable running low is announced too
+    w.engine.on_imu_battery("alice", Battery(0.03))
+    w.run(0.1, lambda w: w.robot_h("cf1"))
+    assert any(e.kind == "battery_low" and e.data.get("user") == "alice" for e in w.events)
+
+
+def test_battery_limits_are_configured_per_robot(tmp_path: Path) -> None:
+    from pointd.runtime.config import build_devices
+
+    text = SIM_ROBOT + "battery = { warn = 0.5, min_takeoff = 0.4, land = 0.2 }\n"
+    config = load_config(_write(tmp_path, text))
+    assert config.engine.robots[0].battery.min_takeoff == 0.4
+    build_devices(config)  # the driver is not handed the runtime's battery table
+    bad = SIM_ROBOT + "battery = { warn = 0.2, min_takeoff = 0.4 }\n"
+    with pytest.raises(ConfigError, match=r"^robots\[0\]\.battery\.min_takeoff"):
+        load_config(_write(tmp_path, bad, "bad.toml"))

@@ -11,7 +11,7 @@ LED and haptic mapping in `pointd.core.feedback`.
 
 Event kinds (data is JSON-able): user_state, robot_state, imu_stale, imu_fresh,
 imu_jump, reconnected, robot_lost, link_restored, returned, takeoff_failed,
-takeoff_refused,
+takeoff_refused, battery_low, battery_critical,
 airborne, selecting, localizing, identified, engaged, jumped, workspace,
 refused, clutch, landing_countdown, landing_tick, landing_cancelled, landing,
 land_above, landed, released, hold, cancelled, emergency_stop, calibrated,
@@ -40,6 +40,7 @@ from pointd.core.interaction import (
 )
 from pointd.core.settings import (  # noqa: F401  (re-exported: the engine's config types)
     LINK_LOSS_POLICIES,
+    BatteryLimits,
     EngineConfig,
     InteractionConfig,
     RobotSpec,

@@ -27,6 +27,29 @@ class UserSpec:
 
 
 @dataclass(frozen=True)
+class BatteryLimits:
+    """Battery fractions (0..1) at which a robot warns, may no longer take off, and lands.
+
+    Ours, not the thesis's: a LiPo's charge fraction falls fast under load, so the take-off
+    floor leaves a flight's worth above the landing level. `warn` also applies to wearables.
+    """
+
+    warn: float = 0.3
+    min_takeoff: float = 0.25
+    land: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("warn", "min_takeoff", "land"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name}: must be a fraction in 0..1, got {getattr(self, name)!r}")
+        if not self.land <= self.min_takeoff <= self.warn:
+            raise ValueError(
+                f"min_takeoff: must lie between land ({self.land}) and warn ({self.warn}), "
+                f"got {self.min_takeoff!r}"
+            )
+
+
+@dataclass(frozen=True)
 class RobotSpec:
     """A robot; `frame` is a known T_hr (x, y, z, yaw_rad) or None (localize first)."""
 
@@ -34,6 +57,7 @@ class RobotSpec:
     kind: str = "sim"
     takeoff_height: float = 1.0
     frame: tuple[float, float, float, float] | None = None
+    battery: BatteryLimits = field(default_factory=BatteryLimits)
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,14 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-from pointd.core.engine import EngineConfig, InteractionConfig, RobotSpec, SafetyConfig, UserSpec
+from pointd.core.engine import (
+    BatteryLimits,
+    EngineConfig,
+    InteractionConfig,
+    RobotSpec,
+    SafetyConfig,
+    UserSpec,
+)
 from pointd.core.pointing import BodyModel, mount_rotation
 from pointd.runtime.devices import ImuSource, Robot
 from pointd.runtime.security import SecurityConfig, parse_security
@@ -387,7 +394,9 @@ def _parse_user(data: object, path: str) -> tuple[UserSpec, DeviceConfig]:
     return UserSpec(name=name, body=body, mount=mount, model=model), imu
 
 
-ROBOT_KEYS = {"name", "kind", "uri", "takeoff_height", "frame"}
+ROBOT_KEYS = {"name", "kind", "uri", "takeoff_height", "frame", "battery"}
+#: Keys only the runtime reads: not handed to the driver (which refuses keys it does not know).
+RUNTIME_ONLY_KEYS = {"battery"}
 
 
 def _parse_frame(data: object, path: str) -> tuple[float, float, float, float]:
@@ -418,14 +427,18 @@ def _parse_robot(data: object, path: str) -> tuple[RobotSpec, DeviceConfig]:
                 raise _fail(f"{path}.{key}", f"unknown key{hint}")
     height = _number(t.get("takeoff_height", 1.0), f"{path}.takeoff_height", positive=True)
     frame = _parse_frame(t["frame"], f"{path}.frame") if "frame" in t else None
-    spec = RobotSpec(name=name, kind=kind, takeoff_height=height, frame=frame)
-    return spec, DeviceConfig(name=name, kind=kind, table=_freeze(dict(t)))
+    battery = _dataclass_from_table(
+        BatteryLimits, _table(t.get("battery", {}), f"{path}.battery"), f"{path}.battery"
+    )
+    spec = RobotSpec(name=name, kind=kind, takeoff_height=height, frame=frame, battery=battery)
+    table = {k: v for k, v in t.items() if k not in RUNTIME_ONLY_KEYS}
+    return spec, DeviceConfig(name=name, kind=kind, table=_freeze(table))
 
 
 #: Each kind's own ceiling key in its [[robots]] table and that driver's default for it
 #: (drivers/crazyflie.py `max_height`, drivers/bebop.py `max_altitude`, sent to the drone).
 VEHICLE_CEILINGS = {"crazyflie": ("max_height", 2.5), "bebop": ("max_altitude", 3.0)}
-#: Speed keys a driver table may carry (m/s); none may exceed safety.max_speed.
+#: Speed keys a driver table may carry (m/s): positive numbers, checked with their key path.
 SPEED_KEYS = ("max_speed", "takeoff_speed", "max_climb", "max_vertical_speed")
 
 
@@ -440,7 +453,8 @@ def _check_limits(
     A take-off point is the robot's frame origin in {H} (its `frame`; without one the robot
     is assumed to start on the user's floor), so its hover height there is frame.z +
     takeoff_height; it must lie inside the geofence, outside the keep-out zone and under the
-    vehicle's own ceiling. The engine checks the same again before each take-off.
+    vehicle's own ceiling; its speed limits must be positive numbers. The engine checks the
+    hover height again before each take-off.
     """
     lo, hi = safety.geofence_min, safety.geofence_max
     fence = f"safety.geofence_min/max z {lo[2]:g}..{hi[2]:g} m"
@@ -482,14 +496,9 @@ def _check_limits(
                     f"{spec.takeoff_height:g} m is above the vehicle's own ceiling "
                     f"{key} = {ceiling:g} m",
                 )
-        for key in SPEED_KEYS:
+        for key in SPEED_KEYS:  # the vehicle may be faster than safety.max_speed lets it fly
             if key in dev.table:
-                v = _number(dev.table[key], f"{path}.{key}", positive=True)
-                if v > safety.max_speed:
-                    raise _fail(
-                        f"{path}.{key}",
-                        f"{v:g} m/s exceeds safety.max_speed ({safety.max_speed:g} m/s)",
-                    )
+                _number(dev.table[key], f"{path}.{key}", positive=True)
 
 
 def _unique(names: list[str], section: str) -> None:

@@ -31,11 +31,14 @@ from pointd.core.interaction.tracks import (
 )
 from pointd.core.pointing import PointingModel
 from pointd.core.safety import SafetyLimits
-from pointd.core.settings import EngineConfig, InteractionConfig
+from pointd.core.settings import BatteryLimits, EngineConfig, InteractionConfig
 from pointd.core.surfaces import WorkspaceSwitcher
 from pointd.core.types import LinkState, Sample
 
 log = logging.getLogger(__name__)
+
+#: A wearable's battery fraction at or below which its user is warned (once per discharge).
+USER_BATTERY_WARN = BatteryLimits().warn
 
 class Interaction(RobotFlows, LocalizationFlow, FollowingFlow):
     """All users and robots of one engine, and the flows between them."""
@@ -354,7 +357,20 @@ class Interaction(RobotFlows, LocalizationFlow, FollowingFlow):
             return True
         return u.link is not None and u.link.state in (LinkState.DISCONNECTED, LinkState.STALE)
 
+    def _user_battery(self, fx: Effects, u: UserTrack, t: float) -> None:
+        """Warn once when the wearable's battery runs low (it cannot land anything itself)."""
+        fraction = None if u.battery is None else u.battery.fraction
+        if fraction is None or not math.isfinite(fraction):
+            return
+        if fraction > USER_BATTERY_WARN:
+            u.battery_alert = None
+        elif u.battery_alert is None:
+            u.battery_alert = "low"
+            log.warning("user %s: wearable battery low (%.0f%%)", u.name, 100 * fraction)
+            fx.event(t, "battery_low", user=u.name, fraction=fraction)
+
     def _user_step(self, fx: Effects, u: UserTrack, t: float) -> None:
+        self._user_battery(fx, u, t)
         stale = self.is_stale(u, t)
         jump_fault, u.jump_fault = u.jump_fault, False
         if u.new_jumps or jump_fault:

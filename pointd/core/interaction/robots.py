@@ -7,6 +7,7 @@ it uses; pure, every method takes the time.
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
@@ -30,6 +31,8 @@ from pointd.core.interaction.tracks import (
 from pointd.core.safety import limit_step
 from pointd.core.types import FlightState, Setpoint
 
+log = logging.getLogger(__name__)
+
 
 class RobotFlows:
     """Robot-side flows: take-off, landing, emergency stop, hover, link loss and return, per-tick."""
@@ -50,6 +53,12 @@ class RobotFlows:
         known frame is taken to start on the user's floor). A robot outside the fence
         horizontally may take off: the safety filter brings its first setpoint inside.
         """
+        fraction = None if r.battery is None else r.battery.fraction
+        if fraction is not None and fraction < r.spec.battery.min_takeoff:
+            return (
+                f"battery at {fraction:.0%}, below the take-off minimum "
+                f"{r.spec.battery.min_takeoff:.0%}: charge or swap it"
+            )
         s = self.config.safety
         lo, hi = s.geofence_min, s.geofence_max
         frame = next(iter(r.frames.values()), None)
@@ -165,7 +174,29 @@ class RobotFlows:
         sp = tuple(float(v) for v in r.return_sp)
         fx.act(SendSetpoint(r.name, Setpoint(t, sp)))
 
+    def _battery_check(self, fx: Effects, r: RobotTrack, t: float) -> None:
+        """Warn once when the battery runs low; land an airborne robot at the critical level."""
+        fraction = None if r.battery is None else r.battery.fraction
+        if fraction is None or not math.isfinite(fraction):
+            return
+        limits = r.spec.battery
+        if fraction > limits.warn:
+            r.battery_alert = None  # charged or swapped: a new warning next time
+            return
+        if fraction <= limits.land and r.mode in AIRBORNE:
+            if r.battery_alert != "critical":
+                r.battery_alert = "critical"
+                log.warning("robot %s: battery %.0f%%: landing", r.name, 100 * fraction)
+                fx.event(t, "battery_critical", robot=r.name, fraction=fraction, action="land")
+                self.land_robot(fx, r, t)
+            return
+        if r.battery_alert is None:
+            r.battery_alert = "low"
+            log.warning("robot %s: battery low (%.0f%%)", r.name, 100 * fraction)
+            fx.event(t, "battery_low", robot=r.name, fraction=fraction)
+
     def _robot_bookkeeping(self, fx: Effects, r: RobotTrack, t: float) -> None:
+        self._battery_check(fx, r, t)
         down = None if r.mode == RobotMode.LOST else self._link_down(r, t)
         if down is not None and r.mode not in (RobotMode.LANDED, RobotMode.EMERGENCY):
             self._disown(fx, r, t, "robot link lost")

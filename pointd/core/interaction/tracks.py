@@ -127,6 +127,7 @@ class RobotTrack:
     link_back_t: float | None = None
     first_flight: FlightState | None = None  # the first flight state the robot reported
     contact_checked: bool = False
+    battery_alert: str | None = None  # "low" or "critical" once announced
     filter: SafetyFilter = field(init=False)
 
     def __post_init__(self) -> None:
@@ -189,6 +190,7 @@ class UserTrack:
     ever_fresh: bool = False
     held: bool = False  # a robot was taken from this user by a stale stream
     fast_sample: Sample | None = None  # the sample `step_user` last sent a setpoint from
+    battery_alert: str | None = None  # "low" once announced
 
     @property
     def name(self) -> str:
