@@ -539,6 +539,10 @@ class BebopDriver:
         self._following = False
         await link.send_ack(arsdk.BUF_C2D_EMERGENCY, arsdk.encode_command("Piloting.Emergency"))
 
+    async def reset_emergency(self) -> None:
+        """Nothing to send: after Piloting.Emergency the drone reports its own flying state
+        (ardrone3 PilotingState.FlyingStateChanged) and takes off again when asked."""
+
     async def move_by(self, dx: float, dy: float, dz: float, dyaw: float = 0.0) -> None:
         """Relative move in the body frame (x forward, y right, z down, as moveBy defines)."""
         link = await self._await_link()

@@ -941,6 +941,19 @@ class CrazyflieRobot:
         await asyncio.get_running_loop().run_in_executor(None, stop)
         self._set_phase(FlightState.EMERGENCY)
 
+    async def reset_emergency(self) -> None:
+        """Ask the supervisor to recover (cflib `supervisor.send_crash_recovery_request`) and
+        drop our emergency phase. In crazyflie-firmware the supervisor's locked state, which
+        an emergency stop enters, has no transition out (transitionsLocked): while the
+        logged supervisor bits say locked, the flight state stays EMERGENCY until a restart."""
+        cf = self._cf
+        if not self._connected or cf is None:
+            raise DeviceError(f"{self.name}: not connected, cannot reset the emergency stop")
+        await asyncio.get_running_loop().run_in_executor(
+            None, cf.supervisor.send_crash_recovery_request
+        )
+        self._set_phase(None)
+
 
 def _parse_options(cfg: dict) -> CrazyflieOptions:
     allowed = {f.name: f for f in fields(CrazyflieOptions)}

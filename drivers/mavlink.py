@@ -1066,6 +1066,12 @@ class MavlinkRobot:
         self._emergency = True
         self._update_flight()
 
+    async def reset_emergency(self) -> None:
+        """Forget our emergency stop: the force-disarmed vehicle reports its own landed state
+        again, and the next take-off arms it (MAV_CMD_COMPONENT_ARM_DISARM)."""
+        self._emergency = False
+        self._update_flight()
+
 
 def create_robot(cfg: dict, **kw: Any) -> MavlinkRobot:
     """Build a MAVLink robot from its ``[[robots]]`` table (see the module docstring)."""

@@ -288,3 +288,65 @@ def test_battery_limits_are_configured_per_robot(tmp_path: Path) -> None:
     bad = SIM_ROBOT + "battery = { warn = 0.2, min_takeoff = 0.4 }\n"
     with pytest.raises(ConfigError, match=r"^robots\[0\]\.battery\.min_takeoff"):
         load_config(_write(tmp_path, bad, "bad.toml"))
+
+
+# -- 5. emergency stop reset per robot, refused while airborne ----------------------------------
+
+
+def test_reset_clears_one_robots_emergency_stop_on_the_ground_only() -> None:
+    from pointd.core.actions import ResetEmergency
+    from pointd.core.types import FlightState
+    from tests.test_interaction import FRAME, World
+
+    other = (FRAME[0], FRAME[1] + 2.0, FRAME[2], FRAME[3])
+    w = World({"cf1": FRAME, "cf2": other})
+    w.click()
+    w.run(2.0, None)
+    assert {r["state"] for r in w.state()["robots"].values()} == {"autonomous"}
+    w.engine.command("estop", {}, w.t)
+    w.step(None)
+    with pytest.raises(CommandError, match="in the air"):  # still falling
+        w.flight["cf1"] = FlightState.EMERGENCY
+        w.engine.command("reset", {"robot": "cf1"}, w.t)
+    w.run(3.0, None)  # both on the ground now
+    for name in ("cf1", "cf2"):
+        w.flight[name] = FlightState.EMERGENCY
+    w.step(None)
+    reply = w.engine.command("reset", {"robot": "cf1"}, w.t)
+    assert reply["ok"] and reply["state"] == "landed"
+    w.step(None)
+    assert [a for a in w.actions if isinstance(a, ResetEmergency)] == [ResetEmergency("cf1")]
+    states = {n: r["state"] for n, r in w.state()["robots"].items()}
+    assert states == {"cf1": "landed", "cf2": "emergency"}
+    # the vehicle still says emergency (e.g. a locked Crazyflie): no take-off yet
+    with pytest.raises(CommandError, match="still reports an emergency stop"):
+        w.engine.command("takeoff", {"robot": "cf1"}, w.t)
+    w.flight["cf1"] = FlightState.LANDED
+    w.step(None)
+    w.engine.command("takeoff", {"robot": "cf1"}, w.t)
+    with pytest.raises(CommandError, match="reset clears an emergency stop"):
+        w.engine.command("reset", {"robot": "cf1"}, w.t)
+
+
+async def test_sim_vehicle_recovers_only_on_the_ground() -> None:
+    from pointd.core.types import FlightState
+    from pointd.runtime.devices import DeviceError
+    from pointd.sim.devices import create_robot
+
+    now = [0.0]
+    dev = create_robot({"name": "s", "kind": "sim"}, clock=lambda: now[0])
+
+    def fly(seconds: float) -> None:
+        for _ in range(int(seconds / 0.02)):
+            now[0] += 0.02
+            dev.robot.step(now[0])
+
+    dev.robot.takeoff(now[0], 1.0)
+    fly(4.0)
+    assert dev.robot.true_position[2] > 0.5
+    await dev.emergency_stop()
+    with pytest.raises(DeviceError):
+        await dev.reset_emergency()  # still falling
+    fly(3.0)
+    await dev.reset_emergency()
+    assert dev.robot.flight_state == FlightState.LANDED

@@ -377,6 +377,7 @@ _simple(
 )
 _simple("calibrate", "Calibrate the user's yaw to their current heading.", _user())
 _simple("estop", "Emergency stop ROBOT (default: every robot): motors off or land now.", _robot())
+_simple("reset", "Clear ROBOT's emergency stop, on the ground only (the vehicle's recovery).", _robot())
 _simple(
     "localize",
     "Localize from motion: hovering robots fly their patterns, the user follows one.",

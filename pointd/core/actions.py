@@ -81,9 +81,19 @@ class EmergencyStop:
     robot: str
 
 
-Action = Takeoff | Land | Hover | SendSetpoint | Jump | RobotLed | Vibrate | UserLed | EmergencyStop
+@dataclass(frozen=True, slots=True)
+class ResetEmergency:
+    """Clear an emergency stop of a robot on the ground (the vehicle's own recovery, if any)."""
 
-ROBOT_ACTIONS = (Takeoff, Land, Hover, SendSetpoint, Jump, RobotLed, EmergencyStop)
+    robot: str
+
+
+Action = (
+    Takeoff | Land | Hover | SendSetpoint | Jump | RobotLed | Vibrate | UserLed | EmergencyStop
+    | ResetEmergency
+)  # fmt: skip
+
+ROBOT_ACTIONS = (Takeoff, Land, Hover, SendSetpoint, Jump, RobotLed, EmergencyStop, ResetEmergency)
 USER_ACTIONS = (Vibrate, UserLed)
 
 __all__ = [
@@ -94,6 +104,7 @@ __all__ = [
     "Hover",
     "Jump",
     "Land",
+    "ResetEmergency",
     "RobotLed",
     "SendSetpoint",
     "Takeoff",

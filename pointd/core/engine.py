@@ -11,7 +11,7 @@ LED and haptic mapping in `pointd.core.feedback`.
 
 Event kinds (data is JSON-able): user_state, robot_state, imu_stale, imu_fresh,
 imu_jump, reconnected, robot_lost, link_restored, returned, takeoff_failed,
-takeoff_refused, battery_low, battery_critical,
+takeoff_refused, battery_low, battery_critical, emergency_reset,
 airborne, selecting, localizing, identified, engaged, jumped, workspace,
 refused, clutch, landing_countdown, landing_tick, landing_cancelled, landing,
 land_above, landed, released, hold, cancelled, emergency_stop, calibrated,
@@ -333,6 +333,23 @@ class Engine:
             self.core.estop(fx, r, t)
         return {"robots": [r.name for r in targets]}
 
+    def _cmd_reset(self, fx: Effects, args: dict, t: float) -> dict:
+        """Clear one robot's emergency stop; only on the ground (flight state and pose agree)."""
+        r = self._arg_robot(args)
+        if r.mode != RobotMode.EMERGENCY:
+            raise CommandError(f"robot {r.name} is {r.mode}; reset clears an emergency stop")
+        if r.pose is None:
+            raise CommandError(f"robot {r.name} has no pose: cannot tell that it is on the ground")
+        z = float(r.pose.position[2])
+        up = (FlightState.FLYING, FlightState.TAKING_OFF, FlightState.LANDING)
+        if r.flight in up or z > RESET_MAX_HEIGHT_M:
+            raise CommandError(
+                f"robot {r.name} may still be in the air ({r.flight}, z {z:.2f} m); "
+                "reset only once it is on the ground"
+            )
+        self.core.reset_emergency(fx, r, t)
+        return {"robot": r.name, "state": str(RobotMode.LANDED)}
+
     def _cmd_localize(self, fx: Effects, args: dict, t: float) -> dict:
         u = self._arg_user(args)
         if self.core.is_stale(u, t):
@@ -416,6 +433,9 @@ class Engine:
         return out
 
 
+#: A robot higher than this (m, in its own frame) counts as airborne for `reset`.
+RESET_MAX_HEIGHT_M = 0.2
+
 COMMANDS = (
     "status",
     "takeoff",
@@ -426,6 +446,7 @@ COMMANDS = (
     "calibrate",
     "estop",
     "localize",
+    "reset",
 )
 
 

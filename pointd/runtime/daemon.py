@@ -30,6 +30,7 @@ from pointd.core.actions import (
     Hover,
     Jump,
     Land,
+    ResetEmergency,
     RobotLed,
     SendSetpoint,
     Takeoff,
@@ -351,6 +352,9 @@ class Supervisor:
                 return self.robots[r].set_led(led)
             case EmergencyStop(robot=r):
                 return self.robots[r].emergency_stop()
+            case ResetEmergency(robot=r):  # a driver without the hook has nothing to clear
+                reset = getattr(self.robots[r], "reset_emergency", None)
+                return None if reset is None else reset()
             case Vibrate(user=u, haptic=h):
                 return self.imus[u].vibrate(h)
             case UserLed(user=u, led=led):

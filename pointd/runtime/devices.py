@@ -109,3 +109,6 @@ class Robot(Protocol):
     async def emergency_stop(self) -> None:
         """Motors off where the vehicle supports it, else land now."""
         ...
+
+    # Optional: `async def reset_emergency(self) -> None`, the vehicle's own recovery from an
+    # emergency stop, called on the ground only; a driver without it has nothing to clear.

@@ -212,6 +212,11 @@ class SimRobotDevice:
         """Motors off."""
         self.robot.emergency_stop(self._now())
 
+    async def reset_emergency(self) -> None:
+        """Clear an emergency stop; refused (DeviceError) unless it lies on the ground."""
+        if not self.robot.reset_emergency(self._now()):
+            raise DeviceError(f"{self.name}: not reset: not in an emergency stop on the ground")
+
 
 def _vec3(value: object, key: str) -> np.ndarray:
     arr = np.asarray(value, dtype=float)

@@ -209,6 +209,13 @@ class SimRobot:
         self._jump_t0, self._jump_offset = None, 0.0
         return True
 
+    def reset_emergency(self, t: float) -> bool:
+        """Motors may start again: back to LANDED once it lies on the ground."""
+        if self._state != FlightState.EMERGENCY or self._pos[2] > 0:
+            return False
+        self._state = FlightState.LANDED
+        return True
+
     # -- dynamics --------------------------------------------------------------------------
 
     def _jump_profile(self, t: float) -> float:

@@ -16,6 +16,7 @@ from pointd.core.actions import (
     EmergencyStop,
     Hover,
     Land,
+    ResetEmergency,
     SendSetpoint,
     Takeoff,
 )
@@ -53,6 +54,11 @@ class RobotFlows:
         known frame is taken to start on the user's floor). A robot outside the fence
         horizontally may take off: the safety filter brings its first setpoint inside.
         """
+        if r.flight == FlightState.EMERGENCY:
+            return (
+                "the vehicle still reports an emergency stop (a Crazyflie locked by one must "
+                "be restarted: power-cycle it)"
+            )
         fraction = None if r.battery is None else r.battery.fraction
         if fraction is not None and fraction < r.spec.battery.min_takeoff:
             return (
@@ -95,6 +101,13 @@ class RobotFlows:
         fx.act(EmergencyStop(r.name))
         fx.event(t, "emergency_stop", robot=r.name)
         self.set_mode(fx, r, RobotMode.EMERGENCY, t)
+
+    def reset_emergency(self, fx: Effects, r: RobotTrack, t: float) -> None:
+        """Clear `r`'s emergency stop: the vehicle's own recovery, then landed again."""
+        fx.act(ResetEmergency(r.name))
+        fx.event(t, "emergency_reset", robot=r.name)
+        r.battery_alert = None
+        self.set_mode(fx, r, RobotMode.LANDED, t)
 
     def _link_down(self, r: RobotTrack, t: float) -> str | None:
         """Why `r` counts as unreachable now, or None: link state, or an airborne robot silent."""
