@@ -350,3 +350,137 @@ async def test_sim_vehicle_recovers_only_on_the_ground() -> None:
     fly(3.0)
     await dev.reset_emergency()
     assert dev.robot.flight_state == FlightState.LANDED
+
+
+# -- 14 and 15. the `pointd` command itself -----------------------------------------------------
+
+
+def _all_commands() -> list[list[str]]:
+    return [[]] + [[name] for name in cli.commands]
+
+
+def test_version_and_short_help() -> None:
+    from importlib.metadata import version
+
+    res = CliRunner().invoke(cli, ["--version"])
+    assert res.exit_code == 0 and version("pointd") in res.output
+    for cmd in _all_commands():
+        res = CliRunner().invoke(cli, [*cmd, "-h"])
+        assert res.exit_code == 0 and "Usage:" in res.output, cmd
+
+
+def test_help_has_no_internal_tags_and_documents_config_and_scenarios() -> None:
+    import re
+
+    from pointd.sim.scenarios import SCENARIOS
+
+    for cmd in _all_commands():
+        text = CliRunner().invoke(cli, [*cmd, "--help"]).output
+        prose = re.sub(r"\[ARGS\]\.\.\.|RECORDINGS\.\.\.", "", text)  # click's nargs marks
+        assert not re.search(r"\(h\d+", text) and "..." not in prose, cmd
+    for cmd in ("sim", "replay", "run"):
+        text = CliRunner().invoke(cli, [cmd, "--help"]).output
+        assert re.search(r"--config FILE\s+\S", text), cmd
+    sim_help = CliRunner().invoke(cli, ["sim", "--help"]).output
+    assert all(name in sim_help for name in SCENARIOS)
+    assert "_POINTD_COMPLETE" in CliRunner().invoke(cli, ["--help"]).output
+
+
+def test_log_level_is_validated() -> None:
+    res = CliRunner().invoke(cli, ["--log-level", "loud", "check-config", str(SIM_TOML)])
+    assert res.exit_code == 2 and "debug" in res.output and "Traceback" not in res.output
+
+
+def test_default_config_path_system_then_user(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import pointd.cli.main as main
+
+    env = {"HOME": "/home/x"}
+    assert main.default_configs(env) == [
+        Path("/etc/pointd/pointd.toml"),
+        Path("/home/x/.config/pointd/pointd.toml"),
+    ]
+    assert main.default_configs({"XDG_CONFIG_HOME": "/c"})[1] == Path("/c/pointd/pointd.toml")
+    system, user = tmp_path / "etc.toml", tmp_path / "user.toml"
+    monkeypatch.setattr(main, "default_configs", lambda env=None: [system, user])
+    res = CliRunner().invoke(cli, ["check-config", "--no-devices"])
+    assert res.exit_code == 2 and "pointd init" in res.output and str(system) in res.output
+    user.write_text(SIM_TOML.read_text())
+    res = CliRunner().invoke(cli, ["check-config", "--no-devices"])
+    assert res.exit_code == 0 and str(user) in res.output
+    system.write_text(SIM_TOML.read_text())
+    res = CliRunner().invoke(cli, ["check-config", "--no-devices"])
+    assert res.exit_code == 0 and str(system) in res.output
+
+
+def test_init_writes_a_config_check_config_accepts(tmp_path: Path) -> None:
+    from pointd.cli.main import ROBOT_CHOICES, WEARABLE_CHOICES
+
+    for robot in ROBOT_CHOICES:
+        for wearable in WEARABLE_CHOICES:
+            out = tmp_path / f"{robot}-{wearable}.toml"
+            args = ["init", "-y", "--robot", robot, "--wearable", wearable, "-o", str(out)]
+            res = CliRunner().invoke(cli, args)
+            assert res.exit_code == 0, res.output
+            assert CliRunner().invoke(cli, ["check-config", str(out)]).exit_code == 0, out
+    res = CliRunner().invoke(cli, ["init", "-y", "-o", str(out)])
+    assert res.exit_code == 2 and "--force" in res.output
+    res = CliRunner().invoke(cli, ["init", "-y", "-o", str(out), "--user", "bad name"])
+    assert res.exit_code == 2 and "users[0].name" in res.output
+
+
+def test_init_detects_what_is_plugged_in(tmp_path: Path) -> None:
+    from pointd.cli.main import detect_hardware
+
+    usb = tmp_path / "sys" / "bus" / "usb" / "devices" / "1-2"
+    usb.mkdir(parents=True)
+    (usb / "idVendor").write_text("1915\n")
+    (usb / "idProduct").write_text("7777\n")
+    (tmp_path / "sys" / "class" / "bluetooth" / "hci0").mkdir(parents=True)
+    (tmp_path / "dev").mkdir()
+    (tmp_path / "dev" / "ttyACM0").write_text("")
+    found = detect_hardware(tmp_path / "sys", tmp_path / "dev")
+    assert found == {
+        "crazyradio": True,
+        "bluetooth": True,
+        "serial": [str(tmp_path / "dev" / "ttyACM0")],
+    }
+    assert detect_hardware(tmp_path / "none", tmp_path / "none") == {
+        "crazyradio": False, "bluetooth": False, "serial": []
+    }  # fmt: skip
+
+
+def test_sim_progress_is_printed_once_and_json_floats_are_short(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    import logging
+    import re
+
+    from pointd.sim.runner import run_scenario
+
+    lines: list[str] = []
+    with caplog.at_level(logging.INFO):
+        run_scenario("landing", progress=lines.append)
+    logged = {r.getMessage() for r in caplog.records if r.levelno >= logging.INFO}
+    assert lines and not logged & set(lines)
+    countdown = [ln for ln in lines if "countdown" in ln]
+    assert countdown and all(
+        re.search(r"landing countdown (started|\d/3|cancelled)", ln) for ln in countdown
+    )
+    res = CliRunner().invoke(cli, ["sim", "landing", "--json"])
+    body = res.output[res.output.index("\n{") :]
+    assert '"summary"' in body and not re.search(r"\d\.\d{5,}", body)
+
+
+def test_countdown_wording_is_the_same_in_study3d() -> None:
+    import re
+
+    from pointd.sim.runner import run_scenario
+
+    lines: list[str] = []
+    run_scenario("study3d", progress=lines.append)
+    countdown = [ln for ln in lines if "countdown" in ln]
+    assert countdown and all(
+        re.search(r"landing countdown (started|\d/3|cancelled)", ln) for ln in countdown
+    )

@@ -2,16 +2,23 @@
 
 `pointd run --config FILE` validates the whole file (and constructs every device) before
 anything starts; an invalid file exits with status 2 and a message naming the key and the
-reason. Logs go to stderr (journald takes them under systemd).
+reason. Without --config, `run` and `check-config` read the first of DEFAULT_CONFIGS that
+exists. Logs go to stderr (journald takes them under systemd).
+
+Exit codes (README, "Exit codes"): 0 done, 1 failed (a device, the daemon, a scenario or a
+check), 2 bad input (usage, config, file), 130 interrupted.
 """
 
 from __future__ import annotations
 
 import asyncio
 import importlib
+import importlib.metadata
 import json
 import logging
+import os
 import sys
+from pathlib import Path
 from typing import Any
 
 import click
@@ -22,6 +29,43 @@ log = logging.getLogger(__name__)
 
 EXIT_FAILED = 1
 EXIT_CONFIG = 2
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+def default_configs(env: dict[str, str] | None = None) -> list[Path]:
+    """Where `pointd` looks for its config without --config: the system file, then the
+    user's ($XDG_CONFIG_HOME or ~/.config)/pointd/pointd.toml."""
+    env = dict(os.environ) if env is None else env
+    user_dir = Path(env.get("XDG_CONFIG_HOME") or Path(env.get("HOME", "~")) / ".config")
+    return [Path("/etc/pointd/pointd.toml"), user_dir.expanduser() / "pointd" / "pointd.toml"]
+
+
+def _config_path(given: str | None) -> str:
+    """--config, else the first default config that exists; exits 2 saying where it looked."""
+    if given is not None:
+        return given
+    for path in default_configs():
+        if path.is_file():
+            return str(path)
+    looked = " or ".join(str(p) for p in default_configs())
+    click.echo(
+        f"pointd: no config: give --config FILE, or create {looked} (pointd init writes one)",
+        err=True,
+    )
+    sys.exit(EXIT_CONFIG)
+
+
+def _scenario_names() -> list[str]:
+    from pointd.sim.scenarios import SCENARIOS
+
+    return list(SCENARIOS)
+
+
+def _version() -> str:
+    try:
+        return importlib.metadata.version("pointd")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
 
 
 def _setup_logging(level: str) -> None:
@@ -83,7 +127,7 @@ async def run_daemon(config: Config, imus: dict, robots: dict, *, live: bool = F
 
 
 def _live_view(config: Config, recorder: Any | None, live: bool) -> Any | None:
-    """The live 3D view (h10) when `--live` is given or `[live] enabled = true`."""
+    """The live 3D view when `--live` is given or `[live] enabled = true`."""
     from pointd.record.live import LiveSettings, live_observer
 
     try:
@@ -98,35 +142,54 @@ def _live_view(config: Config, recorder: Any | None, live: bool) -> Any | None:
 QUIET_COMMANDS = frozenset({"sim", "analyze"})
 
 
-@click.group()
+CONTEXT = {"help_option_names": ["-h", "--help"]}
+CONFIG_HELP = "TOML config (default: /etc/pointd/pointd.toml, then ~/.config/pointd/pointd.toml)."
+
+
+@click.group(context_settings=CONTEXT)
+@click.version_option(_version(), "-V", "--version", prog_name="pointd")
 @click.option(
     "--log-level",
     default=None,
-    help="debug, info, warning (default: info; warning for sim and analyze, which print progress).",
+    type=click.Choice(LOG_LEVELS, case_sensitive=False),
+    help="Log detail on stderr (default: info; warning for sim and analyze, which print progress).",
 )
 @click.pass_context
 def cli(ctx: click.Context, log_level: str | None) -> None:
-    """pointd: command drones by pointing at where they should go."""
+    """pointd: command drones by pointing at where they should go.
+
+    \b
+    Shell completion (bash; for zsh or fish use zsh_source or fish_source):
+      eval "$(_POINTD_COMPLETE=bash_source pointd)"
+    """
     if log_level is None:
         log_level = "warning" if ctx.invoked_subcommand in QUIET_COMMANDS else "info"
     _setup_logging(log_level)
 
 
 @cli.command()
-@click.option("--config", "config_path", required=True, type=click.Path(dir_okay=False))
+@click.option(
+    "--config", "config_path", default=None, type=click.Path(dir_okay=False), help=CONFIG_HELP
+)
 @click.option("--live", is_flag=True, help="Serve the live 3D view for Foxglove.")
-def run(config_path: str, live: bool) -> None:
+def run(config_path: str | None, live: bool) -> None:
     """Run the daemon with the devices of one TOML config."""
-    config, (imus, robots) = _load(config_path)
+    config, (imus, robots) = _load(_config_path(config_path))
     sys.exit(asyncio.run(run_daemon(config, imus, robots, live=live)))
 
 
 @cli.command()
-@click.argument("scenario", default="study3d")
+@click.argument("scenario", default="study3d", type=click.Choice(_scenario_names()))
 @click.option("--json", "json_out", is_flag=True, help="Print the metrics as JSON.")
 @click.option("--realtime", is_flag=True, help="Pace at wall-clock rate (demos).")
-@click.option("--config", "config_path", default=None, type=click.Path(dir_okay=False))
-@click.option("--seed", default=0, show_default=True, type=int)
+@click.option(
+    "--config",
+    "config_path",
+    default=None,
+    type=click.Path(dir_okay=False),
+    help="Fly the devices of this config (emulated or real robots) with the simulated person.",
+)
+@click.option("--seed", default=0, show_default=True, type=int, help="Random seed of the person.")
 @click.option("--record", default=None, type=click.Path(dir_okay=False), help="MCAP output.")
 @click.option("--live", is_flag=True, help="Serve the live 3D view (implies --realtime).")
 @click.option("--port", default=8765, show_default=True, type=int, help="Live view port.")
@@ -140,7 +203,9 @@ def sim(
     live: bool,
     port: int,
 ) -> None:
-    """Run a simulated session (study3d, landing, identify, ...) and print its metrics."""
+    """Run a simulated session, print its metrics.
+
+    Exit 1 if the SCENARIO did not pass."""
     from pointd.sim.runner import run_cli
 
     live_port = port if live else None
@@ -152,7 +217,9 @@ def sim(
 @click.option("--transport", default=None, help="BLE stack: bluez (default) or bumble:<spec>.")
 @click.option("--json", "json_out", is_flag=True, help="Print the results as JSON.")
 def scan(timeout: float, transport: str | None, json_out: bool) -> None:
-    """Scan for MetaWear and Myo wearables over BLE (use the address in [users.imu])."""
+    """Scan for MetaWear and Myo wearables.
+
+    Over Bluetooth LE; put the address it lists in [users.imu]."""
     from drivers.ble.base import parse_transport
     from drivers.ble.base import scan as ble_scan
     from drivers.ble.hints import ble_problem
@@ -195,8 +262,20 @@ def scan(timeout: float, transport: str | None, json_out: bool) -> None:
 
 @cli.command()
 @click.argument("recording", type=click.Path(exists=True, dir_okay=False))
-@click.option("--speed", default=1.0, show_default=True, type=float, help="Time scale.")
-@click.option("--config", "config_path", default=None, type=click.Path(dir_okay=False))
+@click.option(
+    "--speed",
+    default=1.0,
+    show_default=True,
+    type=float,
+    help="Only 1: the engine's timing runs on the wall clock (use --check for a fast exact replay).",
+)
+@click.option(
+    "--config",
+    "config_path",
+    default=None,
+    type=click.Path(dir_okay=False),
+    help="Replay with this config's engine settings instead of the recorded ones.",
+)
 @click.option("--live", is_flag=True, help="Serve the live 3D view while replaying.")
 @click.option("--port", default=None, type=int, help="Live view port (default 8765).")
 @click.option("--record", default=None, type=click.Path(dir_okay=False), help="MCAP output.")
@@ -210,7 +289,9 @@ def replay(
     record: str | None,
     check: bool,
 ) -> None:
-    """Feed a recording back through the pipeline as devices (h10: pointd.record.replay)."""
+    """Play a recording through the pipeline.
+
+    Its inputs become devices again; exit 2 if the file is unreadable."""
     from pointd.record.replay import run_cli as replay_cli
 
     sys.exit(replay_cli(recording, speed, config_path, live, port, record, check))
@@ -226,17 +307,22 @@ def replay(
     "--subject", default="subject", show_default=True, help="Metadata key of the subject."
 )
 def analyze(recordings: tuple[str, ...], out: str, group: str | None, subject: str) -> None:
-    """Analyse MCAP recordings: the thesis's metrics and plots (h11: pointd.record.report)."""
+    """Analyse recordings: metrics and plots.
+
+    The thesis's measures per session, written under --out."""
     from pointd.record.report import run_cli as analyze_cli
 
     sys.exit(analyze_cli(recordings, out, group, subject))
 
 
 @cli.command(name="check-config")
-@click.argument("path", type=click.Path(dir_okay=False))
+@click.argument("path", required=False, type=click.Path(dir_okay=False))
 @click.option("--no-devices", is_flag=True, help="Do not construct the devices.")
-def check_config(path: str, no_devices: bool) -> None:
-    """Validate a config file; exit 0 if valid, 2 with the key and reason if not."""
+def check_config(path: str | None, no_devices: bool) -> None:
+    """Validate a config file.
+
+    Default: the one `run` would read; exit 2 naming the key and the reason."""
+    path = _config_path(path)
     config, _ = _load(path, devices=not no_devices)
     click.echo(
         f"{path}: ok (node {config.node}, {config.tick_hz:g} Hz, "
@@ -245,6 +331,138 @@ def check_config(path: str, no_devices: bool) -> None:
     )
 
 
+# -- pointd init ------------------------------------------------------------------------------
+
+ROBOT_CHOICES = ("sim", "crazyflie", "mavlink", "bebop")
+WEARABLE_CHOICES = ("sim", "metawear", "myo")
+#: What each robot kind's table needs besides name and kind (a starting point to edit).
+ROBOT_TEMPLATES = {
+    "sim": "",
+    "crazyflie": 'uri = "radio://0/80/2M/E7E7E7E7E7"   # cflib URI (Crazyradio channel/rate/address)\n',
+    "mavlink": 'uri = "udpin:0.0.0.0:14550"          # or a serial device "/dev/ttyACM0:57600"\n',
+    "bebop": 'uri = "192.168.42.1"                 # the Bebop\'s own Wi-Fi access point\n',
+}
+
+
+def detect_hardware(sys_root: Path = Path("/sys"), dev_root: Path = Path("/dev")) -> dict:
+    """What is plugged in: a Crazyradio (USB 1915:7777, systemd/99-crazyradio.rules), a
+    Bluetooth adapter (/sys/class/bluetooth/hci*), a serial autopilot (/dev/ttyACM*)."""
+    radio = False
+    for dev in (sys_root / "bus" / "usb" / "devices").glob("*"):
+        try:
+            ids = ((dev / "idVendor").read_text().strip(), (dev / "idProduct").read_text().strip())
+        except OSError:
+            continue
+        radio = radio or ids == ("1915", "7777")
+    return {
+        "crazyradio": radio,
+        "bluetooth": any((sys_root / "class" / "bluetooth").glob("hci*")),
+        "serial": sorted(str(p) for p in dev_root.glob("ttyACM*")),
+    }
+
+
+def init_config(robot: str, wearable: str, user: str = "alice", address: str | None = None) -> str:
+    """A config for one person and one robot, which `check-config` accepts as it is."""
+    imu = {"sim": 'kind = "sim"\narm = "right"\ntarget = [2.0, 0.0, 0.0]\n'}.get(wearable)
+    if imu is None:
+        where = f'address = "{address}"' if address else f'device_name = "{wearable.capitalize()}"'
+        imu = (
+            f'kind = "{wearable}"\n{where}   # pointd scan lists the addresses\n'
+            f'transport = "bluez"              # or "bumble:usb:0" for a USB dongle\narm = "right"\n'
+        )
+    frame = "frame = { x = 2.0, y = 0.0, z = 0.0, yaw_deg = 0.0 }   # robot 2 m ahead; omit to localize\n"
+    return (
+        "# pointd config written by `pointd init`; every key is explained in config/pointd.toml.\n"
+        "# Check it with: pointd check-config FILE\n\n"
+        'tick_hz = 50\non_stop = "land"\n\n'
+        "[safety]\ngeofence_min = [-5.0, -5.0, 0.3]\ngeofence_max = [5.0, 5.0, 2.5]\n"
+        "max_speed = 1.0\n\n"
+        f'[[users]]\nname = "{user}"\n[users.imu]\n{imu}\n'
+        f'[[robots]]\nname = "{robot}1"\nkind = "{robot}"\n{ROBOT_TEMPLATES[robot]}'
+        f"takeoff_height = 1.0\n{frame}"
+    )
+
+
+@cli.command()
+@click.option(
+    "--output",
+    "-o",
+    default=None,
+    type=click.Path(dir_okay=False),
+    help="Where to write (default: ~/.config/pointd/pointd.toml; /etc/pointd/pointd.toml as root).",
+)
+@click.option("--robot", type=click.Choice(ROBOT_CHOICES), default=None, help="Robot kind.")
+@click.option(
+    "--wearable", type=click.Choice(WEARABLE_CHOICES), default=None, help="Wearable kind."
+)
+@click.option("--address", default=None, help="The wearable's BLE address (pointd scan).")
+@click.option("--user", default="alice", show_default=True, help="The person's name.")
+@click.option("--force", is_flag=True, help="Overwrite an existing file.")
+@click.option("--yes", "-y", is_flag=True, help="Ask nothing: take what was detected.")
+def init(
+    output: str | None,
+    robot: str | None,
+    wearable: str | None,
+    address: str | None,
+    user: str,
+    force: bool,
+    yes: bool,
+) -> None:
+    """Write a starting config.
+
+    From what is plugged in; asks when run in a terminal."""
+    from pointd.runtime.config import parse_config
+
+    found = detect_hardware()
+    guess_robot = "crazyflie" if found["crazyradio"] else "mavlink" if found["serial"] else "sim"
+    guess_wearable = "metawear" if found["bluetooth"] else "sim"
+    ask = not yes and sys.stdin.isatty()
+    if ask:
+        click.echo(
+            f"found: Crazyradio {'yes' if found['crazyradio'] else 'no'}, Bluetooth "
+            f"{'yes' if found['bluetooth'] else 'no'}, serial {', '.join(found['serial']) or 'none'}"
+        )
+    if robot is None:
+        robot = guess_robot
+        if ask:
+            robot = click.prompt("robot kind", type=click.Choice(ROBOT_CHOICES), default=robot)
+    if wearable is None:
+        wearable = guess_wearable
+        if ask:
+            wearable = click.prompt(
+                "wearable kind", type=click.Choice(WEARABLE_CHOICES), default=wearable
+            )
+    if ask and wearable != "sim" and address is None:
+        address = click.prompt("wearable address (empty: by name)", default="", show_default=False)
+    text = init_config(robot, wearable, user, address or None)
+    import tomllib
+
+    try:
+        parse_config(tomllib.loads(text))
+    except (ConfigError, tomllib.TOMLDecodeError) as exc:  # e.g. a bad --user name
+        click.echo(f"pointd init: {exc}", err=True)
+        sys.exit(EXIT_CONFIG)
+    if output is None:
+        output = str(default_configs()[0 if os.geteuid() == 0 else 1])
+    path = Path(output)
+    if path.exists() and not force:
+        click.echo(f"pointd init: {path} exists; not overwriting it (--force to replace)", err=True)
+        sys.exit(EXIT_CONFIG)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    except OSError as exc:
+        click.echo(f"pointd init: cannot write {path}: {exc.strerror or exc}", err=True)
+        sys.exit(EXIT_FAILED)
+    click.echo(
+        f"wrote {path} ({robot} robot, {wearable} wearable); next: pointd check-config {path}"
+    )
+
+
 def main() -> None:
-    """Console entry point."""
-    cli()
+    """Console entry point: a Ctrl-C ends with exit 130 and no traceback."""
+    try:
+        cli()
+    except KeyboardInterrupt:
+        click.echo("pointd: interrupted", err=True)
+        sys.exit(130)

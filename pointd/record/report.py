@@ -446,13 +446,26 @@ def write_report(
 
 
 def _finite(v: object) -> object:
-    """A copy with NaN/inf floats as None (JSON has no NaN; e.g. a zero-length straight)."""
+    """A copy with NaN/inf floats as None (JSON has no NaN; e.g. a zero-length straight) and
+    the others to 10 significant digits (53.48, not 53.480000000000004)."""
     if isinstance(v, dict):
         return {k: _finite(x) for k, x in v.items()}
     if isinstance(v, list | tuple):
         return [_finite(x) for x in v]
-    if isinstance(v, float | np.floating) and not math.isfinite(v):
-        return None
+    if isinstance(v, float | np.floating):
+        return float(f"{float(v):.10g}") if math.isfinite(v) else None
+    return v
+
+
+def tidy_json(v: object, decimals: int = 4) -> object:
+    """What `pointd sim --json` prints: floats rounded to `decimals` (0.1 mm, 0.1 ms: below
+    anything the metrics resolve), NaN/inf as None."""
+    if isinstance(v, dict):
+        return {k: tidy_json(x, decimals) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [tidy_json(x, decimals) for x in v]
+    if isinstance(v, float | np.floating):
+        return round(float(v), decimals) if math.isfinite(v) else None
     return v
 
 

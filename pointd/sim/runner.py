@@ -231,7 +231,9 @@ def run_cli(
             live_port=live_port,
         )
     if json_out:
-        print(json.dumps(res, indent=2, default=str))
+        from pointd.record.report import tidy_json
+
+        print(json.dumps(tidy_json(res), indent=2, default=str))
     else:
         print(format_report(res))
     return 0 if _passed(res) else 1

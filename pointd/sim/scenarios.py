@@ -180,9 +180,11 @@ class WorldBase:
     def say(self, text: str) -> None:
         """A progress line, stamped with the session time."""
         line = f"[{self.elapsed():7.2f} s] {text}"
-        log.info(line)
         if self._progress is not None:
             self._progress(line)
+            log.debug(line)  # printed already: the log would say it twice
+        else:
+            log.info(line)
 
     def state(self, name: str) -> str:
         """The engine's state of robot `name` (what its LED shows)."""
@@ -487,12 +489,7 @@ class Study3DParticipant(Participant):
                     w.say(f"target {sc.order[self.k]} lights up")
         elif self.phase == "to_landing":
             self.steer.update(self.robot, self.landing_spot)
-            if "landing_countdown" in w.kinds():
-                w.say("holding still over the landing spot: countdown")
-            if "landing_tick" in w.kinds():
-                w.say("countdown tick (vibration)")
-            if "landing_cancelled" in w.kinds():
-                w.say("countdown cancelled by arm movement")
+            say_countdown(w)
             if w.state(self.robot) == "landed":
                 self.landed_t = w.t
                 w.say(f"{self.robot} landed")
@@ -588,12 +585,9 @@ class LandingParticipant(Participant):
             if self.seg_t0 is None and self.seg_start is not None:
                 if np.linalg.norm(w.robot_h(self.robot) - self.seg_start) >= 0.2:
                     self.seg_t0 = w.t
+            say_countdown(w)
             for e in w.new_events:
-                if e.kind == "landing_tick":
-                    w.say(f"countdown {e.data['tick']} (vibration)")
-                elif e.kind == "landing_cancelled":
-                    w.say("countdown cancelled (arm moved)")
-                elif e.kind == "landing":
+                if e.kind == "landing":
                     self.land_cmd_t = w.t
                     w.say("land: moving above the spot, then landing")
             if w.state(self.robot) == "landed":
@@ -808,6 +802,18 @@ def identify() -> Scenario:
         time_limit_s=120.0,
         follow="cf2",
     )
+
+
+def say_countdown(w: WorldBase) -> None:
+    """The landing countdown's progress lines, worded alike in every scenario."""
+    total = w.scenario.interaction.countdown_ticks
+    for e in w.new_events:
+        if e.kind == "landing_countdown":
+            w.say("holding still: landing countdown started")
+        elif e.kind == "landing_tick":
+            w.say(f"landing countdown {e.data['tick']}/{total} (vibration)")
+        elif e.kind == "landing_cancelled":
+            w.say("landing countdown cancelled (arm moved)")
 
 
 SCENARIOS: dict[str, Callable[[], Scenario]] = {
