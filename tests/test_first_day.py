@@ -484,3 +484,88 @@ def test_countdown_wording_is_the_same_in_study3d() -> None:
     assert countdown and all(
         re.search(r"landing countdown (started|\d/3|cancelled)", ln) for ln in countdown
     )
+
+
+# -- 4. the live view: both subprotocols, real schemas, the address, a layout by name ----------
+
+
+async def test_live_view_serves_both_subprotocols_with_a_schema_per_channel() -> None:
+    import asyncio
+    import json
+
+    import websockets
+
+    from pointd.record.live import LiveView
+
+    view = LiveView(port=0)
+    try:
+        for topic in ("/tick", "/user/alice/ray", "/robot/cf1/state", "/events", "/custom/x"):
+            view.telemetry.log(topic, 0.0, {"t": 0.0})
+        for proto in ("foxglove.websocket.v1", "foxglove.sdk.v1"):
+            async with websockets.connect(view.url, subprotocols=[proto]) as ws:
+                assert ws.subprotocol == proto
+                channels: dict[str, dict] = {}
+                while len(channels) < 6:  # ours and /meta/session
+                    msg = json.loads(await asyncio.wait_for(ws.recv(), 10))
+                    if msg["op"] == "advertise":
+                        channels.update({c["topic"]: c for c in msg["channels"]})
+                names = {c["schemaName"] for c in channels.values()}
+                assert len(names) == 6, names  # one schema per channel, none shared or empty
+                for ch in channels.values():
+                    assert ch["schemaEncoding"] == "jsonschema"
+                    schema = json.loads(ch["schema"])
+                    assert schema["type"] == "object" and "t" in schema["properties"]
+                ray = json.loads(channels["/user/alice/ray"]["schema"])
+                assert {"origin", "direction", "target"} <= set(ray["properties"])
+                # and data flows through the relay
+                await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                    {"id": 1, "channelId": channels["/tick"]["id"]}]}))  # fmt: skip
+                view.telemetry.log("/tick", 0.1, {"t": 0.1})
+                while True:
+                    frame = await asyncio.wait_for(ws.recv(), 10)
+                    if isinstance(frame, bytes) and frame[0] == 1:
+                        assert json.loads(frame[13:])["t"] == 0.1
+                        break
+    finally:
+        view.close()
+
+
+def test_live_view_on_a_taken_port_is_one_line() -> None:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        res = CliRunner().invoke(cli, ["sim", "landing", "--live", "--port", str(port)])
+    assert res.exit_code == 1 and "Traceback" not in res.output
+    assert f"port {port}" in res.output and "--port" in res.output
+
+
+def test_live_view_prints_its_address(capsys: pytest.CaptureFixture) -> None:
+    from pointd.sim import scenarios
+    from pointd.sim.runner import run_scenario
+
+    lines: list[str] = []
+    sc = scenarios.with_overrides(scenarios.landing(), time_limit_s=0.2)
+    run_scenario("landing", scenario=sc, progress=lines.append, live_port=0)
+    assert any(
+        ln.startswith("live view: ws://127.0.0.1:") and "pointd layout" in ln for ln in lines
+    )
+
+
+def test_layout_follows_the_configured_names(tmp_path: Path) -> None:
+    import json
+
+    text = SIM_TOML.read_text().replace('"alice"', '"zoe"').replace('"sim2"', '"bob2"')
+    path = _write(tmp_path, text)
+    res = CliRunner().invoke(cli, ["layout", "--config", str(path)])
+    assert res.exit_code == 0
+    doc = json.loads(res.output)
+    paths = [p["value"] for p in doc["configById"]["Plot!pointd-target"]["paths"]]
+    assert any(p.startswith("/user/zoe/") for p in paths)
+    assert any(p.startswith("/robot/bob2/") for p in paths) and not any("cf1" in p for p in paths)
+    # the shipped layout is the one for config/sim.toml
+    shipped = json.loads((ROOT / "config" / "foxglove-layout.json").read_text())
+    fresh = CliRunner().invoke(cli, ["layout", "--config", str(SIM_TOML)])
+    assert shipped == json.loads(fresh.output)

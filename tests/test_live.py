@@ -309,9 +309,12 @@ def _layout_topics(layout: dict) -> set[str]:
 
 
 def test_the_foxglove_layout_reads_channels_a_simulated_session_has(tmp_path: Path) -> None:
-    layout = json.loads(
-        (Path(__file__).resolve().parent.parent / "config" / "foxglove-layout.json").read_text()
-    )
+    from click.testing import CliRunner
+
+    from pointd.cli.main import cli
+
+    # the layout `pointd layout --scenario study3d` writes for the session's own names
+    layout = json.loads(CliRunner().invoke(cli, ["layout", "--scenario", "study3d"]).output)
     wanted = _layout_topics(layout)
     assert {"/scene", "/log", "/state"} <= wanted
     _, rec = record_sim(tmp_path / "layout.mcap", seconds=3.0)

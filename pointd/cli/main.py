@@ -132,10 +132,19 @@ def _live_view(config: Config, recorder: Any | None, live: bool) -> Any | None:
 
     try:
         enabled = live or LiveSettings.from_config(config).enabled
-        return live_observer(config, recorder) if enabled else None
+        view = live_observer(config, recorder) if enabled else None
     except (ValueError, RuntimeError) as exc:  # e.g. the port is taken: run without it
         log.error("live view not started: %s", exc)
         return None
+    if view is not None:
+        click.echo(live_banner(view.url, config.source), err=True)
+    return view
+
+
+def live_banner(url: str, config_path: str | None = None) -> str:
+    """The line that tells the user where the live view is and how to get its layout."""
+    layout = f"pointd layout --config {config_path}" if config_path else "pointd layout"
+    return f"live view: {url} (connect Foxglove or Lichtblick; layout: {layout} > layout.json)"
 
 
 # Commands whose own progress lines already tell the story: their log defaults to warnings.
@@ -313,6 +322,49 @@ def analyze(recordings: tuple[str, ...], out: str, group: str | None, subject: s
     from pointd.record.report import run_cli as analyze_cli
 
     sys.exit(analyze_cli(recordings, out, group, subject))
+
+
+@cli.command()
+@click.option(
+    "--config", "config_path", default=None, type=click.Path(dir_okay=False), help=CONFIG_HELP
+)
+@click.option(
+    "--scenario",
+    default=None,
+    type=click.Choice(_scenario_names()),
+    help="The layout for a `pointd sim` scenario's names instead of a config's.",
+)
+@click.option(
+    "--output",
+    "-o",
+    default="-",
+    show_default=True,
+    type=click.Path(dir_okay=False, allow_dash=True),
+)
+def layout(config_path: str | None, scenario: str | None, output: str) -> None:
+    """Write the Foxglove layout for a config.
+
+    Its panels follow the config's user and robot names; import it in Foxglove or Lichtblick."""
+    from pointd.record.layout import foxglove_layout
+
+    if scenario is not None:
+        from pointd.sim.scenarios import get
+
+        ec = get(scenario).engine_config()
+        users, robots = [u.name for u in ec.users], [r.name for r in ec.robots]
+    else:
+        config, _ = _load(_config_path(config_path), devices=False)
+        users, robots = list(config.user_names), list(config.robot_names)
+    text = json.dumps(foxglove_layout(users, robots), indent=2) + "\n"
+    if output == "-":
+        click.echo(text, nl=False)
+        return
+    try:
+        Path(output).write_text(text)
+    except OSError as exc:
+        click.echo(f"pointd layout: cannot write {output}: {exc.strerror or exc}", err=True)
+        sys.exit(EXIT_FAILED)
+    click.echo(f"wrote {output} (users: {', '.join(users)}; robots: {', '.join(robots)})", err=True)
 
 
 @cli.command(name="check-config")

@@ -3,8 +3,9 @@
 `LiveView` is a daemon Observer. It serves the same channels as the MCAP recording (see
 pointd.record.recorder for the topics): given the daemon's `Recorder` it shares that recorder's
 foxglove Context, so every message is built once and goes to both the file and the
-viewers; alone it owns a `Telemetry` of its own. Open Foxglove, connect to
-ws://127.0.0.1:<port> and load config/foxglove-layout.json.
+viewers; alone it owns a `Telemetry` of its own. Open Foxglove or Lichtblick, connect to
+ws://127.0.0.1:<port> (clients speaking `foxglove.sdk.v1` and `foxglove.websocket.v1` both
+connect, through pointd.record.wsproxy) and load the layout `pointd layout` writes.
 
 Settings (`pointd run --live`, or a `[live]` table once the config accepts it):
 `host` (default 127.0.0.1), `port` (default 8765; 0 picks a free one), `scene_hz` (10).
@@ -18,9 +19,15 @@ from collections.abc import Callable, Mapping, Sequence
 from pointd.core.actions import Action
 from pointd.core.engine import EngineConfig, Event
 from pointd.record.telemetry import DEFAULT_SCENE_HZ, Telemetry
+from pointd.record.wsproxy import PortTaken, SubprotocolRelay
 from pointd.runtime.config import DEFAULT_PORT, LiveSettings  # noqa: F401  (re-exported)
 
 log = logging.getLogger(__name__)
+
+
+class LiveViewError(RuntimeError):
+    """The live view cannot start; the message is one line saying why and what to do."""
+
 
 class LiveView:
     """Serves the daemon's channels to Foxglove over WebSocket (an Observer).
@@ -51,11 +58,23 @@ class LiveView:
         )
         if not self.owns and hasattr(self.telemetry, "shared"):
             self.telemetry.shared = True  # keep serving even if the recording fails
+        # The SDK's server stays on a private loopback port; the relay in front of it takes
+        # both subprotocol names (pointd.record.wsproxy) on the address the user asked for.
         self.server = foxglove.start_server(
-            name=name, host=host, port=port, context=self.telemetry.context
+            name=name, host="127.0.0.1", port=0, context=self.telemetry.context
         )
+        try:
+            self.relay = SubprotocolRelay(host, port, int(self.server.port))
+        except OSError as exc:
+            self.server.stop()
+            if isinstance(exc, PortTaken):
+                raise LiveViewError(
+                    f"port {port} on {host} is taken (another live view or a Foxglove "
+                    "bridge?): choose another with --port or [live] port"
+                ) from None
+            raise LiveViewError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
         self.host = host
-        log.info("live view on ws://%s:%d (open it in Foxglove)", host, self.port)
+        log.info("live view on %s (open it in Foxglove or Lichtblick)", self.url)
 
     @classmethod
     def from_settings(
@@ -77,7 +96,7 @@ class LiveView:
     @property
     def port(self) -> int:
         """The port actually bound (useful with port 0)."""
-        return int(self.server.port)
+        return int(self.relay.port)
 
     @property
     def url(self) -> str:
@@ -112,6 +131,7 @@ class LiveView:
     def close(self) -> None:
         """Stop the server (and the own Telemetry)."""
         try:
+            self.relay.close()
             self.server.stop()
         except Exception:  # noqa: BLE001 - stopping must never fail the shutdown
             log.debug("stopping the live server", exc_info=True)

@@ -467,11 +467,19 @@ def run_cli(
         )
         observers.append(rec)
     if live:
-        from pointd.record.live import LiveView
+        from pointd.record.live import LiveView, LiveViewError
 
-        observers.append(
-            LiveView(telemetry=rec, engine_config=cfg.engine, port=8765 if port is None else port)
-        )
+        try:
+            view = LiveView(
+                telemetry=rec, engine_config=cfg.engine, port=8765 if port is None else port
+            )
+        except LiveViewError as exc:
+            print(f"pointd replay: live view: {exc}", file=sys.stderr)
+            if rec is not None:
+                rec.close()
+            return 1
+        observers.append(view)
+        print(f"live view: {view.url} (connect Foxglove or Lichtblick)", file=sys.stderr)
     return asyncio.run(_replay_loaded(recording, cfg, speed, observers))
 
 

@@ -5,7 +5,6 @@
 (`pointd.record.live.LiveView`), which can share one Telemetry so messages are built once.
 """
 
-
 from __future__ import annotations
 
 import dataclasses
@@ -27,6 +26,7 @@ from pointd.core.engine import (
 )
 from pointd.core.pointing import BodyModel
 from pointd.record.scene import SceneBuilder, to_scene_update
+from pointd.record.schemas import schema_for
 from pointd.runtime.config import DEFAULT_SCENE_HZ
 
 DEFAULT_STATE_HZ = 10.0
@@ -218,8 +218,15 @@ class Telemetry:
             import foxglove
 
             meta = {"rate_hz": f"{rate:g}"} if (rate := self.rate_hz(topic)) else None
+            name, schema = schema_for(topic)
             ch = foxglove.Channel(
-                topic, message_encoding="json", context=self.context, metadata=meta
+                topic,
+                message_encoding="json",
+                schema=foxglove.Schema(
+                    name=name, encoding="jsonschema", data=json.dumps(schema).encode()
+                ),
+                context=self.context,
+                metadata=meta,
             )
             self._channels[topic] = ch
         return ch
@@ -471,5 +478,3 @@ def _to_h(frame: Sequence[float], p_r: Sequence[float]) -> tuple[float, float, f
     x, y, z, yaw = frame
     c, s = math.cos(yaw), math.sin(yaw)
     return (c * p_r[0] - s * p_r[1] + x, s * p_r[0] + c * p_r[1] + y, p_r[2] + z)
-
-

@@ -24,6 +24,7 @@ import numpy as np
 
 from pointd.core.engine import Engine, EngineConfig, Event
 from pointd.core.interaction import to_h
+from pointd.record.live import LiveViewError
 from pointd.sim import scenarios
 from pointd.sim.person import SimPerson
 from pointd.sim.scenarios import PARTICIPANTS, Scenario, World, WorldBase
@@ -72,6 +73,8 @@ def run_scenario(
 
         rec = SimSession(sc, seed, record=record, live_port=live_port)
         progress = rec.tap_progress(progress)
+        if rec.live is not None:
+            progress(_live_line(rec.live.url, f"--scenario {sc.name}"))
     world = World(sc, seed=seed, progress=progress)
     if rec is not None:
         rec.attach(world)
@@ -95,6 +98,10 @@ def run_scenario(
     if rec is not None:
         rec.finish(res)
     return res
+
+
+def _live_line(url: str, layout_args: str) -> str:
+    return f"live view: {url} (connect Foxglove or Lichtblick; layout: pointd layout {layout_args})"
 
 
 def _fmt(v: object, unit: str = "") -> str:
@@ -218,18 +225,25 @@ def run_cli(
                 record=record,
                 live_port=live_port,
             )
+        except LiveViewError as exc:
+            print(f"pointd sim: live view: {exc}", file=sys.stderr)
+            return 1
         except (ValueError, OSError) as exc:
             print(f"pointd sim: {exc}", file=sys.stderr)
             return 2
     else:
-        res = run_scenario(
-            scenario,
-            seed=seed,
-            progress=progress,
-            realtime=realtime or live_port is not None,  # a live view at wall-clock pace
-            record=record,
-            live_port=live_port,
-        )
+        try:
+            res = run_scenario(
+                scenario,
+                seed=seed,
+                progress=progress,
+                realtime=realtime or live_port is not None,  # a live view at wall-clock pace
+                record=record,
+                live_port=live_port,
+            )
+        except LiveViewError as exc:
+            print(f"pointd sim: live view: {exc}", file=sys.stderr)
+            return 1
     if json_out:
         from pointd.record.report import tidy_json
 
@@ -420,7 +434,9 @@ def run_with_config(
     if live_port is not None:  # live view (h10), sharing the recorder's channels if any
         from pointd.record.live import LiveView
 
-        observers.append(LiveView(telemetry=rec, engine_config=engine.config, port=live_port))
+        view = LiveView(telemetry=rec, engine_config=engine.config, port=live_port)
+        observers.append(view)
+        progress(_live_line(view.url, f"--config {config_path}"))
     sup = Supervisor(config, imus={user: imu}, engine=engine, observers=observers)
     world = LiveWorld(sc, user, engine, person, sup.robots, sup.clock, progress)
     holder["world"] = world
