@@ -978,6 +978,10 @@ class BebopDriver:
         if tries > 1:
             log.warning("%s: emergency stop acknowledged after %d tries", self.name, tries)
 
+    async def reset_emergency(self) -> None:
+        """Nothing to send: after Piloting.Emergency the drone reports its own flying state
+        (ardrone3 PilotingState.FlyingStateChanged) and takes off again when asked."""
+
     async def move_by(self, dx: float, dy: float, dz: float, dyaw: float = 0.0) -> None:
         """Relative move in the body frame (x forward, y right, z down, as moveBy defines)."""
         link = await self._await_link()

@@ -617,6 +617,7 @@ def estop(ctx: Ctx, robot: str | None, as_json: bool) -> None:
     sys.exit(estop_all(ctx, robot, as_json=as_json))
 
 
+_simple("reset", "Clear ROBOT's emergency stop, on the ground only (the vehicle's recovery).", _robot())
 _simple(
     "localize",
     "Localize from motion: hovering robots fly their patterns, the user follows one.",

@@ -110,6 +110,8 @@ class Robot(Protocol):
         """Motors off where the vehicle supports it, else land now."""
         ...
 
+    # Optional: `async def reset_emergency(self) -> None`, the vehicle's own recovery from an
+    # emergency stop, called on the ground only; a driver without it has nothing to clear.
 
 @runtime_checkable
 class ExternalPoseSink(Protocol):

@@ -24,6 +24,7 @@ import numpy as np
 
 from pointd.core.engine import Engine, EngineConfig, Event
 from pointd.core.interaction import to_h
+from pointd.record.live import LiveViewError
 from pointd.sim import scenarios
 from pointd.sim.person import SimPerson
 from pointd.sim.scenarios import PARTICIPANTS, Scenario, World, WorldBase
@@ -72,6 +73,8 @@ def run_scenario(
 
         rec = SimSession(sc, seed, record=record, live_port=live_port)
         progress = rec.tap_progress(progress)
+        if rec.live is not None:
+            progress(_live_line(rec.live.url, f"--scenario {sc.name}"))
     world = World(sc, seed=seed, progress=progress)
     if rec is not None:
         rec.attach(world)
@@ -95,6 +98,10 @@ def run_scenario(
     if rec is not None:
         rec.finish(res)
     return res
+
+
+def _live_line(url: str, layout_args: str) -> str:
+    return f"live view: {url} (connect Foxglove or Lichtblick; layout: pointd layout {layout_args})"
 
 
 def _fmt(v: object, unit: str = "") -> str:
@@ -221,20 +228,29 @@ def run_cli(
                 live_port=live_port,
                 placement=placement,
             )
+        except LiveViewError as exc:
+            print(f"pointd sim: live view: {exc}", file=sys.stderr)
+            return 1
         except (ValueError, OSError) as exc:
             print(f"pointd sim: {exc}", file=sys.stderr)
             return 2
     else:
-        res = run_scenario(
-            scenario,
-            seed=seed,
-            progress=progress,
-            realtime=realtime or live_port is not None,  # a live view at wall-clock pace
-            record=record,
-            live_port=live_port,
-        )
+        try:
+            res = run_scenario(
+                scenario,
+                seed=seed,
+                progress=progress,
+                realtime=realtime or live_port is not None,  # a live view at wall-clock pace
+                record=record,
+                live_port=live_port,
+            )
+        except LiveViewError as exc:
+            print(f"pointd sim: live view: {exc}", file=sys.stderr)
+            return 1
     if json_out:
-        print(json.dumps(res, indent=2, default=str))
+        from pointd.record.report import tidy_json
+
+        print(json.dumps(tidy_json(res), indent=2, default=str))
     else:
         print(format_report(res))
     return 0 if _passed(res) else 1
@@ -368,6 +384,29 @@ def _map_scenario(sc: Scenario, robot_names: tuple[str, ...]) -> Scenario:
     return scenarios.with_overrides(sc, robots=robots, follow=follow)
 
 
+def _scenario_message(sc: Scenario, seed: int, t: float, frames: dict[str, object]) -> dict:
+    """The /sim/scenario record of a `--config` run (what `pointd analyze` segments by):
+    the scenario's targets and order, with the configured robots' frames."""
+    from pointd.sim.session import scenario_record
+
+    msg = scenario_record(sc, seed, t)
+    for r in msg["robots"]:
+        frame = frames.get(r["name"])
+        r["frame"] = None if frame is None else list(frame)
+        r["known"] = frame is not None
+    return msg
+
+
+def _record_truth(rec: object, world: LiveWorld) -> None:
+    """Each simulated robot's true position, as the plain loop records it."""
+    for name, dev in world.devices.items():
+        model = getattr(dev, "robot", None)
+        if model is not None and hasattr(model, "true_position_h"):
+            rec.on_truth(
+                world.t, name, model.true_position_h, getattr(model, "true_position", None)
+            )
+
+
 def run_with_config(
     scenario: str,
     config_path: str,
@@ -428,7 +467,9 @@ def run_with_config(
     if live_port is not None:  # live view (h10), sharing the recorder's channels if any
         from pointd.record.live import LiveView
 
-        observers.append(LiveView(telemetry=rec, engine_config=engine.config, port=live_port))
+        view = LiveView(telemetry=rec, engine_config=engine.config, port=live_port)
+        observers.append(view)
+        progress(_live_line(view.url, f"--config {config_path}"))
     sup = Supervisor(config, imus={user: imu}, engine=engine, observers=observers)
     unframed = [r.name for r in ec.robots if r.frame is None]
     placements = {unframed[0]: placement} if placement is not None and unframed else None
@@ -438,9 +479,15 @@ def run_with_config(
     stop = asyncio.Event()
     wall0 = time.perf_counter()
 
+    if rec is not None:
+        frames = {r.name: r.frame for r in ec.robots}
+        rec.log("/sim/scenario", world.t, _scenario_message(sc, seed, world.t, frames))
+
     def on_tick(t: float, _engine: Engine) -> None:
         events, tap.pending = tap.pending, []
         world.on_tick(events)
+        if rec is not None:
+            _record_truth(rec, world)
         if not participant.done:
             participant.update()
         if participant.done or world.elapsed() >= sc.time_limit_s:

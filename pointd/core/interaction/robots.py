@@ -7,6 +7,7 @@ it uses; pure, every method takes the time.
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
@@ -15,6 +16,7 @@ from pointd.core.actions import (
     EmergencyStop,
     Hover,
     Land,
+    ResetEmergency,
     SendSetpoint,
     Takeoff,
 )
@@ -30,6 +32,8 @@ from pointd.core.interaction.tracks import (
 from pointd.core.safety import limit_step
 from pointd.core.types import FlightState, Setpoint
 
+log = logging.getLogger(__name__)
+
 
 class RobotFlows:
     """Robot-side flows: take-off, landing, emergency stop, hover, link loss and return, per-tick."""
@@ -43,12 +47,46 @@ class RobotFlows:
         r.filter.reset()
         self.set_mode(fx, r, mode, t)
 
-    def takeoff(self, fx: Effects, r: RobotTrack, t: float) -> None:
-        """Ask a landed robot to take off."""
+    def takeoff_refusal(self, r: RobotTrack) -> str | None:
+        """Why `r` may not take off now, or None: its hover height must lie in the geofence.
+
+        The hover height in {H} is the frame's z plus `takeoff_height` (a robot without a
+        known frame is taken to start on the user's floor). A robot outside the fence
+        horizontally may take off: the safety filter brings its first setpoint inside.
+        """
+        if r.flight == FlightState.EMERGENCY:
+            return (
+                "the vehicle still reports an emergency stop (a Crazyflie locked by one must "
+                "be restarted: power-cycle it)"
+            )
+        fraction = None if r.battery is None else r.battery.fraction
+        if fraction is not None and fraction < r.spec.battery.min_takeoff:
+            return (
+                f"battery at {fraction:.0%}, below the take-off minimum "
+                f"{r.spec.battery.min_takeoff:.0%}: charge or swap it"
+            )
+        s = self.config.safety
+        lo, hi = s.geofence_min, s.geofence_max
+        frame = next(iter(r.frames.values()), None)
+        z = (frame[2] if frame is not None else 0.0) + r.spec.takeoff_height
+        if not lo[2] <= z <= hi[2]:
+            return (
+                f"take-off height {r.spec.takeoff_height:g} m would hover at {z:g} m, outside "
+                f"the geofence ({lo[2]:g}..{hi[2]:g} m)"
+            )
+        return None
+
+    def takeoff(self, fx: Effects, r: RobotTrack, t: float) -> bool:
+        """Ask a landed robot to take off; False (a `takeoff_refused` event) if it may not."""
+        why = self.takeoff_refusal(r)
+        if why is not None:
+            fx.event(t, "takeoff_refused", robot=r.name, reason=why)
+            return False
         p = r.position_r()
         r.home_r = None if p is None else p.copy()
         fx.act(Takeoff(r.name, r.spec.takeoff_height))
         self.set_mode(fx, r, RobotMode.TAKING_OFF, t)
+        return True
 
     def land_robot(self, fx: Effects, r: RobotTrack, t: float) -> None:
         """Land a robot where it is now, detaching its user."""
@@ -63,6 +101,13 @@ class RobotFlows:
         fx.act(EmergencyStop(r.name))
         fx.event(t, "emergency_stop", robot=r.name)
         self.set_mode(fx, r, RobotMode.EMERGENCY, t)
+
+    def reset_emergency(self, fx: Effects, r: RobotTrack, t: float) -> None:
+        """Clear `r`'s emergency stop: the vehicle's own recovery, then landed again."""
+        fx.act(ResetEmergency(r.name))
+        fx.event(t, "emergency_reset", robot=r.name)
+        r.battery_alert = None
+        self.set_mode(fx, r, RobotMode.LANDED, t)
 
     def _link_down(self, r: RobotTrack, t: float) -> str | None:
         """Why `r` counts as unreachable now, or None: link state, or an airborne robot silent."""
@@ -142,7 +187,29 @@ class RobotFlows:
         sp = tuple(float(v) for v in r.return_sp)
         fx.act(SendSetpoint(r.name, Setpoint(t, sp)))
 
+    def _battery_check(self, fx: Effects, r: RobotTrack, t: float) -> None:
+        """Warn once when the battery runs low; land an airborne robot at the critical level."""
+        fraction = None if r.battery is None else r.battery.fraction
+        if fraction is None or not math.isfinite(fraction):
+            return
+        limits = r.spec.battery
+        if fraction > limits.warn:
+            r.battery_alert = None  # charged or swapped: a new warning next time
+            return
+        if fraction <= limits.land and r.mode in AIRBORNE:
+            if r.battery_alert != "critical":
+                r.battery_alert = "critical"
+                log.warning("robot %s: battery %.0f%%: landing", r.name, 100 * fraction)
+                fx.event(t, "battery_critical", robot=r.name, fraction=fraction, action="land")
+                self.land_robot(fx, r, t)
+            return
+        if r.battery_alert is None:
+            r.battery_alert = "low"
+            log.warning("robot %s: battery low (%.0f%%)", r.name, 100 * fraction)
+            fx.event(t, "battery_low", robot=r.name, fraction=fraction)
+
     def _robot_bookkeeping(self, fx: Effects, r: RobotTrack, t: float) -> None:
+        self._battery_check(fx, r, t)
         down = None if r.mode == RobotMode.LOST else self._link_down(r, t)
         if down is not None and r.mode not in (RobotMode.LANDED, RobotMode.EMERGENCY):
             self._disown(fx, r, t, "robot link lost")
