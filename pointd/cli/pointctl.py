@@ -385,6 +385,17 @@ _simple(
 )
 
 
+@cli.command()
+@click.argument("text", nargs=-1, required=True)
+@click.option("--user", "-u", default=None, help="User (default: the only one).")
+@click.option("--json", "as_json", is_flag=True, help="JSON reply.")
+@click.pass_obj
+def say(ctx: Ctx, text: tuple[str, ...], user: str | None, as_json: bool) -> None:
+    """Say TEXT as a spoken command with the pointing of the moment ("You!", "Go there!")."""
+    args = {"text": " ".join(text), **({"user": user} if user else {})}
+    sys.exit(run_command(ctx, "say", args, as_json=as_json))
+
+
 @cli.command(name="call")
 @click.argument("name")
 @click.argument("args", required=False, default="{}")

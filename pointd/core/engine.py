@@ -37,6 +37,7 @@ from pointd.core.interaction import (
     UserPhase,
     UserTrack,
 )
+from pointd.core.modalities import Modalities
 from pointd.core.settings import (  # noqa: F401  (re-exported: the engine's config types)
     LINK_LOSS_POLICIES,
     EngineConfig,
@@ -101,6 +102,7 @@ class Engine:
             raise ValueError("user and robot names must be unique")
         self.config = config
         self.core = Interaction(config)
+        self.extras = Modalities(config)  # speech, things, laser (pointd.core.modalities)
         self._pending: list[Action] = []
         self._events: list[Event] = []
         self._last_t = 0.0
@@ -126,7 +128,9 @@ class Engine:
 
     def on_button(self, user: str, event: ButtonEvent) -> None:
         """A button press or release on `user`'s wearable."""
-        if self._user(user) is not None:
+        if self._user(user) is not None and not self.extras.on_button(
+            self.core, user, event.pressed, event.button, event.t
+        ):
             self.core.on_button(user, event.pressed, event.button, event.t)
 
     def on_imu_link(self, user: str, status: LinkStatus) -> None:
@@ -186,7 +190,9 @@ class Engine:
     def tick(self, t: float) -> list[Action]:
         """Run one step at time `t`; return what devices must do now."""
         self._last_t = t
-        return self._absorb(self.core.step(t))
+        fx = self.core.step(t)
+        self.extras.step(self.core, fx, t)
+        return self._absorb(fx)
 
     def step_user(self, user: str, t: float) -> list[Action]:
         """Turn `user`'s newest sample into its robot's setpoint at once (the fast path).
@@ -343,6 +349,13 @@ class Engine:
         self.core.start_localization(fx, u, robots, t)
         return {"user": u.name, "robots": [r.name for r in robots]}
 
+    def _cmd_say(self, fx: Effects, args: dict, t: float) -> dict:
+        u = self._arg_user(args)
+        try:
+            return {"user": u.name, **self.extras.say(self.core, fx, u.name, args.get("text"), t)}
+        except ValueError as exc:  # not understood, or refused: the message says which
+            raise CommandError(str(exc)) from None
+
     # ------------------------------------------------------------------ lifecycle
 
     def shutdown(self, t: float) -> list[Action]:
@@ -403,7 +416,7 @@ class Engine:
                 name,
                 {"residual_deg": None, "estimate": None, "uncertainty": None, "good_enough": False},
             )
-        return {"t": t, "users": users, "robots": robots, "localization": loc}
+        return {"t": t, "users": users, "robots": robots, "localization": loc, **self.extras.snapshot()}
 
     def drain_events(self) -> list[Event]:
         """Events since the last call."""
@@ -421,6 +434,7 @@ COMMANDS = (
     "calibrate",
     "estop",
     "localize",
+    "say",
 )
 
 

@@ -24,11 +24,12 @@ import numpy as np
 
 from pointd.core.engine import Engine, EngineConfig, Event
 from pointd.core.interaction import to_h
-from pointd.sim import scenarios
+from pointd.sim import modalities, scenarios
 from pointd.sim.person import SimPerson
 from pointd.sim.scenarios import PARTICIPANTS, Scenario, World, WorldBase
 
 log = logging.getLogger(__name__)
+modalities.register()  # the speech, things and laser scenarios
 
 
 def _finalize(
@@ -72,7 +73,7 @@ def run_scenario(
 
         rec = SimSession(sc, seed, record=record, live_port=live_port)
         progress = rec.tap_progress(progress)
-    world = World(sc, seed=seed, progress=progress)
+    world = scenarios.WORLDS.get(sc.name, World)(sc, seed=seed, progress=progress)
     if rec is not None:
         rec.attach(world)
     participant = PARTICIPANTS[sc.name](world)

@@ -820,6 +820,8 @@ PARTICIPANTS: dict[str, type[Participant]] = {
     "landing": LandingParticipant,
     "identify": IdentifyParticipant,
 }
+#: Scenarios whose devices need more than `World` (pointd.sim.modalities registers them).
+WORLDS: dict[str, type[World]] = {}
 
 
 def get(name: str) -> Scenario:

@@ -1,0 +1,175 @@
+"""Simulated sessions of the thesis's other ways in (issue: speech, things, laser).
+
+Scenarios
+---------
+* ``speech`` (ch. 5.1.1): three co-localized robots hover; the participant points at one and
+  says "You and another 1!" (it and its nearest neighbour are selected), points at a floor
+  spot and says "Go there!" (the pair flies there keeping its formation), then "Land!". An
+  unknown phrase first is refused with what was understood. Reports the utterance-to-action
+  latency (simulated: the engine's part only) and where the group arrived.
+
+`register()` adds these to `pointd.sim.scenarios`'s tables; the runner calls it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from pointd.core.engine import CommandError, InteractionConfig, SafetyConfig
+from pointd.core.feedback import PURPLE
+from pointd.sim import scenarios
+from pointd.sim.scenarios import (
+    MODEL_BODY,
+    PERSON,
+    TRUE_BODY,
+    Participant,
+    RobotSetup,
+    Scenario,
+    World,
+)
+
+KNOWN = (0.0, 0.0, 0.0, 0.0)  # co-localized: T_hr known (motion capture in the thesis)
+
+
+def speech() -> Scenario:
+    """Spoken selection and motion commands with pointing (see module docstring)."""
+    return Scenario(
+        name="speech",
+        description="speech (ch. 5.1.1): 'You and another 1!', 'Go there!', 'Land!' with pointing",
+        robots=(
+            RobotSetup("cf1", (2.0, 1.4, 0.0), KNOWN),
+            RobotSetup("cf2", (2.6, -0.2, 0.0), KNOWN),
+            RobotSetup("cf3", (2.2, -1.3, 0.0), KNOWN),
+        ),
+        targets=(scenarios.Target("spot", (3.0, 1.0, 0.0)),),
+        order=(),
+        interaction=InteractionConfig(land_by_pointing=False),
+        safety=SafetyConfig(geofence_min=(-3.5, -3.5, 0.0), geofence_max=(3.5, 3.5, 2.5)),
+        true_body=TRUE_BODY,
+        model_body=MODEL_BODY,
+        person=dict(PERSON),
+        time_limit_s=90.0,
+    )
+
+
+class SpeechParticipant(Participant):
+    """Ch. 5.1.1: select two robots by voice and pointing, send them to a spot, land them."""
+
+    AIM_S = 1.5  # the arm settles on a target before the participant speaks
+
+    def __init__(self, world: World) -> None:
+        super().__init__(world)
+        self.latencies: list[float] = []
+        self.refusal: str | None = None
+        self.selected: list[str] = []
+        self.arrived: dict[str, float] = {}
+        self.said_t = 0.0
+        self.start_h: dict[str, np.ndarray] = {}
+        self.goals: dict[str, list[float]] = {}
+        self.go_t = 0.0
+        self.travel_s: float | None = None
+
+    def _say(self, text: str) -> dict | None:
+        w = self.w
+        self.said_t = w.t
+        try:
+            reply = w.engine.command("say", {"text": text}, w.t)
+        except CommandError as exc:
+            w.say(f"said {text!r}: {exc}")
+            return None
+        w.say(f"said {text!r}: {reply.get('verb')}")
+        return reply
+
+    def _acted(self, robots: list[str]) -> None:
+        """Latency: from the utterance to the first tick carrying its actions (LED, move, land)."""
+        self.latencies.append(self.w.t - self.said_t)
+
+    def update(self) -> None:
+        w, sc = self.w, self.w.scenario
+        if self.phase == "start":
+            self.press_to_take_off("cf2", "press: all three robots take off")
+        elif self.phase == "taking_off":
+            if all(w.state(n) == "autonomous" for n in w.robots) and self.since() > 1.0:
+                w.person.point_at(w.robot_h("cf2"))
+                w.watch = None
+                self.goto("mumble")
+        elif self.phase == "mumble" and self.since() > self.AIM_S:
+            if self._say("You and another banana!") is None:
+                self.refusal = "refused"
+            self.goto("select")
+        elif self.phase == "select" and self.since() > 0.5:
+            reply = self._say("You and another 1!")
+            if reply is None:
+                self.failed = "selection refused"
+                self.done = True
+                return
+            self.selected = list(reply["selected"])
+            self.goto("selected")
+        elif self.phase == "selected":
+            if all(w.robots[n].led is not None and w.robots[n].led.rgb == PURPLE for n in self.selected):
+                self._acted(self.selected)  # the robots show they are selected
+                spot = sc.target("spot").p
+                w.person.point_at(spot)
+                w.say(f"pointing at the floor spot ({spot[0]:.1f}, {spot[1]:.1f})")
+                self.goto("aim_spot")
+        elif self.phase == "aim_spot" and self.since() > self.AIM_S:
+            self.start_h = {n: w.robot_h(n).copy() for n in self.selected}
+            reply = self._say("Go there!")
+            if reply is None:
+                self.failed = "go there refused"
+                self.done = True
+                return
+            self.goals = reply["goals"]
+            self.go_t = w.t
+            self.goto("going")
+        elif self.phase == "going":
+            if len(self.latencies) == 1 and any(
+                float(np.linalg.norm(w.robot_h(n) - self.start_h[n])) > 1e-6 for n in self.selected
+            ):
+                self._acted(self.selected)
+            for e in w.new_events:
+                if e.kind == "arrived":
+                    self.arrived[e.data["robot"]] = e.data["error_m"]
+            if set(self.arrived) >= set(self.selected):
+                self.travel_s = w.t - self.go_t
+                w.say(f"arrived after {self.travel_s:.1f} s; saying 'Land!'")
+                self._say("Land!")
+                self.goto("landing")
+        elif self.phase == "landing":
+            if len(self.latencies) == 2 and any(w.state(n) == "landing" for n in self.selected):
+                self._acted(self.selected)
+            if all(w.state(n) == "landed" for n in self.selected):
+                w.say("both landed")
+                self.done = True
+
+    def result(self) -> dict:
+        w, sc = self.w, self.w.scenario
+        out: dict = {
+            "selected": self.selected,
+            "unknown_phrase_refused": self.refusal is not None,
+            "utterance_to_action_s": [round(x, 3) for x in self.latencies],
+        }
+        if self.goals:
+            spot = sc.target("spot").p
+            pts = np.array([w.robot_h(n) for n in self.selected])
+            centre = pts[:, :2].mean(axis=0)
+            out["group_centre_error_m"] = float(math.hypot(*(centre - spot[:2])))
+            out["travel_s"] = self.travel_s
+            out["others_hovering"] = all(
+                w.state(n) == "autonomous" for n in w.robots if n not in self.selected
+            )
+        return out
+
+
+SCENARIOS = {"speech": speech}
+PARTICIPANTS = {"speech": SpeechParticipant}
+WORLDS: dict[str, type[World]] = {}
+
+
+def register() -> None:
+    """Add these scenarios to pointd.sim.scenarios' tables (idempotent)."""
+    scenarios.SCENARIOS.update(SCENARIOS)
+    scenarios.PARTICIPANTS.update(PARTICIPANTS)
+    scenarios.WORLDS.update(WORLDS)
