@@ -72,6 +72,13 @@ async def run_daemon(config: Config, imus: dict, robots: dict, *, live: bool = F
     view = _live_view(config, recorder, live)
     if view is not None:
         observers.append(view)
+    from drivers.modalities import observers as modality_observers
+
+    try:
+        observers += modality_observers(config)  # MQTT lights for [[things]]
+    except RuntimeError as exc:  # a missing optional extra: say which
+        log.error("pointd: %s", exc)
+        return 2
     sup = Supervisor(config, imus=imus, robots=robots, observers=observers)
     try:
         return await sup.run()

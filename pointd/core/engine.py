@@ -179,6 +179,10 @@ class Engine:
         if r is not None:
             r.battery = battery
 
+    def on_thing_state(self, thing: str, on: bool, brightness: float | None, t: float) -> None:
+        """What a thing's device (a smart light) says it is: on/off, brightness in [0, 1]."""
+        self.extras.on_thing_state(thing, on, brightness, t)
+
     # ------------------------------------------------------------------ tick
 
     def _absorb(self, fx: Effects) -> list[Action]:

@@ -1,4 +1,5 @@
-"""The thesis's other ways in, beside pointing and buttons: spoken commands (5.1.1).
+"""The thesis's other ways in, beside pointing and buttons: spoken commands (5.1.1) and pointing
+at things (7.2).
 
 `Modalities` is what the engine facade holds for them: it sees every tick after the
 interaction flows, may take a button press first, and answers the `say` command. Each
@@ -7,18 +8,21 @@ modality keeps its own state in its own module; this only wires them. Pure.
 
 from __future__ import annotations
 
-from pointd.core.interaction import Effects, Interaction
+from pointd.core.interaction import Effects, Interaction, UserPhase
 from pointd.core.settings import EngineConfig
 from pointd.core.speech import parse
+from pointd.core.things import ThingsFlow
 from pointd.core.voice import VoiceFlow
 
 
 class Modalities:
-    """Voice commands of one engine (see module docstring)."""
+    """Voice commands and things of one engine (see module docstring)."""
 
     def __init__(self, config: EngineConfig) -> None:
         self.config = config
         self.voice = VoiceFlow()
+        self.things = ThingsFlow(config.things, config.things_config)
+        self._fx = Effects()  # what inputs between ticks caused (a things button press)
 
     def say(self, core: Interaction, fx: Effects, user: str, text: object, t: float) -> dict:
         """Parse and carry out an utterance; raises speech.NotUnderstood or voice.Refused."""
@@ -26,13 +30,35 @@ class Modalities:
         return self.voice.execute(core, fx, user, utt, t)
 
     def on_button(self, core: Interaction, user: str, pressed: bool, button: int, t: float) -> bool:
-        """True if a modality took this button event (the flows then never see it)."""
-        return False
+        """True if a modality took this button event (the flows then never see it).
+
+        The things button, pressed by a user not busy with a robot while pointing at a thing,
+        latches it; its release goes to the flows, which ignore a button they never saw.
+        """
+        button_ok = self.things.specs and button == self.config.things_config.button
+        if not (pressed and button_ok and self._free(core, user, t)):
+            return False
+        return self.things.press(self._fx, user, core.users[user].ray, t)
+
+    @staticmethod
+    def _free(core: Interaction, user: str, t: float) -> bool:
+        u = core.users[user]
+        return u.phase in (UserPhase.IDLE, UserPhase.READY) and not core.is_stale(u, t)
+
+    def on_thing_state(self, thing: str, on: bool, brightness: float | None, t: float) -> None:
+        """A thing's device reports its state."""
+        self.things.on_state(thing, on, brightness, t)
 
     def step(self, core: Interaction, fx: Effects, t: float) -> None:
         """One tick, after the interaction flows."""
+        pending, self._fx = self._fx, Effects()
+        fx.actions.extend(pending.actions)
+        fx.events.extend(pending.events)
         self.voice.step(core, fx, t)
+        if self.things.specs:
+            for name, u in core.users.items():
+                self.things.step_user(fx, name, u.ray, self._free(core, name, t), t)
 
     def snapshot(self) -> dict:
         """JSON-able state of the modalities."""
-        return {"voice": self.voice.snapshot()}
+        return {"voice": self.voice.snapshot(), "things": self.things.snapshot()}

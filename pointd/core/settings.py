@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from pointd.core.surfaces import WORKSPACE_KINDS
+from pointd.core.things import ThingsConfig, ThingSpec
 from pointd.core.types import Vec3
 
 if TYPE_CHECKING:
@@ -184,3 +185,5 @@ class EngineConfig:
     interaction: InteractionConfig = field(default_factory=InteractionConfig)
     tick_hz: float = 50.0
     on_stop: str = "hover"
+    things: tuple[ThingSpec, ...] = ()  # pointing at things (pointd.core.things)
+    things_config: ThingsConfig = field(default_factory=ThingsConfig)

@@ -31,6 +31,7 @@ from typing import Any
 from pointd.core.engine import EngineConfig, InteractionConfig, RobotSpec, SafetyConfig, UserSpec
 from pointd.core.pointing import BodyModel, mount_rotation
 from pointd.runtime.devices import ImuSource, Robot
+from pointd.runtime.modalities_config import parse_things
 from pointd.runtime.security import SecurityConfig, parse_security
 
 log = logging.getLogger(__name__)
@@ -435,6 +436,9 @@ TOP_KEYS = {
     "users",
     "robots",
     "live",
+    "things",  # pointing at things (pointd.runtime.modalities_config)
+    "pointing_things",
+    "mqtt",
 }
 
 
@@ -456,6 +460,10 @@ def parse_config(data: dict, *, source: str | None = None) -> Config:
         InteractionConfig, _table(data.get("interaction", {}), "interaction"), "interaction"
     )
     _check_live(data.get("live"))
+    try:
+        things, things_config = parse_things(data)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     users, imus = [], []
     for i, entry in enumerate(_array_of_tables(data, "users")):
         spec, imu = _parse_user(entry, f"users[{i}]")
@@ -476,6 +484,8 @@ def parse_config(data: dict, *, source: str | None = None) -> Config:
         interaction=interaction,
         tick_hz=tick_hz,
         on_stop=on_stop,
+        things=things,
+        things_config=things_config,
     )
     return Config(
         node=node,

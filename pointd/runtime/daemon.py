@@ -209,6 +209,9 @@ class Supervisor:
         self.fast_path = True
         self._fast_actions: list[Action] = []
         self._tasks: set[asyncio.Task] = set()
+        # Carriers of actions beyond the robots' and wearables' (drivers.modalities registers
+        # e.g. ThingSet -> the MQTT lights): type -> callable returning an awaitable or None.
+        self.extra_actions: dict[type, Callable[[Any], Awaitable[None] | None]] = {}
         self._device_tasks: list[asyncio.Task] = []
         self._stop: asyncio.Event | None = None
         self._status_at = -1e9
@@ -355,6 +358,8 @@ class Supervisor:
                 return self.imus[u].vibrate(h)
             case UserLed(user=u, led=led):
                 return self.imus[u].set_led(led)
+        if type(action) in self.extra_actions:
+            return self.extra_actions[type(action)](action)
         raise TypeError(f"unknown action {action!r}")
 
     def dispatch(self, action: Action) -> asyncio.Task | None:

@@ -7,6 +7,11 @@ Scenarios
   spot and says "Go there!" (the pair flies there keeping its formation), then "Land!". An
   unknown phrase first is refused with what was understood. Reports the utterance-to-action
   latency (simulated: the engine's part only) and where the group arrived.
+* ``things`` (ch. 7.2): two smart lights, a ceiling lamp (a point) and a desk lamp (a box).
+  The participant points at the lamp and holds still (it previews at 30%, then latches on),
+  glances at the desk lamp and away (preview, then back off), switches the desk lamp on and
+  the ceiling lamp off again. Simulated lights report their state back as a Zigbee2MQTT
+  device does on its state topic.
 
 `register()` adds these to `pointd.sim.scenarios`'s tables; the runner calls it.
 """
@@ -14,11 +19,14 @@ Scenarios
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 
-from pointd.core.engine import CommandError, InteractionConfig, SafetyConfig
+from pointd.core.actions import Action
+from pointd.core.engine import CommandError, EngineConfig, InteractionConfig, SafetyConfig
 from pointd.core.feedback import PURPLE
+from pointd.core.things import ThingsConfig, ThingSet, ThingSpec
 from pointd.sim import scenarios
 from pointd.sim.scenarios import (
     MODEL_BODY,
@@ -163,9 +171,126 @@ class SpeechParticipant(Participant):
         return out
 
 
-SCENARIOS = {"speech": speech}
-PARTICIPANTS = {"speech": SpeechParticipant}
-WORLDS: dict[str, type[World]] = {}
+THINGS = (
+    ThingSpec("ceiling", position=(2.5, 1.0, 2.4)),
+    ThingSpec("desk", box=((1.6, -2.0, 0.7), (2.2, -1.4, 1.0))),
+)
+
+
+class ThingsScenario(Scenario):
+    """A scenario with things to point at."""
+
+    def engine_config(self) -> EngineConfig:
+        return replace(super().engine_config(), things=THINGS, things_config=ThingsConfig())
+
+
+def things() -> Scenario:
+    """Pointing at smart lights (see module docstring)."""
+    return ThingsScenario(
+        name="things",
+        description="things (ch. 7.2): point at a light and hold still to switch it",
+        robots=(),
+        targets=(),
+        order=(),
+        interaction=InteractionConfig(),
+        safety=SafetyConfig(),
+        true_body=TRUE_BODY,
+        model_body=MODEL_BODY,
+        person=dict(PERSON),
+        time_limit_s=60.0,
+    )
+
+
+class ThingsWorld(World):
+    """The world plus simulated lights that report their state, as a Zigbee2MQTT bulb does."""
+
+    def __init__(self, *args: object, **kw: object) -> None:
+        super().__init__(*args, **kw)
+        self.lights: dict[str, tuple[bool, float]] = {s.name: (False, 1.0) for s in THINGS}
+        self.light_log: list[tuple[float, str, bool, float]] = []
+
+    def dispatch(self, actions: list[Action]) -> None:
+        rest = []
+        for a in actions:
+            if isinstance(a, ThingSet):
+                self.lights[a.thing] = (a.on, a.brightness if a.on else 0.0)
+                self.light_log.append((self.t, a.thing, a.on, a.brightness))
+                self.engine.on_thing_state(a.thing, a.on, a.brightness, self.t)
+            else:
+                rest.append(a)
+        super().dispatch(rest)
+
+
+class ThingsParticipant(Participant):
+    """Ch. 7.2: switch lights by pointing and holding still; a glance only previews."""
+
+    PLAN = (  # (what to point at, how long, what the participant expects after it)
+        ("ceiling", 3.5, {"ceiling": "on", "desk": "off"}),
+        ("desk-glance", 0.8, {"ceiling": "on", "desk": "preview"}),
+        ("away", 1.0, {"ceiling": "on", "desk": "off"}),
+        ("desk", 3.5, {"ceiling": "on", "desk": "on"}),
+        ("away", 1.0, {"ceiling": "on", "desk": "on"}),
+        ("ceiling", 3.5, {"ceiling": "off", "desk": "on"}),
+    )
+    AIM = {
+        "ceiling": (2.5, 1.0, 2.4),
+        "desk": (1.9, -1.7, 0.85),
+        "desk-glance": (1.9, -1.7, 0.85),
+        "away": (3.0, -0.2, 0.0),
+    }
+
+    def __init__(self, world: World) -> None:
+        super().__init__(world)
+        self.k = -1
+        self.latch_s: list[float] = []
+        self.mismatches: list[str] = []
+        self.previews = 0
+
+    def update(self) -> None:
+        w = self.w
+        for e in w.new_events:
+            if e.kind == "thing":
+                self.latch_s.append(e.t - self.phase_t)
+                w.say(f"{e.data['thing']} switched {'on' if e.data['on'] else 'off'} ({e.data['how']})")
+            elif e.kind == "thing_preview":
+                self.previews += 1
+        if self.k >= 0 and self.since() < self.PLAN[self.k][1]:
+            return
+        if self.k >= 0:
+            want = self.PLAN[self.k][2]
+            have = self._lights()
+            if have != want:
+                self.mismatches.append(f"after {self.PLAN[self.k][0]}: {have}, expected {want}")
+        self.k += 1
+        if self.k >= len(self.PLAN):
+            self.done = True
+            if self.mismatches:
+                self.failed = "; ".join(self.mismatches)
+            return
+        what = self.PLAN[self.k][0]
+        w.person.point_at(np.asarray(self.AIM[what], dtype=float))
+        w.say(f"points at {what}")
+        self.goto(what)
+
+    def _lights(self) -> dict[str, str]:
+        return {
+            n: "off" if not on else ("on" if b >= 1.0 else "preview")
+            for n, (on, b) in self.w.lights.items()
+        }
+
+    def result(self) -> dict:
+        return {
+            "lights": self._lights(),
+            "switches": len(self.latch_s),
+            "time_to_switch_s": [round(x, 2) for x in self.latch_s],
+            "previews": self.previews,
+            "mismatches": self.mismatches,
+        }
+
+
+SCENARIOS = {"speech": speech, "things": things}
+PARTICIPANTS = {"speech": SpeechParticipant, "things": ThingsParticipant}
+WORLDS: dict[str, type[World]] = {"things": ThingsWorld}
 
 
 def register() -> None:

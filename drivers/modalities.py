@@ -1,0 +1,17 @@
+"""The daemon observers of the thesis's other ways in, built from the config: MQTT lights
+for `[[things]]` (drivers.mqtt_things). Each optional stack is imported only when configured,
+so a missing extra fails only for the section that needs it, with a message naming it."""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+def observers(config: Any) -> list[Any]:
+    """Observers for the configured modalities; RuntimeError naming a missing extra."""
+    out: list[Any] = []
+    if config.engine.things:
+        from drivers.mqtt_things import MqttThings
+
+        out.append(MqttThings.from_config(config.raw))
+    return out

@@ -1,0 +1,102 @@
+"""Config sections of the thesis's other ways in: `[[things]]`, `[pointing_things]`, `[mqtt]`.
+
+Validated with the rest of the file (pointd.runtime.config calls `parse_things`); a problem is
+a ValueError whose message starts with the key path. The driver-side keys of a thing (how to
+reach it over MQTT) stay in its raw table, checked here, used by drivers/mqtt_things.py.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+from pointd.core.things import THING_ACTIONS, ThingsConfig, ThingSpec
+
+THING_KEYS = {"name", "position", "box", "action", "cone_deg", "preview_brightness",
+              "protocol", "topic", "command_topic", "state_topic", "brightness_scale"}  # fmt: skip
+PROTOCOLS = ("zigbee2mqtt", "homeassistant")
+MQTT_KEYS = {"host", "port", "username", "password", "client_id", "base_topic"}
+POINTING_KEYS = {"hold_s", "still_deg", "button"}
+
+
+def _vec3(v: object, path: str) -> tuple[float, float, float]:
+    ok = isinstance(v, list) and len(v) == 3
+    ok = ok and all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+    if not ok:
+        raise ValueError(f"{path}: must be [x, y, z] in metres, got {v!r}")
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+def _keys(t: object, allowed: set[str], path: str) -> dict:
+    if not isinstance(t, dict):
+        raise ValueError(f"{path}: must be a table, got {type(t).__name__}")
+    unknown = sorted(set(t) - allowed)
+    if unknown:
+        raise ValueError(f"{_join(path, unknown[0])}: unknown key (known: {', '.join(sorted(allowed))})")
+    return t
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def _thing(t: object, path: str) -> ThingSpec:
+    t = _keys(t, THING_KEYS, path)
+    name = t.get("name")
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"{path}.name: missing (a string)")
+    position = _vec3(t["position"], f"{path}.position") if "position" in t else None
+    box = None
+    if "box" in t:
+        b = t["box"]
+        if not (isinstance(b, list) and len(b) == 2):
+            raise ValueError(f"{path}.box: must be [[x, y, z], [x, y, z]] (min and max corners)")
+        box = (_vec3(b[0], f"{path}.box[0]"), _vec3(b[1], f"{path}.box[1]"))
+    action = t.get("action", "toggle")
+    if action not in THING_ACTIONS:
+        raise ValueError(f"{path}.action: must be one of {', '.join(THING_ACTIONS)}, got {action!r}")
+    protocol = t.get("protocol", "zigbee2mqtt")
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"{path}.protocol: must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
+    if protocol == "homeassistant" and not isinstance(t.get("command_topic"), str):
+        raise ValueError(f"{path}.command_topic: missing (homeassistant lights need one)")
+    scale = t.get("brightness_scale", 254 if protocol == "zigbee2mqtt" else 255)
+    if not (isinstance(scale, int) and not isinstance(scale, bool) and 1 <= scale <= 65535):
+        raise ValueError(f"{path}.brightness_scale: must be a positive integer, got {scale!r}")
+    kw: dict[str, Any] = {}
+    for k in ("cone_deg", "preview_brightness"):
+        if k in t:
+            kw[k] = float(t[k])
+    try:
+        return ThingSpec(name, position=position, box=box, action=action, **kw)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+
+
+def parse_things(data: Mapping[str, Any]) -> tuple[tuple[ThingSpec, ...], ThingsConfig]:
+    """The `[[things]]` and `[pointing_things]` of a parsed file; checks `[mqtt]` too."""
+    raw = data.get("things", [])
+    if not isinstance(raw, list):
+        raise ValueError("things: must be an array of tables ([[things]])")
+    specs = tuple(_thing(t, f"things[{i}]") for i, t in enumerate(raw))
+    names = [s.name for s in specs]
+    if len(set(names)) != len(names):
+        raise ValueError(f"things: names must be unique, got {names}")
+    p = _keys(data.get("pointing_things", {}), POINTING_KEYS, "pointing_things")
+    button = p.get("button")
+    if button is not None and not (isinstance(button, int) and button >= 0):
+        raise ValueError(f"pointing_things.button: must be a button number >= 0, got {button!r}")
+    try:
+        cfg = ThingsConfig(
+            hold_s=float(p.get("hold_s", 2.0)), still_deg=float(p.get("still_deg", 4.0)), button=button
+        )
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"pointing_things: {exc}") from None
+    m = _keys(data.get("mqtt", {}), MQTT_KEYS, "mqtt")
+    port = m.get("port", 1883)
+    if not (isinstance(port, int) and 0 < port < 65536):
+        raise ValueError(f"mqtt.port: must be a TCP port, got {port!r}")
+    if specs and "host" not in m:
+        raise ValueError("mqtt.host: missing ([[things]] are reached through an MQTT broker)")
+    return specs, cfg
