@@ -1,5 +1,5 @@
 """The daemon observers of the thesis's other ways in, built from the config: MQTT lights
-for `[[things]]` (drivers.mqtt_things). Each optional stack is imported only when configured,
+for `[[things]]` (drivers.mqtt_things), laser turrets for `[[turrets]]` (drivers.laser). Each optional stack is imported only when configured,
 so a missing extra fails only for the section that needs it, with a message naming it."""
 
 from __future__ import annotations
@@ -14,4 +14,8 @@ def observers(config: Any) -> list[Any]:
         from drivers.mqtt_things import MqttThings
 
         out.append(MqttThings.from_config(config.raw))
+    if config.engine.turrets:
+        from drivers.laser import LaserTurrets
+
+        out.append(LaserTurrets.from_config(config.engine.turrets, config.raw))
     return out

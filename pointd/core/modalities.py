@@ -1,5 +1,5 @@
-"""The thesis's other ways in, beside pointing and buttons: spoken commands (5.1.1) and pointing
-at things (7.2).
+"""The thesis's other ways in, beside pointing and buttons: spoken commands (5.1.1), pointing
+at things (7.2) and the laser dot (6.2).
 
 `Modalities` is what the engine facade holds for them: it sees every tick after the
 interaction flows, may take a button press first, and answers the `say` command. Each
@@ -9,6 +9,7 @@ modality keeps its own state in its own module; this only wires them. Pure.
 from __future__ import annotations
 
 from pointd.core.interaction import Effects, Interaction, UserPhase
+from pointd.core.laser import LaserFlow
 from pointd.core.settings import EngineConfig
 from pointd.core.speech import parse
 from pointd.core.things import ThingsFlow
@@ -16,12 +17,13 @@ from pointd.core.voice import VoiceFlow
 
 
 class Modalities:
-    """Voice commands and things of one engine (see module docstring)."""
+    """Voice commands, things and laser turrets of one engine (see module docstring)."""
 
     def __init__(self, config: EngineConfig) -> None:
         self.config = config
         self.voice = VoiceFlow()
         self.things = ThingsFlow(config.things, config.things_config)
+        self.laser = LaserFlow(config.turrets)
         self._fx = Effects()  # what inputs between ticks caused (a things button press)
 
     def say(self, core: Interaction, fx: Effects, user: str, text: object, t: float) -> dict:
@@ -58,7 +60,14 @@ class Modalities:
         if self.things.specs:
             for name, u in core.users.items():
                 self.things.step_user(fx, name, u.ray, self._free(core, name, t), t)
+        if self.laser.specs:
+            rays = {n: (None if core.is_stale(u, t) else u.ray) for n, u in core.users.items()}
+            self.laser.step(fx, rays, t)
 
     def snapshot(self) -> dict:
         """JSON-able state of the modalities."""
-        return {"voice": self.voice.snapshot(), "things": self.things.snapshot()}
+        return {
+            "voice": self.voice.snapshot(),
+            "things": self.things.snapshot(),
+            "laser": self.laser.snapshot(),
+        }

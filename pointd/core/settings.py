@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
+from pointd.core.laser import TurretSpec
 from pointd.core.surfaces import WORKSPACE_KINDS
 from pointd.core.things import ThingsConfig, ThingSpec
 from pointd.core.types import Vec3
@@ -187,3 +188,4 @@ class EngineConfig:
     on_stop: str = "hover"
     things: tuple[ThingSpec, ...] = ()  # pointing at things (pointd.core.things)
     things_config: ThingsConfig = field(default_factory=ThingsConfig)
+    turrets: tuple[TurretSpec, ...] = ()  # laser-dot feedback (pointd.core.laser)

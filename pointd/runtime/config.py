@@ -31,7 +31,7 @@ from typing import Any
 from pointd.core.engine import EngineConfig, InteractionConfig, RobotSpec, SafetyConfig, UserSpec
 from pointd.core.pointing import BodyModel, mount_rotation
 from pointd.runtime.devices import ImuSource, Robot
-from pointd.runtime.modalities_config import parse_things
+from pointd.runtime.modalities_config import parse_things, parse_turrets
 from pointd.runtime.security import SecurityConfig, parse_security
 
 log = logging.getLogger(__name__)
@@ -439,6 +439,7 @@ TOP_KEYS = {
     "things",  # pointing at things (pointd.runtime.modalities_config)
     "pointing_things",
     "mqtt",
+    "turrets",
 }
 
 
@@ -462,6 +463,7 @@ def parse_config(data: dict, *, source: str | None = None) -> Config:
     _check_live(data.get("live"))
     try:
         things, things_config = parse_things(data)
+        turrets = parse_turrets(data)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     users, imus = [], []
@@ -486,6 +488,7 @@ def parse_config(data: dict, *, source: str | None = None) -> Config:
         on_stop=on_stop,
         things=things,
         things_config=things_config,
+        turrets=turrets,
     )
     return Config(
         node=node,

@@ -1,4 +1,5 @@
-"""Config sections of the thesis's other ways in: `[[things]]`, `[pointing_things]`, `[mqtt]`.
+"""Config sections of the thesis's other ways in: `[[things]]`, `[pointing_things]`, `[mqtt]`,
+`[[turrets]]`.
 
 Validated with the rest of the file (pointd.runtime.config calls `parse_things`); a problem is
 a ValueError whose message starts with the key path. The driver-side keys of a thing (how to
@@ -11,6 +12,7 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
+from pointd.core.laser import TurretSpec
 from pointd.core.things import THING_ACTIONS, ThingsConfig, ThingSpec
 
 THING_KEYS = {"name", "position", "box", "action", "cone_deg", "preview_brightness",
@@ -100,3 +102,38 @@ def parse_things(data: Mapping[str, Any]) -> tuple[tuple[ThingSpec, ...], Things
     if specs and "host" not in m:
         raise ValueError("mqtt.host: missing ([[things]] are reached through an MQTT broker)")
     return specs, cfg
+
+
+TURRET_KEYS = {"name", "port", "baudrate", "position", "yaw_deg", "min_depression_deg",
+               "max_range_m", "pan_limit_deg", "user"}  # fmt: skip
+
+
+def parse_turrets(data: Mapping[str, Any]) -> tuple[TurretSpec, ...]:
+    """The `[[turrets]]` of a parsed file (laser-dot feedback); `port` is for the driver."""
+    raw = data.get("turrets", [])
+    if not isinstance(raw, list):
+        raise ValueError("turrets: must be an array of tables ([[turrets]])")
+    out = []
+    for i, t in enumerate(raw):
+        path = f"turrets[{i}]"
+        t = _keys(t, TURRET_KEYS, path)
+        name = t.get("name")
+        if not isinstance(name, str) or not name:
+            raise ValueError(f"{path}.name: missing (a string)")
+        if not isinstance(t.get("port"), str):
+            raise ValueError(f"{path}.port: missing (the serial device, e.g. /dev/ttyUSB0)")
+        kw: dict[str, Any] = {}
+        if "position" in t:
+            kw["position"] = _vec3(t["position"], f"{path}.position")
+        if "yaw_deg" in t:
+            kw["yaw"] = math.radians(float(t["yaw_deg"]))
+        for k in ("min_depression_deg", "max_range_m", "pan_limit_deg"):
+            if k in t:
+                kw[k] = float(t[k])
+        if "user" in t:
+            kw["user"] = str(t["user"])
+        try:
+            out.append(TurretSpec(name, **kw))
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
+    return tuple(out)

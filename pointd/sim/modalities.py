@@ -12,6 +12,10 @@ Scenarios
   glances at the desk lamp and away (preview, then back off), switches the desk lamp on and
   the ceiling lamp off again. Simulated lights report their state back as a Zigbee2MQTT
   device does on its state topic.
+* ``laser`` (ch. 6.2): a pan-tilt laser turret on the ceiling draws the pointed floor spot.
+  The participant points at four floor spots in turn, up at the sky, and at the floor again;
+  reports how far the dot lands from where they really point (the pointing model's bias,
+  which the dot lets them correct), and checks the beam went off (never up) for the sky.
 
 `register()` adds these to `pointd.sim.scenarios`'s tables; the runner calls it.
 """
@@ -26,6 +30,7 @@ import numpy as np
 from pointd.core.actions import Action
 from pointd.core.engine import CommandError, EngineConfig, InteractionConfig, SafetyConfig
 from pointd.core.feedback import PURPLE
+from pointd.core.laser import LaserAim, TurretSpec
 from pointd.core.things import ThingsConfig, ThingSet, ThingSpec
 from pointd.sim import scenarios
 from pointd.sim.scenarios import (
@@ -288,9 +293,128 @@ class ThingsParticipant(Participant):
         }
 
 
-SCENARIOS = {"speech": speech, "things": things}
-PARTICIPANTS = {"speech": SpeechParticipant, "things": ThingsParticipant}
-WORLDS: dict[str, type[World]] = {"things": ThingsWorld}
+TURRET = TurretSpec("turret", position=(0.3, 0.3, 2.2))
+
+
+class LaserScenario(Scenario):
+    """A scenario with a laser turret."""
+
+    def engine_config(self) -> EngineConfig:
+        return replace(super().engine_config(), turrets=(TURRET,))
+
+
+def laser() -> Scenario:
+    """Laser-dot feedback (see module docstring)."""
+    return LaserScenario(
+        name="laser",
+        description="laser dot (ch. 6.2): a ceiling turret shows the pointed floor spot",
+        robots=(),
+        targets=(
+            scenarios.Target("A", (2.5, 1.0, 0.0)),
+            scenarios.Target("B", (3.5, -1.5, 0.0)),
+            scenarios.Target("C", (1.2, -2.0, 0.0)),
+            scenarios.Target("D", (-1.5, 2.0, 0.0)),
+            scenarios.Target("sky", (3.0, 0.0, 3.5)),
+            scenarios.Target("E", (2.0, 0.0, 0.0)),
+        ),
+        order=("A", "B", "C", "D", "sky", "E"),
+        interaction=InteractionConfig(),
+        safety=SafetyConfig(),
+        true_body=TRUE_BODY,
+        model_body=MODEL_BODY,
+        person=dict(PERSON),
+        time_limit_s=60.0,
+    )
+
+
+class LaserWorld(World):
+    """The world plus a simulated turret: where its dot falls on the floor, or off."""
+
+    def __init__(self, *args: object, **kw: object) -> None:
+        super().__init__(*args, **kw)
+        self.aims: list[LaserAim] = []
+        self.dot: np.ndarray | None = None
+
+    def dispatch(self, actions: list[Action]) -> None:
+        rest = []
+        for a in actions:
+            if isinstance(a, LaserAim):
+                self.aims.append(a)
+                self.dot = _dot(TURRET, a) if a.on else None
+            else:
+                rest.append(a)
+        super().dispatch(rest)
+
+
+def _dot(spec: TurretSpec, aim: LaserAim) -> np.ndarray | None:
+    """Where a beam at (pan, tilt) from the turret meets the floor, in {H}."""
+    pan, tilt = math.radians(aim.pan_deg) + spec.yaw, math.radians(aim.tilt_deg)
+    if tilt >= 0:
+        return None
+    z = spec.position[2]
+    horiz = z / math.tan(-tilt)
+    return np.array([spec.position[0] + horiz * math.cos(pan), spec.position[1] + horiz * math.sin(pan), 0.0])
+
+
+class LaserParticipant(Participant):
+    """Ch. 6.2: point at floor spots (and once at the sky); the dot shows the system's guess."""
+
+    HOLD_S = 2.5
+    SETTLE_S = 1.2
+
+    def __init__(self, world: World) -> None:
+        super().__init__(world)
+        self.k = -1
+        self.errors: dict[str, list[float]] = {}
+        self.sky_dot_ticks = 0
+        self.sky_ticks = 0
+
+    def update(self) -> None:
+        w, sc = self.w, self.w.scenario
+        if self.k >= 0:
+            name = sc.order[self.k]
+            if self.since() >= self.SETTLE_S:
+                if name == "sky":
+                    self.sky_ticks += 1
+                    self.sky_dot_ticks += w.dot is not None
+                elif w.dot is not None:
+                    err = float(np.linalg.norm(w.dot[:2] - sc.target(name).p[:2]))
+                    self.errors.setdefault(name, []).append(err)
+            if self.since() < self.HOLD_S:
+                return
+            errs = self.errors.get(name)
+            if name == "sky":
+                w.say(f"sky: the laser was {'ON' if self.sky_dot_ticks else 'off'}")
+            elif errs:
+                w.say(f"{name}: dot {np.median(errs):.2f} m from the spot pointed at")
+            else:
+                w.say(f"{name}: no dot")
+        self.k += 1
+        if self.k >= len(sc.order):
+            self.done = True
+            missing = [n for n in sc.order if n != "sky" and n not in self.errors]
+            if missing or self.sky_dot_ticks:
+                self.failed = f"no dot for {missing}" if missing else "the laser stayed on for the sky"
+            return
+        w.person.point_at(sc.target(sc.order[self.k]).p)
+        self.goto(sc.order[self.k])
+
+    def result(self) -> dict:
+        med = {n: float(np.median(e)) for n, e in self.errors.items()}
+        on = [a for a in self.w.aims if a.on]
+        return {
+            "dot_error_m": {n: round(v, 3) for n, v in med.items()},
+            "dot_error_median_m": float(np.median(list(med.values()))) if med else None,
+            "dot_error_worst_m": max(med.values()) if med else None,
+            "laser_on_at_sky_ticks": self.sky_dot_ticks,
+            "max_tilt_deg": max(a.tilt_deg for a in on) if on else None,
+            "aims_sent": len(self.w.aims),
+        }
+
+
+SCENARIOS = {"speech": speech, "things": things, "laser": laser}
+PARTICIPANTS = {"speech": SpeechParticipant, "things": ThingsParticipant, "laser": LaserParticipant}
+WORLDS: dict[str, type[World]] = {"things": ThingsWorld, "laser": LaserWorld}
 
 
 def register() -> None:
