@@ -1,10 +1,13 @@
 """The daemon observers of the thesis's other ways in, built from the config: MQTT lights
-for `[[things]]` (drivers.mqtt_things), laser turrets for `[[turrets]]` (drivers.laser). Each optional stack is imported only when configured,
+for `[[things]]` (drivers.mqtt_things), laser turrets for `[[turrets]]` (drivers.laser), an offline recognizer for `[speech]`
+(drivers.speech_vosk). Each optional stack is imported only when configured,
 so a missing extra fails only for the section that needs it, with a message naming it."""
 
 from __future__ import annotations
 
 from typing import Any
+
+from pointd.runtime.modalities_config import parse_speech
 
 
 def observers(config: Any) -> list[Any]:
@@ -18,4 +21,14 @@ def observers(config: Any) -> list[Any]:
         from drivers.laser import LaserTurrets
 
         out.append(LaserTurrets.from_config(config.engine.turrets, config.raw))
+    speech = parse_speech(config.raw)
+    if speech is not None:
+        from drivers.speech_vosk import VoskListener
+
+        out.append(
+            VoskListener(
+                speech["model"], user=speech.get("user"), device=speech.get("device"),
+                samplerate=int(speech.get("samplerate", 16000)), restrict=bool(speech.get("restrict", True)),
+            )
+        )  # fmt: skip
     return out

@@ -31,7 +31,7 @@ from typing import Any
 from pointd.core.engine import EngineConfig, InteractionConfig, RobotSpec, SafetyConfig, UserSpec
 from pointd.core.pointing import BodyModel, mount_rotation
 from pointd.runtime.devices import ImuSource, Robot
-from pointd.runtime.modalities_config import parse_things, parse_turrets
+from pointd.runtime.modalities_config import parse_speech, parse_things, parse_turrets
 from pointd.runtime.security import SecurityConfig, parse_security
 
 log = logging.getLogger(__name__)
@@ -440,6 +440,7 @@ TOP_KEYS = {
     "pointing_things",
     "mqtt",
     "turrets",
+    "speech",
 }
 
 
@@ -464,6 +465,7 @@ def parse_config(data: dict, *, source: str | None = None) -> Config:
     try:
         things, things_config = parse_things(data)
         turrets = parse_turrets(data)
+        parse_speech(data)  # its observer reads the raw table (drivers.modalities)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     users, imus = [], []

@@ -1,5 +1,5 @@
 """Config sections of the thesis's other ways in: `[[things]]`, `[pointing_things]`, `[mqtt]`,
-`[[turrets]]`.
+`[[turrets]]`, `[speech]`.
 
 Validated with the rest of the file (pointd.runtime.config calls `parse_things`); a problem is
 a ValueError whose message starts with the key path. The driver-side keys of a thing (how to
@@ -30,8 +30,8 @@ def _vec3(v: object, path: str) -> tuple[float, float, float]:
     return (float(v[0]), float(v[1]), float(v[2]))
 
 
-def _keys(t: object, allowed: set[str], path: str) -> dict:
-    if not isinstance(t, dict):
+def _keys(t: object, allowed: set[str], path: str) -> Mapping[str, Any]:
+    if not isinstance(t, Mapping):
         raise ValueError(f"{path}: must be a table, got {type(t).__name__}")
     unknown = sorted(set(t) - allowed)
     if unknown:
@@ -137,3 +137,28 @@ def parse_turrets(data: Mapping[str, Any]) -> tuple[TurretSpec, ...]:
         except ValueError as exc:
             raise ValueError(f"{path}: {exc}") from None
     return tuple(out)
+
+
+SPEECH_KEYS = {"recognizer", "model", "user", "device", "samplerate", "restrict"}
+RECOGNIZERS = ("vosk", "none")
+
+
+def parse_speech(data: Mapping[str, Any]) -> dict | None:
+    """The `[speech]` table (an offline recognizer on a microphone), or None if absent/none."""
+    if "speech" not in data:
+        return None
+    t = _keys(data["speech"], SPEECH_KEYS, "speech")
+    rec = t.get("recognizer", "vosk")
+    if rec not in RECOGNIZERS:
+        raise ValueError(f"speech.recognizer: must be one of {', '.join(RECOGNIZERS)}, got {rec!r}")
+    if rec == "none":
+        return None
+    if not isinstance(t.get("model"), str):
+        raise ValueError("speech.model: missing (the directory of a Vosk model)")
+    rate = t.get("samplerate", 16000)
+    if not (isinstance(rate, int) and 8000 <= rate <= 48000):
+        raise ValueError(f"speech.samplerate: must be an integer in [8000, 48000], got {rate!r}")
+    users = [u.get("name") for u in data.get("users", []) if isinstance(u, Mapping)]
+    if "user" in t and t["user"] not in users:
+        raise ValueError(f"speech.user: {t['user']!r} is not a configured user ({users})")
+    return dict(t)
