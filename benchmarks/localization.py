@@ -13,6 +13,8 @@ A second section measures identification where pointd chooses the paths: the sam
 odometry models on the localization patterns the daemon flies (pointd.core.interaction), two robots
 with every method and four robots with pointd; windows start anywhere in the first 10 s.
 
+A third compares the localization methods a robot can use (benchmarks/frame_methods.py).
+
     python -m benchmarks.localization            # full run (~100 replicas per cell)
     python -m benchmarks.localization --quick    # a few replicas, < 1 minute
 """
@@ -292,6 +294,16 @@ def _cell_order(item: tuple[str, dict]) -> tuple[float, float]:
     return float(sigma), float(dur)
 
 
+def methods_section(rng: np.random.Generator, replicas: int) -> dict:
+    """Following vs predefined heading vs global frame on one population (frame_methods.py)."""
+    from benchmarks.frame_methods import compare, table
+
+    res = compare(rng, replicas)
+    print(f"\nlocalization methods, {replicas} operators each (head and robot error, time to frame):")
+    print(table(res))
+    return res
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry: run, print progress and the table, write JSON."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -355,6 +367,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"{100 * c['pointd_id4_rate']:.1f}%  [{time.monotonic() - t_start:.0f} s]",
                 flush=True,
             )
+    methods = methods_section(rng, replicas)
     # Sort rows by sigma then duration for the tables.
     cells = dict(sorted(cells.items(), key=_cell_order))
     patterns = dict(sorted(patterns.items(), key=_cell_order))
@@ -371,6 +384,7 @@ def main(argv: list[str] | None = None) -> int:
         },
         "cells": cells,
         "patterns": patterns,
+        "methods": methods,
     }
     results["verdicts"] = verdicts(results)
     table = markdown_table(results)

@@ -179,6 +179,11 @@ class Engine:
         if r is not None:
             r.battery = battery
 
+    def on_user_pose(self, user: str, pose: tuple[float, float, float, float], t: float) -> None:
+        """`user`'s pose T_wh (x, y, z, yaw) in the world frame: global-frame robots (4.1)."""
+        if self._user(user) is not None:
+            self.extras.on_user_pose(user, pose, t)
+
     def on_thing_state(self, thing: str, on: bool, brightness: float | None, t: float) -> None:
         """What a thing's device (a smart light) says it is: on/off, brightness in [0, 1]."""
         self.extras.on_thing_state(thing, on, brightness, t)

@@ -8,6 +8,8 @@ modality keeps its own state in its own module; this only wires them. Pure.
 
 from __future__ import annotations
 
+from pointd.core.frame_flows import FrameFlows
+from pointd.core.frames import Frame
 from pointd.core.interaction import Effects, Interaction, UserPhase
 from pointd.core.laser import LaserFlow
 from pointd.core.settings import EngineConfig
@@ -24,6 +26,7 @@ class Modalities:
         self.voice = VoiceFlow()
         self.things = ThingsFlow(config.things, config.things_config)
         self.laser = LaserFlow(config.turrets)
+        self.frames = FrameFlows()
         self._fx = Effects()  # what inputs between ticks caused (a things button press)
 
     def say(self, core: Interaction, fx: Effects, user: str, text: object, t: float) -> dict:
@@ -37,8 +40,14 @@ class Modalities:
         The things button, pressed by a user not busy with a robot while pointing at a thing,
         latches it; its release goes to the flows, which ignore a button they never saw.
         """
+        if not pressed:
+            return False
+        if button == self.config.interaction.trigger_button and self.frames.on_trigger(
+            core, self._fx, user, t
+        ):
+            return True
         button_ok = self.things.specs and button == self.config.things_config.button
-        if not (pressed and button_ok and self._free(core, user, t)):
+        if not (button_ok and self._free(core, user, t)):
             return False
         return self.things.press(self._fx, user, core.users[user].ray, t)
 
@@ -46,6 +55,10 @@ class Modalities:
     def _free(core: Interaction, user: str, t: float) -> bool:
         u = core.users[user]
         return u.phase in (UserPhase.IDLE, UserPhase.READY) and not core.is_stale(u, t)
+
+    def on_user_pose(self, user: str, pose: Frame, t: float) -> None:
+        """The user's pose T_wh in the world frame (a tracker, a phone's AR pose)."""
+        self.frames.on_user_pose(user, pose, t)
 
     def on_thing_state(self, thing: str, on: bool, brightness: float | None, t: float) -> None:
         """A thing's device reports its state."""
@@ -56,6 +69,7 @@ class Modalities:
         pending, self._fx = self._fx, Effects()
         fx.actions.extend(pending.actions)
         fx.events.extend(pending.events)
+        self.frames.step(core, fx, t)
         self.voice.step(core, fx, t)
         if self.things.specs:
             for name, u in core.users.items():
@@ -70,4 +84,5 @@ class Modalities:
             "voice": self.voice.snapshot(),
             "things": self.things.snapshot(),
             "laser": self.laser.snapshot(),
+            "frames": self.frames.snapshot(),
         }

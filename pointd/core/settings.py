@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
+from pointd.core.frames import LOCALIZATION_METHODS
 from pointd.core.laser import TurretSpec
 from pointd.core.surfaces import WORKSPACE_KINDS
 from pointd.core.things import ThingsConfig, ThingSpec
@@ -26,16 +27,30 @@ class UserSpec:
     body: BodyModel
     mount: object = None
     model: str = "eye-finger"
+    world_pose: tuple[float, float, float, float] | None = None  # T_wh (4.1), if fixed
 
 
 @dataclass(frozen=True)
 class RobotSpec:
-    """A robot; `frame` is a known T_hr (x, y, z, yaw_rad) or None (localize first)."""
+    """A robot; `frame` is a known T_hr (x, y, z, yaw_rad) or None (localize first).
+
+    `localization` says how an unknown frame is found: "motion" (4.4, following its
+    pattern), "heading" (4.3, one pointing gesture at a robot that faces away from the
+    user) or "global" (4.1, its poses are in the world frame the user's pose is known in).
+    """
 
     name: str
     kind: str = "sim"
     takeoff_height: float = 1.0
     frame: tuple[float, float, float, float] | None = None
+    localization: str = "motion"
+
+    def __post_init__(self) -> None:
+        if self.localization not in LOCALIZATION_METHODS:
+            raise ValueError(
+                f"localization: must be one of {', '.join(LOCALIZATION_METHODS)}, "
+                f"got {self.localization!r}"
+            )
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,7 @@ from types import MappingProxyType
 from typing import Any
 
 from pointd.core.engine import EngineConfig, InteractionConfig, RobotSpec, SafetyConfig, UserSpec
+from pointd.core.frames import LOCALIZATION_METHODS
 from pointd.core.pointing import BodyModel, mount_rotation
 from pointd.runtime.devices import ImuSource, Robot
 from pointd.runtime.modalities_config import parse_speech, parse_things, parse_turrets
@@ -355,7 +356,7 @@ def _parse_imu(data: object, path: str, user: str) -> tuple[DeviceConfig, str | 
 
 def _parse_user(data: object, path: str) -> tuple[UserSpec, DeviceConfig]:
     t = _table(data, path)
-    _check_keys(t, {"name", "body", "model", "imu"}, path)
+    _check_keys(t, {"name", "body", "model", "imu", "world_pose"}, path)
     if "name" not in t:
         raise _fail(f"{path}.name", "missing")
     name = _name(t["name"], f"{path}.name")
@@ -369,7 +370,8 @@ def _parse_user(data: object, path: str) -> tuple[UserSpec, DeviceConfig]:
         body_table["handedness"] = arm
     body = _dataclass_from_table(BodyModel, body_table, f"{path}.body")
     model = _string(t.get("model", "eye-finger"), f"{path}.model", POINTING_MODELS)
-    return UserSpec(name=name, body=body, mount=mount, model=model), imu
+    world = _parse_frame(t["world_pose"], f"{path}.world_pose") if "world_pose" in t else None
+    return UserSpec(name=name, body=body, mount=mount, model=model, world_pose=world), imu
 
 
 ROBOT_KEYS = {"name", "kind", "uri", "takeoff_height", "frame"}
@@ -397,8 +399,10 @@ def _parse_robot(data: object, path: str) -> tuple[RobotSpec, DeviceConfig]:
         raise _fail(f"{path}.uri", "missing")
     height = _number(t.get("takeoff_height", 1.0), f"{path}.takeoff_height", positive=True)
     frame = _parse_frame(t["frame"], f"{path}.frame") if "frame" in t else None
-    spec = RobotSpec(name=name, kind=kind, takeoff_height=height, frame=frame)
-    return spec, DeviceConfig(name=name, kind=kind, table=_freeze(dict(t)))
+    loc = _string(t.get("localization", "motion"), f"{path}.localization", LOCALIZATION_METHODS)
+    spec = RobotSpec(name=name, kind=kind, takeoff_height=height, frame=frame, localization=loc)
+    table = {k: v for k, v in t.items() if k != "localization"}  # the engine's, not the driver's
+    return spec, DeviceConfig(name=name, kind=kind, table=_freeze(table))
 
 
 def _unique(names: list[str], section: str) -> None:

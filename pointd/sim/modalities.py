@@ -17,6 +17,15 @@ Scenarios
   reports how far the dot lands from where they really point (the pointing model's bias,
   which the dot lets them correct), and checks the beam went off (never up) for the sky.
 
+* ``heading`` (ch. 4.3): one robot placed in front of the participant facing away from them
+  (10 deg off, as a hurried placement would be); after take-off a press, one pointing gesture
+  held still fixes the frame and engages it; the participant steers it to a point.
+* ``global`` (ch. 4.1): the robot's odometry is the world frame and the participant's pose in
+  it is known (a tracker 5 cm / 2 deg off): no localization step; point, hold, steer.
+
+Both report the frame's error where it matters (the participant's head, 4.4.4's metric, and
+the steering goal) and the time from the press to an engaged robot.
+
 `register()` adds these to `pointd.sim.scenarios`'s tables; the runner calls it.
 """
 
@@ -30,7 +39,10 @@ import numpy as np
 from pointd.core.actions import Action
 from pointd.core.engine import CommandError, EngineConfig, InteractionConfig, SafetyConfig
 from pointd.core.feedback import PURPLE
+from pointd.core.frames import frame_from_world
+from pointd.core.interaction import to_h, to_r
 from pointd.core.laser import LaserAim, TurretSpec
+from pointd.core.metrics import HEAD
 from pointd.core.things import ThingsConfig, ThingSet, ThingSpec
 from pointd.sim import scenarios
 from pointd.sim.scenarios import (
@@ -412,8 +424,140 @@ class LaserParticipant(Participant):
         }
 
 
-SCENARIOS = {"speech": speech, "things": things, "laser": laser}
-PARTICIPANTS = {"speech": SpeechParticipant, "things": ThingsParticipant, "laser": LaserParticipant}
+HEADING_START = (2.5, 0.8, 0.0)
+#: The robot's true heading in {H}: facing away from the user, 10 deg off.
+HEADING_YAW = math.atan2(HEADING_START[1], HEADING_START[0]) + math.radians(10.0)
+USER_W = (1.0, -0.5, 0.0, math.radians(40.0))  # the participant's true pose in {W}
+USER_W_MEASURED = (1.05, -0.48, 0.0, math.radians(42.0))  # what the tracker says
+
+
+class FrameScenario(Scenario):
+    """A scenario whose robot is localized by `method` ("heading" or "global")."""
+
+    method: str = "heading"
+
+    def engine_config(self) -> EngineConfig:
+        cfg = super().engine_config()
+        robots = tuple(replace(r, localization=self.method) for r in cfg.robots)
+        users = cfg.users
+        if self.method == "global":
+            users = tuple(replace(u, world_pose=USER_W_MEASURED) for u in users)
+        return replace(cfg, robots=robots, users=users)
+
+
+class HeadingScenario(FrameScenario):
+    method = "heading"
+
+
+class GlobalScenario(FrameScenario):
+    method = "global"
+
+
+def heading() -> Scenario:
+    """Predefined heading (see module docstring)."""
+    return HeadingScenario(
+        name="heading",
+        description="predefined heading (ch. 4.3): the robot faces away; one pointing fixes the frame",
+        robots=(RobotSetup("cf1", HEADING_START, (0.0, 0.0, 0.0, HEADING_YAW), known=False),),
+        targets=(scenarios.Target("goal", (2.0, -1.2, 1.3)),),
+        order=("goal",),
+        interaction=InteractionConfig(land_by_pointing=False),
+        safety=SafetyConfig(geofence_min=(-3.5, -3.5, 0.0), geofence_max=(3.5, 3.5, 2.5)),
+        true_body=TRUE_BODY,
+        model_body=MODEL_BODY,
+        person=dict(PERSON),
+        time_limit_s=60.0,
+    )
+
+
+def _global_frame() -> tuple[float, float, float, float]:
+    """The true T_hr of a robot whose odometry is {W}: from the participant's true pose."""
+    return frame_from_world(USER_W)
+
+
+def global_() -> Scenario:
+    """Global reference frame (see module docstring)."""
+    return GlobalScenario(
+        name="global",
+        description="global frame (ch. 4.1): robot and user tracked in one world frame",
+        robots=(RobotSetup("cf1", HEADING_START, _global_frame(), known=False),),
+        targets=(scenarios.Target("goal", (2.0, -1.2, 1.3)),),
+        order=("goal",),
+        interaction=InteractionConfig(land_by_pointing=False),
+        safety=SafetyConfig(geofence_min=(-3.5, -3.5, 0.0), geofence_max=(3.5, 3.5, 2.5)),
+        true_body=TRUE_BODY,
+        model_body=MODEL_BODY,
+        person=dict(PERSON),
+        time_limit_s=60.0,
+    )
+
+
+class FrameParticipant(Participant):
+    """Take off, press, point at the robot and hold still, then steer it to the goal."""
+
+    STEER_S = 8.0
+
+    def __init__(self, world: World) -> None:
+        super().__init__(world)
+        self.robot = world.scenario.robots[0].name
+        self.press_t: float | None = None
+        self.engaged_t: float | None = None
+        self.frame: tuple | None = None
+
+    def update(self) -> None:
+        w, sc = self.w, self.w.scenario
+        if self.phase == "start":
+            self.press_to_take_off(self.robot, "press: the robot takes off")
+        elif self.phase == "taking_off":
+            if w.state(self.robot) == "autonomous" and self.since() > 1.0:
+                w.person.press(w.t + 0.2)
+                self.press_t = w.t + 0.2
+                w.say("second press; pointing at the robot and holding still")
+                self.goto("pointing")
+        elif self.phase == "pointing":
+            for e in w.new_events:
+                if e.kind == "refused":
+                    self.failed = str(e.data.get("reason"))
+                    self.done = True
+                elif e.kind == "engaged":
+                    self.engaged_t = e.t
+                    self.frame = w.engine.core.robots[self.robot].frames[w.user]
+                    w.say(f"engaged {e.t - self.press_t:.1f} s after the press ({e.data['how']})")
+                    w.person.point_at(sc.target("goal").p)
+                    self.goto("steering")
+            if self.since() > 20.0:
+                self.failed = "never engaged"
+                self.done = True
+        elif self.phase == "steering" and self.since() >= self.STEER_S:
+            err = float(np.linalg.norm(w.robot_h(self.robot) - sc.target("goal").p))
+            w.say(f"steering error after {self.STEER_S:.0f} s: {err:.2f} m")
+            self.done = True
+
+    def result(self) -> dict:
+        w, sc = self.w, self.w.scenario
+        out: dict = {"method": getattr(sc, "method", None)}
+        if self.frame is not None:
+            true = sc.robots[0].frame
+            head_est = to_h(self.frame, to_r(true, HEAD))
+            robot_r = w.robots[self.robot].true_position
+            out.update(
+                time_to_engage_s=round(self.engaged_t - self.press_t, 3),
+                head_error_m=float(math.hypot(*(head_est[:2] - HEAD[:2]))),
+                robot_error_m=float(np.linalg.norm(to_h(self.frame, robot_r) - to_h(true, robot_r))),
+                yaw_error_deg=float(math.degrees((self.frame[3] - true[3] + math.pi) % (2 * math.pi) - math.pi)),
+                steering_error_m=float(np.linalg.norm(w.robot_h(self.robot) - sc.target("goal").p)),
+            )
+        return out
+
+
+SCENARIOS = {"speech": speech, "things": things, "laser": laser, "heading": heading, "global": global_}
+PARTICIPANTS = {
+    "speech": SpeechParticipant,
+    "things": ThingsParticipant,
+    "laser": LaserParticipant,
+    "heading": FrameParticipant,
+    "global": FrameParticipant,
+}
 WORLDS: dict[str, type[World]] = {"things": ThingsWorld, "laser": LaserWorld}
 
 
