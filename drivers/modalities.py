@@ -1,18 +1,23 @@
 """The daemon observers of the thesis's other ways in, built from the config: MQTT lights
 for `[[things]]` (drivers.mqtt_things), laser turrets for `[[turrets]]` (drivers.laser), an offline recognizer for `[speech]`
-(drivers.speech_vosk). Each optional stack is imported only when configured,
+(drivers.speech_vosk), user poses over Zenoh for `[tracking]` (drivers.user_pose). Each optional stack is imported only when configured,
 so a missing extra fails only for the section that needs it, with a message naming it."""
 
 from __future__ import annotations
 
 from typing import Any
 
-from pointd.runtime.modalities_config import parse_speech
+from pointd.runtime.modalities_config import parse_speech, parse_tracking
 
 
 def observers(config: Any) -> list[Any]:
     """Observers for the configured modalities; RuntimeError naming a missing extra."""
     out: list[Any] = []
+    tracked = parse_tracking(config.raw)
+    if tracked:
+        from drivers.user_pose import UserPoses
+
+        out.append(UserPoses(config.node, tracked))
     if config.engine.things:
         from drivers.mqtt_things import MqttThings
 

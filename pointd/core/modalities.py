@@ -1,5 +1,6 @@
 """The thesis's other ways in, beside pointing and buttons: spoken commands (5.1.1), pointing
-at things (7.2) and the laser dot (6.2).
+at things (7.2), the laser dot (6.2), frames without localization from motion (4.1, 4.3) and
+a walking user (4.5).
 
 `Modalities` is what the engine facade holds for them: it sees every tick after the
 interaction flows, may take a button press first, and answers the `say` command. Each
@@ -16,6 +17,7 @@ from pointd.core.settings import EngineConfig
 from pointd.core.speech import parse
 from pointd.core.things import ThingsFlow
 from pointd.core.voice import VoiceFlow
+from pointd.core.walking import UserMotion
 
 
 class Modalities:
@@ -27,6 +29,7 @@ class Modalities:
         self.things = ThingsFlow(config.things, config.things_config)
         self.laser = LaserFlow(config.turrets)
         self.frames = FrameFlows()
+        self.walking = UserMotion()
         self._fx = Effects()  # what inputs between ticks caused (a things button press)
 
     def say(self, core: Interaction, fx: Effects, user: str, text: object, t: float) -> dict:
@@ -69,6 +72,7 @@ class Modalities:
         pending, self._fx = self._fx, Effects()
         fx.actions.extend(pending.actions)
         fx.events.extend(pending.events)
+        self.walking.step(core, {u: p for u, (_t, p) in self.frames.user_poses.items()})
         self.frames.step(core, fx, t)
         self.voice.step(core, fx, t)
         if self.things.specs:
@@ -84,5 +88,5 @@ class Modalities:
             "voice": self.voice.snapshot(),
             "things": self.things.snapshot(),
             "laser": self.laser.snapshot(),
-            "frames": self.frames.snapshot(),
+            "frames": {**self.frames.snapshot(), "walked_m": dict(self.walking.walked_m)},
         }

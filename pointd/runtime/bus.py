@@ -111,6 +111,11 @@ class Bus:
         ]
         log.info("bus open: node %s, %s %s", self.node, mode, ", ".join(listen or connect))
 
+    @property
+    def session(self) -> zenoh.Session | None:
+        """The open Zenoh session (None before `open`): others may declare on it (user poses)."""
+        return self._session
+
     async def start(self, supervisor: Any) -> None:
         """Observer start hook: open against the supervisor's command handler."""
         self.open(supervisor.command, asyncio.get_running_loop(), supervisor.daemon_status)

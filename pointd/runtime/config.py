@@ -32,7 +32,12 @@ from pointd.core.engine import EngineConfig, InteractionConfig, RobotSpec, Safet
 from pointd.core.frames import LOCALIZATION_METHODS
 from pointd.core.pointing import BodyModel, mount_rotation
 from pointd.runtime.devices import ImuSource, Robot
-from pointd.runtime.modalities_config import parse_speech, parse_things, parse_turrets
+from pointd.runtime.modalities_config import (
+    parse_speech,
+    parse_things,
+    parse_tracking,
+    parse_turrets,
+)
 from pointd.runtime.security import SecurityConfig, parse_security
 
 log = logging.getLogger(__name__)
@@ -445,6 +450,7 @@ TOP_KEYS = {
     "mqtt",
     "turrets",
     "speech",
+    "tracking",
 }
 
 
@@ -469,7 +475,8 @@ def parse_config(data: dict, *, source: str | None = None) -> Config:
     try:
         things, things_config = parse_things(data)
         turrets = parse_turrets(data)
-        parse_speech(data)  # its observer reads the raw table (drivers.modalities)
+        parse_speech(data)  # these observers read the raw tables (drivers.modalities)
+        parse_tracking(data)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     users, imus = [], []

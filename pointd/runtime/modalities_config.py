@@ -1,5 +1,5 @@
 """Config sections of the thesis's other ways in: `[[things]]`, `[pointing_things]`, `[mqtt]`,
-`[[turrets]]`, `[speech]`.
+`[[turrets]]`, `[speech]`, `[tracking]`.
 
 Validated with the rest of the file (pointd.runtime.config calls `parse_things`); a problem is
 a ValueError whose message starts with the key path. The driver-side keys of a thing (how to
@@ -162,3 +162,16 @@ def parse_speech(data: Mapping[str, Any]) -> dict | None:
     if "user" in t and t["user"] not in users:
         raise ValueError(f"speech.user: {t['user']!r} is not a configured user ({users})")
     return dict(t)
+
+
+def parse_tracking(data: Mapping[str, Any]) -> tuple[str, ...]:
+    """`[tracking] users = [...]`: whose poses come over the bus (drivers/user_pose.py)."""
+    t = _keys(data.get("tracking", {}), {"users"}, "tracking")
+    users = t.get("users", [])
+    known = [u.get("name") for u in data.get("users", []) if isinstance(u, Mapping)]
+    if not isinstance(users, list | tuple) or not all(isinstance(u, str) for u in users):
+        raise ValueError(f"tracking.users: must be a list of user names, got {users!r}")
+    for u in users:
+        if u not in known:
+            raise ValueError(f"tracking.users: {u!r} is not a configured user ({known})")
+    return tuple(users)

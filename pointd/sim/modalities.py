@@ -23,7 +23,12 @@ Scenarios
 * ``global`` (ch. 4.1): the robot's odometry is the world frame and the participant's pose in
   it is known (a tracker 5 cm / 2 deg off): no localization step; point, hold, steer.
 
-Both report the frame's error where it matters (the participant's head, 4.4.4's metric, and
+* ``walking`` (ch. 4.5): two robots of unknown frame fly their patterns while the participant,
+  following one with the arm, walks 5 m (0.5 m/s, turning 30 deg); their pose comes from a
+  tracker (2 cm / 1 deg noise). Localization from motion must still pick the right robot and
+  its frame; the participant then steers it to a point fixed in the room while walking on.
+
+The heading and global scenarios report the frame's error where it matters (the participant's head, 4.4.4's metric, and
 the steering goal) and the time from the press to an engaged robot.
 
 `register()` adds these to `pointd.sim.scenarios`'s tables; the runner calls it.
@@ -39,7 +44,7 @@ import numpy as np
 from pointd.core.actions import Action
 from pointd.core.engine import CommandError, EngineConfig, InteractionConfig, SafetyConfig
 from pointd.core.feedback import PURPLE
-from pointd.core.frames import frame_from_world
+from pointd.core.frames import compose, frame_from_world, invert
 from pointd.core.interaction import to_h, to_r
 from pointd.core.laser import LaserAim, TurretSpec
 from pointd.core.metrics import HEAD
@@ -550,15 +555,113 @@ class FrameParticipant(Participant):
         return out
 
 
-SCENARIOS = {"speech": speech, "things": things, "laser": laser, "heading": heading, "global": global_}
+def walking() -> Scenario:
+    """A walking user localizing and steering (see module docstring)."""
+    base = scenarios.identify()
+    return replace(
+        base,
+        name="walking",
+        description="walking user (ch. 4.5): localization from motion while walking 5 m",
+        time_limit_s=120.0,
+    )
+
+
+class WalkingWorld(World):
+    """The identify world with a participant who walks; a tracker reports their pose."""
+
+    SPEED = 0.5  # m/s
+    DISTANCE = 5.0
+    TURN = math.radians(30.0)
+    TRACKER = (0.02, math.radians(1.0))
+
+    def __init__(self, *args: object, **kw: object) -> None:
+        super().__init__(*args, **kw)
+        self.walk_t0: float | None = None
+        self._rng = np.random.default_rng(7)
+
+    def user_pose(self, t: float | None = None) -> tuple[float, float, float, float]:
+        """The participant's true pose in the room ({W} = their frame at the start)."""
+        t = self.t if t is None else t
+        if self.walk_t0 is None:
+            return (0.0, 0.0, 0.0, 0.0)
+        s = min(max(t - self.walk_t0, 0.0) * self.SPEED, self.DISTANCE)
+        f = s / self.DISTANCE
+        return (-0.6 * s, 0.8 * s, 0.0, self.TURN * f)  # sideways and back, turning
+
+    def robot_h(self, name: str) -> np.ndarray:
+        """Where the participant sees the robot now, in their current frame."""
+        return to_h(invert(self.user_pose()), self.robots[name].true_position_h)
+
+    def step(self) -> None:
+        x, y, z, yaw = self.user_pose()
+        sp, sa = self.TRACKER
+        measured = (x + self._rng.normal(0, sp), y + self._rng.normal(0, sp), z,
+                    yaw + self._rng.normal(0, sa))  # fmt: skip
+        self.engine.on_user_pose(self.user, measured, self.t)
+        super().step()
+
+
+class WalkingParticipant(scenarios.IdentifyParticipant):
+    """Identify while walking, then steer to a point fixed in the room."""
+
+    GOAL_W = np.array([0.5, 2.5, 1.3])
+    STEER_S = 20.0
+
+    def __init__(self, world: World) -> None:
+        super().__init__(world)
+        self.steering: scenarios.Steering | None = None
+
+    def update(self) -> None:
+        w = self.w
+        if self.phase == "localizing" and w.walk_t0 is None and any(e.kind == "localizing" for e in w.new_events):
+            w.walk_t0 = w.t
+            w.say("starts walking 5 m while following with the arm")
+        if self.phase == "steering":
+            if self.steering is None:  # both workspaces: the radius changes as they walk
+                self.steering = scenarios.Steering(self, w.scenario.interaction.unsafe_band_deg)
+                w.say(f"steers {self.followed} to the room point {self.GOAL_W.tolist()}")
+            self.goal = to_h(invert(w.user_pose()), self.GOAL_W)
+            self.steering.update(self.followed, self.goal)
+            if self.since() >= self.STEER_S:
+                err = float(np.linalg.norm(w.robots[self.followed].true_position_h - self.GOAL_W))
+                w.say(f"steering error in the room after {self.STEER_S:.0f} s: {err:.2f} m")
+                self.done = True
+            return
+        super().update()
+
+    def result(self) -> dict:
+        w, sc = self.w, self.w.scenario
+        out = super().result()
+        if self.identified is not None:
+            name = self.identified["robot"]
+            setup = next(r for r in sc.robots if r.name == name)
+            true_now = compose(invert(w.user_pose(self.identified["t"])), setup.frame)
+            est = tuple(self.identified["frame"])
+            head_r = to_r(true_now, HEAD)
+            out["head_error_m"] = float(math.hypot(*(to_h(est, head_r)[:2] - HEAD[:2])))
+            p = w.user_pose(self.identified["t"])
+            out["walked_at_identify_m"] = float(math.hypot(p[0], p[1]))
+        end = w.user_pose()
+        out["walked_m"] = float(math.hypot(end[0], end[1]))
+        out["walked_tracked_m"] = w.engine.snapshot(w.t)["frames"]["walked_m"].get(w.user, 0.0)
+        if self.phase == "steering":
+            out["steering_error_m"] = float(
+                np.linalg.norm(w.robots[self.followed].true_position_h - self.GOAL_W)
+            )
+        return out
+
+
+SCENARIOS = {"speech": speech, "things": things, "laser": laser, "heading": heading, "global": global_,
+             "walking": walking}  # fmt: skip
 PARTICIPANTS = {
     "speech": SpeechParticipant,
     "things": ThingsParticipant,
     "laser": LaserParticipant,
     "heading": FrameParticipant,
     "global": FrameParticipant,
+    "walking": WalkingParticipant,
 }
-WORLDS: dict[str, type[World]] = {"things": ThingsWorld, "laser": LaserWorld}
+WORLDS: dict[str, type[World]] = {"things": ThingsWorld, "laser": LaserWorld, "walking": WalkingWorld}
 
 
 def register() -> None:
