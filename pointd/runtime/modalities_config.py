@@ -30,6 +30,19 @@ def _vec3(v: object, path: str) -> tuple[float, float, float]:
     return (float(v[0]), float(v[1]), float(v[2]))
 
 
+def _float(v: object, path: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise ValueError(f"{path}: must be a number, got {v!r}")
+    return float(v)
+
+
+def _user_names(data: Mapping[str, Any]) -> list[object]:
+    users = data.get("users", [])
+    if not isinstance(users, list | tuple):
+        return []
+    return [u.get("name") for u in users if isinstance(u, Mapping)]
+
+
 def _keys(t: object, allowed: set[str], path: str) -> Mapping[str, Any]:
     if not isinstance(t, Mapping):
         raise ValueError(f"{path}: must be a table, got {type(t).__name__}")
@@ -58,18 +71,21 @@ def _thing(t: object, path: str) -> ThingSpec:
     action = t.get("action", "toggle")
     if action not in THING_ACTIONS:
         raise ValueError(f"{path}.action: must be one of {', '.join(THING_ACTIONS)}, got {action!r}")
+    for k in ("topic", "command_topic", "state_topic"):
+        if k in t and not isinstance(t[k], str):
+            raise ValueError(f"{path}.{k}: must be a string (an MQTT topic), got {t[k]!r}")
     protocol = t.get("protocol", "zigbee2mqtt")
     if protocol not in PROTOCOLS:
         raise ValueError(f"{path}.protocol: must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
     if protocol == "homeassistant" and not isinstance(t.get("command_topic"), str):
         raise ValueError(f"{path}.command_topic: missing (homeassistant lights need one)")
     scale = t.get("brightness_scale", 254 if protocol == "zigbee2mqtt" else 255)
-    if not (isinstance(scale, int) and not isinstance(scale, bool) and 1 <= scale <= 65535):
+    if isinstance(scale, bool) or not (isinstance(scale, int) and 1 <= scale <= 65535):
         raise ValueError(f"{path}.brightness_scale: must be a positive integer, got {scale!r}")
     kw: dict[str, Any] = {}
     for k in ("cone_deg", "preview_brightness"):
         if k in t:
-            kw[k] = float(t[k])
+            kw[k] = _float(t[k], f"{path}.{k}")
     try:
         return ThingSpec(name, position=position, box=box, action=action, **kw)
     except ValueError as exc:
@@ -87,18 +103,23 @@ def parse_things(data: Mapping[str, Any]) -> tuple[tuple[ThingSpec, ...], Things
         raise ValueError(f"things: names must be unique, got {names}")
     p = _keys(data.get("pointing_things", {}), POINTING_KEYS, "pointing_things")
     button = p.get("button")
-    if button is not None and not (isinstance(button, int) and button >= 0):
+    if button is not None and not (isinstance(button, int) and not isinstance(button, bool) and button >= 0):
         raise ValueError(f"pointing_things.button: must be a button number >= 0, got {button!r}")
     try:
         cfg = ThingsConfig(
-            hold_s=float(p.get("hold_s", 2.0)), still_deg=float(p.get("still_deg", 4.0)), button=button
+            hold_s=_float(p.get("hold_s", 2.0), "pointing_things.hold_s"),
+            still_deg=_float(p.get("still_deg", 4.0), "pointing_things.still_deg"),
+            button=button,
         )
-    except (TypeError, ValueError) as exc:
+    except ValueError as exc:
         raise ValueError(f"pointing_things: {exc}") from None
     m = _keys(data.get("mqtt", {}), MQTT_KEYS, "mqtt")
     port = m.get("port", 1883)
-    if not (isinstance(port, int) and 0 < port < 65536):
+    if isinstance(port, bool) or not (isinstance(port, int) and 0 < port < 65536):
         raise ValueError(f"mqtt.port: must be a TCP port, got {port!r}")
+    for k in ("host", "username", "password", "client_id", "base_topic"):
+        if k in m and not isinstance(m[k], str):
+            raise ValueError(f"mqtt.{k}: must be a string, got {m[k]!r}")
     if specs and "host" not in m:
         raise ValueError("mqtt.host: missing ([[things]] are reached through an MQTT broker)")
     return specs, cfg
@@ -126,12 +147,17 @@ def parse_turrets(data: Mapping[str, Any]) -> tuple[TurretSpec, ...]:
         if "position" in t:
             kw["position"] = _vec3(t["position"], f"{path}.position")
         if "yaw_deg" in t:
-            kw["yaw"] = math.radians(float(t["yaw_deg"]))
+            kw["yaw"] = math.radians(_float(t["yaw_deg"], f"{path}.yaw_deg"))
         for k in ("min_depression_deg", "max_range_m", "pan_limit_deg"):
             if k in t:
-                kw[k] = float(t[k])
+                kw[k] = _float(t[k], f"{path}.{k}")
         if "user" in t:
+            if t["user"] not in _user_names(data):
+                raise ValueError(f"{path}.user: {t['user']!r} is not a configured user")
             kw["user"] = str(t["user"])
+        baud = t.get("baudrate", 115200)
+        if isinstance(baud, bool) or not isinstance(baud, int) or baud <= 0:
+            raise ValueError(f"{path}.baudrate: must be a positive integer, got {baud!r}")
         try:
             out.append(TurretSpec(name, **kw))
         except ValueError as exc:
@@ -156,11 +182,16 @@ def parse_speech(data: Mapping[str, Any]) -> dict | None:
     if not isinstance(t.get("model"), str):
         raise ValueError("speech.model: missing (the directory of a Vosk model)")
     rate = t.get("samplerate", 16000)
-    if not (isinstance(rate, int) and 8000 <= rate <= 48000):
+    if isinstance(rate, bool) or not (isinstance(rate, int) and 8000 <= rate <= 48000):
         raise ValueError(f"speech.samplerate: must be an integer in [8000, 48000], got {rate!r}")
-    users = [u.get("name") for u in data.get("users", []) if isinstance(u, Mapping)]
+    users = _user_names(data)
     if "user" in t and t["user"] not in users:
         raise ValueError(f"speech.user: {t['user']!r} is not a configured user ({users})")
+    if not isinstance(t.get("restrict", True), bool):
+        raise ValueError(f"speech.restrict: must be true or false, got {t['restrict']!r}")
+    dev = t.get("device")
+    if dev is not None and (isinstance(dev, bool) or not isinstance(dev, str | int)):
+        raise ValueError(f"speech.device: must be a device name or number, got {dev!r}")
     return dict(t)
 
 
@@ -168,7 +199,7 @@ def parse_tracking(data: Mapping[str, Any]) -> tuple[str, ...]:
     """`[tracking] users = [...]`: whose poses come over the bus (drivers/user_pose.py)."""
     t = _keys(data.get("tracking", {}), {"users"}, "tracking")
     users = t.get("users", [])
-    known = [u.get("name") for u in data.get("users", []) if isinstance(u, Mapping)]
+    known = _user_names(data)
     if not isinstance(users, list | tuple) or not all(isinstance(u, str) for u in users):
         raise ValueError(f"tracking.users: must be a list of user names, got {users!r}")
     for u in users:
