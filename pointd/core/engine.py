@@ -184,6 +184,11 @@ class Engine:
         if self._user(user) is not None:
             self.extras.on_user_pose(user, pose, t)
 
+    def on_marker(self, user: str, marker_id: int, r_cm: object, t_cm: object, t: float) -> None:
+        """`user`'s wrist camera saw ArUco `marker_id` at rotation r_cm (3x3), translation t_cm."""
+        if self._user(user) is not None:
+            self.extras.on_marker(user, marker_id, r_cm, t_cm, t)
+
     def on_thing_state(self, thing: str, on: bool, brightness: float | None, t: float) -> None:
         """What a thing's device (a smart light) says it is: on/off, brightness in [0, 1]."""
         self.extras.on_thing_state(thing, on, brightness, t)

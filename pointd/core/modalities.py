@@ -1,6 +1,6 @@
 """The thesis's other ways in, beside pointing and buttons: spoken commands (5.1.1), pointing
-at things (7.2), the laser dot (6.2), frames without localization from motion (4.1, 4.3) and
-a walking user (4.5).
+at things (7.2), the laser dot (6.2), frames without localization from motion (4.1, 4.3),
+fiducial markers (4.2) and a walking user (4.5).
 
 `Modalities` is what the engine facade holds for them: it sees every tick after the
 interaction flows, may take a button press first, and answers the `say` command. Each
@@ -13,6 +13,7 @@ from pointd.core.frame_flows import FrameFlows
 from pointd.core.frames import Frame
 from pointd.core.interaction import Effects, Interaction, UserPhase
 from pointd.core.laser import LaserFlow
+from pointd.core.marker_flow import MarkersFlow
 from pointd.core.settings import EngineConfig
 from pointd.core.speech import parse
 from pointd.core.things import ThingsFlow
@@ -30,6 +31,7 @@ class Modalities:
         self.laser = LaserFlow(config.turrets)
         self.frames = FrameFlows()
         self.walking = UserMotion()
+        self.markers = MarkersFlow(config.markers)
         self._fx = Effects()  # what inputs between ticks caused (a things button press)
 
     def say(self, core: Interaction, fx: Effects, user: str, text: object, t: float) -> dict:
@@ -63,6 +65,10 @@ class Modalities:
         """The user's pose T_wh in the world frame (a tracker, a phone's AR pose)."""
         self.frames.on_user_pose(user, pose, t)
 
+    def on_marker(self, user: str, marker_id: int, r_cm: object, t_cm: object, t: float) -> None:
+        """A wrist camera of `user` saw an ArUco marker at pose (R_cm, t_cm)."""
+        self.markers.on_detection(user, marker_id, r_cm, t_cm, t)
+
     def on_thing_state(self, thing: str, on: bool, brightness: float | None, t: float) -> None:
         """A thing's device reports its state."""
         self.things.on_state(thing, on, brightness, t)
@@ -74,6 +80,7 @@ class Modalities:
         fx.events.extend(pending.events)
         self.walking.step(core, {u: p for u, (_t, p) in self.frames.user_poses.items()})
         self.frames.step(core, fx, t)
+        self.markers.step(core, fx, t)
         self.voice.step(core, fx, t)
         if self.things.specs:
             for name, u in core.users.items():

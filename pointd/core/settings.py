@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 
 from pointd.core.frames import LOCALIZATION_METHODS
 from pointd.core.laser import TurretSpec
+from pointd.core.markers import MarkerSpec
 from pointd.core.surfaces import WORKSPACE_KINDS
 from pointd.core.things import ThingsConfig, ThingSpec
 from pointd.core.types import Vec3
@@ -204,3 +205,4 @@ class EngineConfig:
     things: tuple[ThingSpec, ...] = ()  # pointing at things (pointd.core.things)
     things_config: ThingsConfig = field(default_factory=ThingsConfig)
     turrets: tuple[TurretSpec, ...] = ()  # laser-dot feedback (pointd.core.laser)
+    markers: tuple[MarkerSpec, ...] = ()  # fiducial markers on robots (pointd.core.markers)

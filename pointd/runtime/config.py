@@ -33,6 +33,7 @@ from pointd.core.frames import LOCALIZATION_METHODS
 from pointd.core.pointing import BodyModel, mount_rotation
 from pointd.runtime.devices import ImuSource, Robot
 from pointd.runtime.modalities_config import (
+    parse_camera,
     parse_speech,
     parse_things,
     parse_tracking,
@@ -451,6 +452,7 @@ TOP_KEYS = {
     "turrets",
     "speech",
     "tracking",
+    "camera",
 }
 
 
@@ -477,6 +479,7 @@ def parse_config(data: dict, *, source: str | None = None) -> Config:
         turrets = parse_turrets(data)
         parse_speech(data)  # these observers read the raw tables (drivers.modalities)
         parse_tracking(data)
+        markers = parse_camera(data)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     users, imus = [], []
@@ -502,6 +505,7 @@ def parse_config(data: dict, *, source: str | None = None) -> Config:
         things=things,
         things_config=things_config,
         turrets=turrets,
+        markers=markers,
     )
     return Config(
         node=node,

@@ -1,5 +1,5 @@
 """Config sections of the thesis's other ways in: `[[things]]`, `[pointing_things]`, `[mqtt]`,
-`[[turrets]]`, `[speech]`, `[tracking]`.
+`[[turrets]]`, `[speech]`, `[tracking]`, `[camera]`.
 
 Validated with the rest of the file (pointd.runtime.config calls `parse_things`); a problem is
 a ValueError whose message starts with the key path. The driver-side keys of a thing (how to
@@ -13,6 +13,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from pointd.core.laser import TurretSpec
+from pointd.core.markers import MarkerSpec
 from pointd.core.things import THING_ACTIONS, ThingsConfig, ThingSpec
 
 THING_KEYS = {"name", "position", "box", "action", "cone_deg", "preview_brightness",
@@ -206,3 +207,52 @@ def parse_tracking(data: Mapping[str, Any]) -> tuple[str, ...]:
         if u not in known:
             raise ValueError(f"tracking.users: {u!r} is not a configured user ({known})")
     return tuple(users)
+
+
+CAMERA_KEYS = {"source", "fx", "fy", "cx", "cy", "dist", "marker_size_m", "dictionary", "user",
+               "max_fps", "markers"}  # fmt: skip
+
+
+def parse_camera(data: Mapping[str, Any]) -> tuple[MarkerSpec, ...]:
+    """`[camera]` (a wrist camera) and `[camera.markers]` (robot name = base ArUco id)."""
+    if "camera" not in data:
+        return ()
+    t = _keys(data["camera"], CAMERA_KEYS, "camera")
+    src = t.get("source")
+    if isinstance(src, bool) or not isinstance(src, int | str):
+        raise ValueError(f"camera.source: missing (a device number, a file or a URL), got {src!r}")
+    for k in ("fx", "fy", "cx", "cy"):
+        if k not in t:
+            raise ValueError(f"camera.{k}: missing (the camera's intrinsics, pixels)")
+        if not _float(t[k], f"camera.{k}") > 0:
+            raise ValueError(f"camera.{k}: must be positive")
+    dist = t.get("dist", [])
+    if not isinstance(dist, list | tuple) or len(dist) not in (0, 4, 5, 8):
+        raise ValueError(f"camera.dist: must be 0, 4, 5 or 8 distortion coefficients, got {dist!r}")
+    for i, v in enumerate(dist):
+        _float(v, f"camera.dist[{i}]")
+    size = _float(t.get("marker_size_m", 0.08), "camera.marker_size_m")
+    if not 0.005 < size < 2:
+        raise ValueError(f"camera.marker_size_m: must be in (0.005, 2) m, got {size!r}")
+    if not isinstance(t.get("dictionary", "DICT_4X4_50"), str):
+        raise ValueError("camera.dictionary: must be an ArUco dictionary name")
+    if "user" in t and t["user"] not in _user_names(data):
+        raise ValueError(f"camera.user: {t['user']!r} is not a configured user")
+    _float(t.get("max_fps", 30.0), "camera.max_fps")
+    markers = _keys(t.get("markers", {}), set(_robot_names(data)), "camera.markers")
+    out = []
+    for robot, base in markers.items():
+        if isinstance(base, bool) or not isinstance(base, int) or base < 0:
+            raise ValueError(f"camera.markers.{robot}: must be an ArUco id >= 0, got {base!r}")
+        out.append(MarkerSpec(robot, base, size_m=size))
+    ids = sorted(m.base_id for m in out)
+    if any(b - a < 4 for a, b in zip(ids, ids[1:], strict=False)):
+        raise ValueError("camera.markers: each robot's cube uses 4 ids (base..base+3): keep bases 4 apart")
+    return tuple(out)
+
+
+def _robot_names(data: Mapping[str, Any]) -> list[str]:
+    robots = data.get("robots", [])
+    if not isinstance(robots, list | tuple):
+        return []
+    return [str(r.get("name")) for r in robots if isinstance(r, Mapping)]

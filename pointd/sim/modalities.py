@@ -28,6 +28,12 @@ Scenarios
   tracker (2 cm / 1 deg noise). Localization from motion must still pick the right robot and
   its frame; the participant then steers it to a point fixed in the room while walking on.
 
+* ``markers`` (ch. 4.2, 5.2.1): two robots of unknown frame carry ArUco cubes; the participant
+  looks at the second with a wrist camera (narrow lens, 30 deg): seeing its marker for three
+  frames in a row identifies it, fixes its frame and engages it at once. The simulated camera
+  sees what the true arm points it at, with 1 deg / 1 % pose noise; the engine computes the
+  camera pose from its body model, so the model's bias is in the frame as it would be.
+
 The heading and global scenarios report the frame's error where it matters (the participant's head, 4.4.4's metric, and
 the steering goal) and the time from the press to an engaged robot.
 
@@ -47,6 +53,7 @@ from pointd.core.feedback import PURPLE
 from pointd.core.frames import compose, frame_from_world, invert
 from pointd.core.interaction import to_h, to_r
 from pointd.core.laser import LaserAim, TurretSpec
+from pointd.core.markers import FACES, Arm, MarkerSpec, detection_from_truth, visible_face
 from pointd.core.metrics import HEAD
 from pointd.core.things import ThingsConfig, ThingSet, ThingSpec
 from pointd.sim import scenarios
@@ -651,8 +658,126 @@ class WalkingParticipant(scenarios.IdentifyParticipant):
         return out
 
 
+MARKERS = (MarkerSpec("cf1", 10), MarkerSpec("cf2", 20))
+
+
+class MarkersScenario(Scenario):
+    """The identify robots with marker cubes."""
+
+    def engine_config(self) -> EngineConfig:
+        return replace(super().engine_config(), markers=MARKERS)
+
+
+def markers() -> Scenario:
+    """Fiducial markers (see module docstring)."""
+    base = scenarios.identify()
+    return MarkersScenario(**{
+        **base.__dict__, "name": "markers", "time_limit_s": 40.0,
+        "description": "fiducial markers (ch. 4.2): a wrist camera sees a robot's marker; instant selection",
+    })  # fmt: skip
+
+
+class MarkersWorld(World):
+    """The world plus a wrist camera on the true arm: marker detections at 15 Hz."""
+
+    FOV_DEG = 30.0
+    RANGE_M = 6.0
+    NOISE = (math.radians(1.0), 0.01)  # rotation (rad), translation (fraction of distance)
+    PERIOD = 1.0 / 15.0
+
+    def __init__(self, *args: object, **kw: object) -> None:
+        super().__init__(*args, **kw)
+        self._rng = np.random.default_rng(11)
+        self._next = 0.0
+        self.detections = 0
+
+    def step(self) -> None:
+        super().step()
+        if self.t < self._next or self.person.arm_direction is None:
+            return
+        self._next = self.t + self.PERIOD
+        body = self.scenario.true_body
+        arm = Arm(body.shoulder, body.shoulder + body.arm_length * self.person.arm_direction)
+        for spec in MARKERS:
+            setup = next(r for r in self.scenario.robots if r.name == spec.robot)
+            track = self.engine.core.robots[spec.robot]
+            if track.pose is None:
+                continue
+            pos_r = self.robots[spec.robot].true_position
+            for face in range(FACES):
+                r_cm, t_cm = detection_from_truth(arm, spec, face, setup.frame, pos_r, track.pose.yaw)
+                dist = float(np.linalg.norm(t_cm))
+                off_axis = math.degrees(math.acos(min(1.0, t_cm[2] / dist)))
+                if not visible_face(r_cm, t_cm) or off_axis > self.FOV_DEG / 2 or dist > self.RANGE_M:
+                    continue
+                w = self._rng.normal(0, self.NOISE[0], 3)
+                k = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+                r_noisy = (np.eye(3) + k) @ r_cm  # a small rotation (first order)
+                t_noisy = t_cm * (1 + self._rng.normal(0, self.NOISE[1]))
+                self.detections += 1
+                self.engine.on_marker(self.user, spec.base_id + face, r_noisy, t_noisy, self.t)
+
+
+class MarkersParticipant(Participant):
+    """Ch. 4.2: take off both robots, look at the second one: it is selected by its marker."""
+
+    def __init__(self, world: World) -> None:
+        super().__init__(world)
+        self.followed = world.scenario.follow or world.scenario.robots[1].name
+        self.look_t: float | None = None
+        self.engaged: dict | None = None
+
+    def update(self) -> None:
+        w = self.w
+        if self.phase == "start":
+            self.press_to_take_off(self.followed, "press: both robots take off")
+        elif self.phase == "taking_off":
+            if all(w.state(n) == "autonomous" for n in w.robots) and self.since() > 1.0:
+                self.look_t = w.t
+                w.watch = None
+                w.person.point_at(self._aim_arm_at(w.robot_h(self.followed)))
+                w.say(f"aims the wrist camera at {self.followed}")
+                self.goto("looking")
+        elif self.phase == "looking":
+            for e in w.new_events:
+                if e.kind == "engaged":
+                    self.engaged = dict(e.data, t=e.t)
+                    w.say(f"engaged {e.data['robot']} by its marker {e.t - self.look_t:.2f} s later")
+                    self.goto("done")
+            if self.since() > 15.0:
+                self.failed = "no marker selection"
+                self.done = True
+        elif self.phase == "done" and self.since() > 1.0:
+            self.done = True
+
+    def _aim_arm_at(self, p: np.ndarray) -> np.ndarray:
+        """Where to point (eye-finger) so that the arm itself, and the camera, aim at `p`."""
+        body = self.w.scenario.true_body
+        s, e = body.shoulder, body.eyes
+        finger = s + body.arm_length * (p - s) / np.linalg.norm(p - s)
+        return e + (finger - e) / np.linalg.norm(finger - e) * float(np.linalg.norm(p - e))
+
+    def result(self) -> dict:
+        w, sc = self.w, self.w.scenario
+        out: dict = {"followed": self.followed, "detections": w.detections}
+        if self.engaged is not None:
+            name = self.engaged["robot"]
+            setup = next(r for r in sc.robots if r.name == name)
+            est = w.engine.core.robots[name].frames[w.user]
+            robot_r = w.robots[name].true_position
+            out.update(
+                selected=name,
+                correct=name == self.followed,
+                how=self.engaged["how"],
+                time_to_select_s=round(self.engaged["t"] - self.look_t, 3),
+                head_error_m=float(math.hypot(*(to_h(est, to_r(setup.frame, HEAD))[:2] - HEAD[:2]))),
+                robot_error_m=float(np.linalg.norm(to_h(est, robot_r) - to_h(setup.frame, robot_r))),
+            )
+        return out
+
+
 SCENARIOS = {"speech": speech, "things": things, "laser": laser, "heading": heading, "global": global_,
-             "walking": walking}  # fmt: skip
+             "walking": walking, "markers": markers}  # fmt: skip
 PARTICIPANTS = {
     "speech": SpeechParticipant,
     "things": ThingsParticipant,
@@ -660,8 +785,10 @@ PARTICIPANTS = {
     "heading": FrameParticipant,
     "global": FrameParticipant,
     "walking": WalkingParticipant,
+    "markers": MarkersParticipant,
 }
-WORLDS: dict[str, type[World]] = {"things": ThingsWorld, "laser": LaserWorld, "walking": WalkingWorld}
+WORLDS: dict[str, type[World]] = {"things": ThingsWorld, "laser": LaserWorld, "walking": WalkingWorld,
+                                  "markers": MarkersWorld}
 
 
 def register() -> None:
