@@ -11,6 +11,10 @@ with lag, tremor, wobble and IMU drift seen through the thesis model), then find
   uniform in +-`PLACEMENT_DEG` (our assumption: the thesis gives none), the operator points
   at it and holds still for `engage_hold_s`; the last ray fixes the frame
   (pointd.core.frames.frame_from_heading).
+* markers: the robot carries an ArUco cube (8 cm faces); the operator aims the wrist camera
+  (a 600 px focal length) at it; the detection's pose has 1 deg of rotation noise and the
+  depth error of 1 px of corner noise; the system places the camera from its body model
+  (the thesis's, no shoulder offset) and the IMU's arm direction (2 deg of heading error).
 * global: the trackers give the operator's pose with errors N(0, sigma) per axis: "mocap"
   (1 cm, 0.5 deg: the thesis's motion capture) and "phone" (10 cm, 5 deg: an AR pose or
   a compass heading, 4.1/4.5).
@@ -27,8 +31,10 @@ import math
 import numpy as np
 
 from benchmarks.lfm_cases import (
+    MODEL,
     PATTERN_ALTITUDE,
     PATTERN_DISTANCE,
+    TRUE_BODY,
     _rz,
     follow,
     head_error,
@@ -38,6 +44,14 @@ from benchmarks.lfm_cases import (
 )
 from pointd.core.frames import frame_from_heading, frame_from_world
 from pointd.core.localization import localize
+from pointd.core.markers import (
+    FACES,
+    Arm,
+    MarkerSpec,
+    detection_from_truth,
+    frame_from_marker,
+    visible_face,
+)
 from pointd.core.pointing import Ray
 from pointd.core.settings import InteractionConfig
 
@@ -93,6 +107,38 @@ def _heading(rng: np.random.Generator) -> tuple[float, float]:
     return _errors(frame, yaw, trans, robot_r)
 
 
+CUBE = MarkerSpec("r", 0, size_m=0.08)
+FOCAL_PX = 600.0
+
+
+def _markers(rng: np.random.Generator) -> tuple[float, float]:
+    p_h, _, _ = _hovering(rng)
+    yaw, trans = random_frame(rng)
+    trans = np.array([trans[0], trans[1], 0.0])
+    frame = (*trans, yaw)
+    robot_r = (p_h - trans) @ _rz(yaw)
+    robot_yaw_r = float(rng.uniform(-math.pi, math.pi))
+    s = TRUE_BODY.shoulder
+    aim = (p_h - s) / np.linalg.norm(p_h - s)
+    true_arm = Arm(s, s + TRUE_BODY.arm_length * aim)
+    seen = []
+    for face in range(FACES):
+        r_cm, t_cm = detection_from_truth(true_arm, CUBE, face, frame, robot_r, robot_yaw_r)
+        if visible_face(r_cm, t_cm):
+            seen.append((face, r_cm, t_cm))
+    # the face most turned toward the camera (its normal against the line of sight)
+    face, r_cm, t_cm = min(seen, key=lambda f: float(f[1][:, 2] @ f[2]) / float(np.linalg.norm(f[2])))
+    z = float(np.linalg.norm(t_cm))
+    t_cm = t_cm * (1 + rng.normal(0, z / (FOCAL_PX * CUBE.size_m)))
+    w = rng.normal(0, math.radians(1.0), 3)
+    r_cm = (np.eye(3) + np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])) @ r_cm
+    heading = math.radians(rng.normal(0, 2.0))
+    m = MODEL.body
+    model_arm = Arm(m.shoulder, m.shoulder + m.arm_length * (_rz(heading) @ aim))
+    est = frame_from_marker(model_arm, CUBE, face, r_cm, t_cm, robot_r, robot_yaw_r)
+    return _errors(est, yaw, trans, robot_r)
+
+
 def _global(rng: np.random.Generator, sigma_m: float, sigma_deg: float) -> tuple[float, float]:
     p_h, _, _ = _hovering(rng)
     # the user's true pose in {W} (= the robot's odometry frame): any place, any heading
@@ -122,6 +168,7 @@ def compare(rng: np.random.Generator, replicas: int) -> dict:
         f"following {_IC.loc_min_duration_s:g} s": (lambda: _following(rng, _IC.loc_min_duration_s), _IC.loc_min_duration_s),
         "following 10 s": (lambda: _following(rng, 10.0), 10.0),
         "heading": (lambda: _heading(rng), _IC.engage_hold_s),
+        "markers": (lambda: _markers(rng), 3 / 15.0),
         "global mocap": (lambda: _global(rng, *TRACKERS["mocap"]), 0.0),
         "global phone": (lambda: _global(rng, *TRACKERS["phone"]), 0.0),
     }  # fmt: skip
@@ -149,3 +196,29 @@ def table(res: dict) -> str:
             f"| {b['median']:.2f} / {b['p90']:.2f} / {b['worst']:.2f} |"
         )
     return "\n".join(lines)
+
+
+def main() -> None:
+    """Standalone: `python -m benchmarks.frame_methods [--replicas N]`, JSON to results/."""
+    import argparse
+    import json
+    from pathlib import Path
+
+    from pointd.core.localization import warm_up
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--replicas", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--out", type=Path, default=Path("results") / "frame_methods.json")
+    a = ap.parse_args()
+    warm_up()
+    res = compare(np.random.default_rng(a.seed), a.replicas)
+    print(f"localization methods, {a.replicas} operators each:")
+    print(table(res))
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps({"replicas": a.replicas, "seed": a.seed, "methods": res}, indent=1))
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()
