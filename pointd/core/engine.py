@@ -38,6 +38,7 @@ from pointd.core.interaction import (
     UserPhase,
     UserTrack,
 )
+from pointd.core.modalities import Modalities
 from pointd.core.settings import (  # noqa: F401  (re-exported: the engine's config types)
     LINK_LOSS_POLICIES,
     BatteryLimits,
@@ -103,6 +104,7 @@ class Engine:
             raise ValueError("user and robot names must be unique")
         self.config = config
         self.core = Interaction(config)
+        self.extras = Modalities(config)  # speech, things, laser (pointd.core.modalities)
         self._pending: list[Action] = []
         self._events: list[Event] = []
         self._last_t = 0.0
@@ -128,7 +130,9 @@ class Engine:
 
     def on_button(self, user: str, event: ButtonEvent) -> None:
         """A button press or release on `user`'s wearable."""
-        if self._user(user) is not None:
+        if self._user(user) is not None and not self.extras.on_button(
+            self.core, user, event.pressed, event.button, event.t
+        ):
             self.core.on_button(user, event.pressed, event.button, event.t)
 
     def on_imu_link(self, user: str, status: LinkStatus) -> None:
@@ -177,6 +181,20 @@ class Engine:
         if r is not None:
             r.battery = battery
 
+    def on_user_pose(self, user: str, pose: tuple[float, float, float, float], t: float) -> None:
+        """`user`'s pose T_wh (x, y, z, yaw) in the world frame: global-frame robots (4.1)."""
+        if self._user(user) is not None:
+            self.extras.on_user_pose(user, pose, t)
+
+    def on_marker(self, user: str, marker_id: int, r_cm: object, t_cm: object, t: float) -> None:
+        """`user`'s wrist camera saw ArUco `marker_id` at rotation r_cm (3x3), translation t_cm."""
+        if self._user(user) is not None:
+            self.extras.on_marker(user, marker_id, r_cm, t_cm, t)
+
+    def on_thing_state(self, thing: str, on: bool, brightness: float | None, t: float) -> None:
+        """What a thing's device (a smart light) says it is: on/off, brightness in [0, 1]."""
+        self.extras.on_thing_state(thing, on, brightness, t)
+
     # ------------------------------------------------------------------ tick
 
     def _absorb(self, fx: Effects) -> list[Action]:
@@ -188,7 +206,9 @@ class Engine:
     def tick(self, t: float) -> list[Action]:
         """Run one step at time `t`; return what devices must do now."""
         self._last_t = t
-        return self._absorb(self.core.step(t))
+        fx = self.core.step(t)
+        self.extras.step(self.core, fx, t)
+        return self._absorb(fx)
 
     def step_user(self, user: str, t: float) -> list[Action]:
         """Turn `user`'s newest sample into its robot's setpoint at once (the fast path).
@@ -374,6 +394,13 @@ class Engine:
         self.core.start_localization(fx, u, robots, t)
         return {"user": u.name, "robots": [r.name for r in robots]}
 
+    def _cmd_say(self, fx: Effects, args: dict, t: float) -> dict:
+        u = self._arg_user(args)
+        try:
+            return {"user": u.name, **self.extras.say(self.core, fx, u.name, args.get("text"), t)}
+        except ValueError as exc:  # not understood, or refused: the message says which
+            raise CommandError(str(exc)) from None
+
     # ------------------------------------------------------------------ lifecycle
 
     def shutdown(self, t: float) -> list[Action]:
@@ -434,7 +461,7 @@ class Engine:
                 name,
                 {"residual_deg": None, "estimate": None, "uncertainty": None, "good_enough": False},
             )
-        return {"t": t, "users": users, "robots": robots, "localization": loc}
+        return {"t": t, "users": users, "robots": robots, "localization": loc, **self.extras.snapshot()}
 
     def drain_events(self) -> list[Event]:
         """Events since the last call."""
@@ -456,6 +483,7 @@ COMMANDS = (
     "estop",
     "localize",
     "reset",
+    "say",
 )
 
 

@@ -39,8 +39,16 @@ from pointd.core.engine import (
     SafetyConfig,
     UserSpec,
 )
+from pointd.core.frames import LOCALIZATION_METHODS
 from pointd.core.pointing import BodyModel, mount_rotation
 from pointd.runtime.devices import ImuSource, Robot
+from pointd.runtime.modalities_config import (
+    parse_camera,
+    parse_speech,
+    parse_things,
+    parse_tracking,
+    parse_turrets,
+)
 from pointd.runtime.poses import PoseSourceConfig, PoseSourceError, wrap_robot
 from pointd.runtime.security import SecurityConfig, parse_security
 
@@ -378,7 +386,7 @@ def _parse_imu(data: object, path: str, user: str) -> tuple[DeviceConfig, str | 
 
 def _parse_user(data: object, path: str) -> tuple[UserSpec, DeviceConfig]:
     t = _table(data, path)
-    _check_keys(t, {"name", "body", "model", "imu"}, path)
+    _check_keys(t, {"name", "body", "model", "imu", "world_pose"}, path)
     if "name" not in t:
         raise _fail(f"{path}.name", "missing")
     name = _name(t["name"], f"{path}.name")
@@ -392,13 +400,14 @@ def _parse_user(data: object, path: str) -> tuple[UserSpec, DeviceConfig]:
         body_table["handedness"] = arm
     body = _dataclass_from_table(BodyModel, body_table, f"{path}.body")
     model = _string(t.get("model", "eye-finger"), f"{path}.model", POINTING_MODELS)
-    return UserSpec(name=name, body=body, mount=mount, model=model), imu
+    world = _parse_frame(t["world_pose"], f"{path}.world_pose") if "world_pose" in t else None
+    return UserSpec(name=name, body=body, mount=mount, model=model, world_pose=world), imu
 
 
-ROBOT_KEYS = {"name", "kind", "uri", "takeoff_height", "frame", "battery", "pose"}
+ROBOT_KEYS = {"name", "kind", "uri", "takeoff_height", "frame", "battery", "pose", "localization"}
 #: Keys only the runtime reads: not handed to the driver (which refuses keys it does not know).
 #: (`pose` stays in the table: building the robot takes it out, see _construct.)
-RUNTIME_ONLY_KEYS = {"battery"}
+RUNTIME_ONLY_KEYS = {"battery", "localization"}
 
 
 def _parse_frame(data: object, path: str) -> tuple[float, float, float, float]:
@@ -438,7 +447,10 @@ def _parse_robot(data: object, path: str) -> tuple[RobotSpec, DeviceConfig]:
     battery = _dataclass_from_table(
         BatteryLimits, _table(t.get("battery", {}), f"{path}.battery"), f"{path}.battery"
     )
-    spec = RobotSpec(name=name, kind=kind, takeoff_height=height, frame=frame, battery=battery)
+    loc = _string(t.get("localization", "motion"), f"{path}.localization", LOCALIZATION_METHODS)
+    spec = RobotSpec(
+        name=name, kind=kind, takeoff_height=height, frame=frame, battery=battery, localization=loc
+    )
     table = {k: v for k, v in t.items() if k not in RUNTIME_ONLY_KEYS}
     return spec, DeviceConfig(name=name, kind=kind, table=_freeze(table))
 
@@ -544,6 +556,13 @@ TOP_KEYS = {
     "users",
     "robots",
     "live",
+    "things",  # pointing at things (pointd.runtime.modalities_config)
+    "pointing_things",
+    "mqtt",
+    "turrets",
+    "speech",
+    "tracking",
+    "camera",
 }
 
 
@@ -565,6 +584,14 @@ def parse_config(data: dict, *, source: str | None = None) -> Config:
         InteractionConfig, _table(data.get("interaction", {}), "interaction"), "interaction"
     )
     _check_live(data.get("live"))
+    try:
+        things, things_config = parse_things(data)
+        turrets = parse_turrets(data)
+        parse_speech(data)  # these observers read the raw tables (drivers.modalities)
+        parse_tracking(data)
+        markers = parse_camera(data)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     users, imus = [], []
     for i, entry in enumerate(_array_of_tables(data, "users")):
         spec, imu = _parse_user(entry, f"users[{i}]")
@@ -586,6 +613,10 @@ def parse_config(data: dict, *, source: str | None = None) -> Config:
         interaction=interaction,
         tick_hz=tick_hz,
         on_stop=on_stop,
+        things=things,
+        things_config=things_config,
+        turrets=turrets,
+        markers=markers,
     )
     return Config(
         node=node,

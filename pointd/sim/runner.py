@@ -25,11 +25,12 @@ import numpy as np
 from pointd.core.engine import Engine, EngineConfig, Event
 from pointd.core.interaction import to_h
 from pointd.record.live import LiveViewError
-from pointd.sim import scenarios
+from pointd.sim import modalities, scenarios
 from pointd.sim.person import SimPerson
 from pointd.sim.scenarios import PARTICIPANTS, Scenario, World, WorldBase
 
 log = logging.getLogger(__name__)
+modalities.register()  # the speech, things and laser scenarios
 
 
 def _finalize(
@@ -75,7 +76,7 @@ def run_scenario(
         progress = rec.tap_progress(progress)
         if rec.live is not None:
             progress(_live_line(rec.live.url, f"--scenario {sc.name}"))
-    world = World(sc, seed=seed, progress=progress)
+    world = scenarios.WORLDS.get(sc.name, World)(sc, seed=seed, progress=progress)
     if rec is not None:
         rec.attach(world)
     participant = PARTICIPANTS[sc.name](world)
