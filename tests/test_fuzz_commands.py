@@ -222,7 +222,7 @@ def _intake_case(bus: Bus, rng: random.Random, counts: dict) -> None:
         why = _answer(bus, "status", data, counts)
         assert why is None or "nests" not in why, why
     elif kind == "deep":  # past the limit, parseable or not (the 900-deep takeoff)
-        depth = rng.choice((MAX_COMMAND_DEPTH + 1, 900, 20_000))
+        depth = rng.choice((MAX_COMMAND_DEPTH + 1, 900, 8_000))  # all within the size limit
         data = b'{"robot": "r", "extra": ' + _nested(depth) + b"}"
         before = bus.handled
         why = _answer(bus, rng.choice(("takeoff", "status")), data, counts)
