@@ -95,9 +95,11 @@ def hostile_client(endpoint: str, seconds: float) -> dict:
         size += len(payload)
         return ok
 
+    huge_at: list[float] = []
     end = time.monotonic() + seconds
     while time.monotonic() < end:
         t0 = time.monotonic()
+        huge_at.append(t0)
         refused += not ask("status", huge)
         for _ in range(10):
             refused += not ask("takeoff", deep)
@@ -110,6 +112,7 @@ def hostile_client(endpoint: str, seconds: float) -> dict:
         "refused": refused,
         "megabytes": round(size / 1e6, 1),
         "reply_ms": {"p50": pct(reply_s, 50), "max": pct(reply_s, 100)},
+        "huge_at": huge_at,
     }
 
 
@@ -367,6 +370,14 @@ async def run_case(
     assert await task == 0
     periods = np.diff(np.asarray(probe.ticks))
     jitter = list(np.abs(periods - period))
+    if hostile_stats is not None:  # were the late ticks the 10 MB commands' doing?
+        huge = np.asarray(hostile_stats.pop("huge_at"))
+        late = np.asarray(probe.ticks[:-1])[periods > 1.5 * period]
+        near = [
+            t for t in late if len(huge) and 0.0 <= t - huge[huge <= t].max(initial=-1e9) < 0.25
+        ]
+        hostile_stats["late_ticks"] = int(len(late))
+        hostile_stats["late_ticks_within_250ms_of_a_10MB_command"] = len(near)
     t0 = probe.ticks[0]
     lateness = [((t - t0) % period) for t in probe.ticks]
     lateness = [min(x, period - x) for x in lateness]
@@ -458,7 +469,9 @@ def main() -> None:
             h = r["hostile"]
             print(
                 f"hostile client: {h['commands']} commands ({h['megabytes']} MB), "
-                f"{h['refused']} of {h['hostile']} hostile ones refused, reply p50 {h['reply_ms']['p50']:.1f} / max "
+                f"{h['refused']} of {h['hostile']} hostile ones refused, "
+                f"{h['late_ticks_within_250ms_of_a_10MB_command']} of {h['late_ticks']} late ticks"
+                " within 250 ms of a 10 MB one, reply p50 {h['reply_ms']['p50']:.1f} / max "
                 f"{h['reply_ms']['max']:.1f} ms"
             )
         print(
