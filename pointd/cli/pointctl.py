@@ -261,7 +261,11 @@ def estop_all(ctx: Ctx, robot: str | None, *, as_json: bool = False) -> int:
             )
     for node in silent:
         if not as_json:
-            click.echo(f"estop {node}: no answer within {ctx.timeout} s", err=True)
+            click.echo(
+                f"estop {node}: no answer within {ctx.timeout} s (stopped or overloaded, or"
+                " access control does not let this login command it)",
+                err=True,
+            )
     if not results:
         if not silent:
             click.echo(f"pointd: not running: no pointd answered behind {ctx.connect}", err=True)
