@@ -24,7 +24,10 @@ loop resumes (stopping late is safe; the reply says it is queued). Every command
 who sent it, what and the outcome (the audit trail); an estop at warning level.
 
 State and events are signed (`wire.Signer`); the status reply carries the public key in
-`daemon.bus.public_key` for subscribers to check them with (`wire.Verifier`).
+`daemon.bus.public_key` (hex, raw Ed25519) for subscribers to check them with
+(`wire.Verifier`). A sample's attachment is 76 bytes: b"pd1\\0", a big-endian u64 sequence
+number, and the Ed25519 signature of key expression + b"\\0" + that u64 + payload; a subscriber
+drops a sample whose signature fails or whose number is not above the last one on its key.
 """
 
 from __future__ import annotations
