@@ -46,7 +46,7 @@ from pointd.runtime.config import parse_config
 from pointd.runtime.daemon import Supervisor
 from pointd.runtime.sdnotify import Notifier
 from pointd.runtime.security import client_config, local_endpoint, socket_path
-from pointd.runtime.wire import CommandMeta
+from pointd.runtime.wire import MAX_COMMAND_BYTES, CommandMeta
 
 
 class Hostile:
@@ -317,6 +317,18 @@ async def run_case(
     owner_of = {f"r{i}": f"u{i}" for i in range(users)}
     probe = Probe(owner_of, engine)
     bus = Bus.from_config(config)  # state published at 20 Hz, as in the daemon
+    intake: list[float] = []  # seconds the bus's callback takes for a 10 MB command
+    if hostile:
+        answer = bus._on_query
+
+        def timed(query) -> None:  # only the oversized ones: the others wait for the loop
+            big = query.payload is not None and len(query.payload) > MAX_COMMAND_BYTES
+            t0 = time.perf_counter()
+            answer(query)
+            if big:
+                intake.append(time.perf_counter() - t0)
+
+        bus._on_query = timed
     sup = Supervisor(config, engine=engine, observers=[probe, bus], notifier=Notifier({}))
     sup.fast_path = fast_path
     period = 1.0 / config.tick_hz
@@ -377,6 +389,7 @@ async def run_case(
             t for t in late if len(huge) and 0.0 <= t - huge[huge <= t].max(initial=-1e9) < 0.25
         ]
         hostile_stats["late_ticks"] = int(len(late))
+        hostile_stats["huge_callback_ms"] = {"p50": pct(intake, 50), "max": pct(intake, 100)}
         hostile_stats["late_ticks_within_250ms_of_a_10MB_command"] = len(near)
     t0 = probe.ticks[0]
     lateness = [((t - t0) % period) for t in probe.ticks]
@@ -471,7 +484,9 @@ def main() -> None:
                 f"hostile client: {h['commands']} commands ({h['megabytes']} MB), "
                 f"{h['refused']} of {h['hostile']} hostile ones refused, "
                 f"{h['late_ticks_within_250ms_of_a_10MB_command']} of {h['late_ticks']} late ticks"
-                " within 250 ms of a 10 MB one, reply p50 {h['reply_ms']['p50']:.1f} / max "
+                f" within 250 ms of a 10 MB one, 10 MB callback p50"
+                f" {h['huge_callback_ms']['p50']:.2f} / max {h['huge_callback_ms']['max']:.2f} ms,"
+                f" reply p50 {h['reply_ms']['p50']:.1f} / max "
                 f"{h['reply_ms']['max']:.1f} ms"
             )
         print(
