@@ -375,6 +375,16 @@ class LagIdentifier:
         return self.history[0][1]
 
 
+def _reported_accel(odo: Odometry) -> Accel | None:
+    """The horizontal acceleration in {R} the tilt the drone last reported gives."""
+    if odo.tilt is None:
+        return None
+    roll, pitch = odo.tilt
+    c, s = math.cos(odo.yaw), math.sin(odo.yaw)
+    fwd, right = GRAVITY * math.tan(pitch), GRAVITY * math.tan(roll)
+    return (c * fwd + s * right, s * fwd - c * right)
+
+
 class PositionController:
     """The driver's horizontal position loop, with memory (pure: times are arguments).
 
@@ -421,17 +431,15 @@ class PositionController:
         """Taking over from the drone's own hover, which leans into the wind: start the model
         from that lean and take it as a first measurement of the wind."""
         self._t_start = t
-        if odo.tilt is None or math.hypot(odo.velocity[0], odo.velocity[1]) > TAKEOVER_SPEED:
+        lean = _reported_accel(odo)
+        if lean is None or math.hypot(odo.velocity[0], odo.velocity[1]) > TAKEOVER_SPEED:
             return
-        roll, pitch = odo.tilt
-        c, s = math.cos(odo.yaw), math.sin(odo.yaw)
-        fwd, right = GRAVITY * math.tan(pitch), GRAVITY * math.tan(roll)
-        ax, ay = c * fwd + s * right, s * fwd - c * right
+        ax, ay = lean
         k = self.lag.authority
         self.lag.seed((ax / k, ay / k))
-        lean = (((1.0, 0.0, 0.0), -ax), ((0.0, 1.0, 0.0), -ay))
+        wind = (((1.0, 0.0, 0.0), -ax), ((0.0, 1.0, 0.0), -ay))
         for _ in range(TAKEOVER_WEIGHT):
-            self._fit_disturbance(lean, 1.0)
+            self._fit_disturbance(wind, 1.0)
 
     def _window(self, t0: float, t1: float) -> list[tuple[float, Accel]]:
         """(dt, modelled actual acceleration) of the ticks in (t0, t1]."""
@@ -450,12 +458,10 @@ class PositionController:
         if odo.t is None or odo.t == self._obs_t:
             return
         self._obs_t = odo.t
-        if odo.tilt is not None:
-            roll, pitch = odo.tilt
-            c, s = math.cos(odo.yaw), math.sin(odo.yaw)
-            fwd, right = GRAVITY * math.tan(pitch), GRAVITY * math.tan(roll)
+        reported = _reported_accel(odo)
+        if reported is not None:
             before = self.lag.latency
-            self.lag.observe(odo.t, (c * fwd + s * right, s * fwd - c * right))
+            self.lag.observe(odo.t, reported)
             if self.lag.latency != before:
                 self._last_meas = None  # the events' times moved: do not pair across
         if p.t_dob <= 0.0:
