@@ -54,6 +54,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
 from typing import Any
 
+import numpy as np
+
 from drivers import arsdk
 from pointd.devices import DeviceError, DeviceTimeout, RobotSink, honour_cancellation
 from pointd.types import (
@@ -242,26 +244,6 @@ Accel = tuple[float, float]
 TAKEOVER_SPEED = 0.2  # m/s: slower than this the drone's own lean is taken as the wind
 TAKEOVER_WEIGHT = 10  # that lean counts as this many speed-change measurements
 DRAG_PRIOR = 10.0  # (m/s)^2: speed variation the drag fit needs before it moves off the model
-
-
-def _solve3(m: list[list[float]], b: list[float]) -> tuple[float, float, float]:
-    """Solve a 3x3 linear system (Cramer's rule; the caller keeps it well conditioned)."""
-
-    def det(a: list[list[float]]) -> float:
-        return (
-            a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
-            - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
-            + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0])
-        )
-
-    d = det(m)
-    if abs(d) < 1e-12:
-        return (0.0, 0.0, 0.0)
-    out = []
-    for k in range(3):
-        mk = [[b[i] if j == k else m[i][j] for j in range(3)] for i in range(3)]
-        out.append(det(mk) / d)
-    return (out[0], out[1], out[2])
 
 
 class LagIdentifier:
@@ -502,8 +484,10 @@ class PositionController:
                 for j in range(3):
                     a[i][j] += phi[i] * phi[j]
         prior = (1e-3, 1e-3, DRAG_PRIOR)  # wind free; the drag error stays near 0 unless seen
-        m = [[a[i][j] + (prior[i] if i == j else 0.0) for j in range(3)] for i in range(3)]
-        wx, wy, dd = _solve3(m, b)
+        try:
+            wx, wy, dd = np.linalg.solve(np.array(a) + np.diag(prior), np.array(b)).tolist()
+        except np.linalg.LinAlgError:
+            return
         lim = p.dob_limit
         self.disturbance = (max(-lim, min(lim, wx)), max(-lim, min(lim, wy)))
         self.drag = max(0.5 * p.drag, min(2.0 * p.drag, p.drag + dd))
