@@ -54,6 +54,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
 from typing import Any
 
+import numpy as np
+
 from drivers import arsdk
 from pointd.core.types import (
     Battery,
@@ -244,26 +246,6 @@ TAKEOVER_WEIGHT = 10  # that lean counts as this many speed-change measurements
 DRAG_PRIOR = 10.0  # (m/s)^2: speed variation the drag fit needs before it moves off the model
 
 
-def _solve3(m: list[list[float]], b: list[float]) -> tuple[float, float, float]:
-    """Solve a 3x3 linear system (Cramer's rule; the caller keeps it well conditioned)."""
-
-    def det(a: list[list[float]]) -> float:
-        return (
-            a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
-            - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
-            + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0])
-        )
-
-    d = det(m)
-    if abs(d) < 1e-12:
-        return (0.0, 0.0, 0.0)
-    out = []
-    for k in range(3):
-        mk = [[b[i] if j == k else m[i][j] for j in range(3)] for i in range(3)]
-        out.append(det(mk) / d)
-    return (out[0], out[1], out[2])
-
-
 class LagIdentifier:
     """Which tilt lag and report age explain the tilt the drone reports (pure).
 
@@ -375,6 +357,16 @@ class LagIdentifier:
         return self.history[0][1]
 
 
+def _reported_accel(odo: Odometry) -> Accel | None:
+    """The horizontal acceleration in {R} the tilt the drone last reported gives."""
+    if odo.tilt is None:
+        return None
+    roll, pitch = odo.tilt
+    c, s = math.cos(odo.yaw), math.sin(odo.yaw)
+    fwd, right = GRAVITY * math.tan(pitch), GRAVITY * math.tan(roll)
+    return (c * fwd + s * right, s * fwd - c * right)
+
+
 class PositionController:
     """The driver's horizontal position loop, with memory (pure: times are arguments).
 
@@ -421,17 +413,15 @@ class PositionController:
         """Taking over from the drone's own hover, which leans into the wind: start the model
         from that lean and take it as a first measurement of the wind."""
         self._t_start = t
-        if odo.tilt is None or math.hypot(odo.velocity[0], odo.velocity[1]) > TAKEOVER_SPEED:
+        lean = _reported_accel(odo)
+        if lean is None or math.hypot(odo.velocity[0], odo.velocity[1]) > TAKEOVER_SPEED:
             return
-        roll, pitch = odo.tilt
-        c, s = math.cos(odo.yaw), math.sin(odo.yaw)
-        fwd, right = GRAVITY * math.tan(pitch), GRAVITY * math.tan(roll)
-        ax, ay = c * fwd + s * right, s * fwd - c * right
+        ax, ay = lean
         k = self.lag.authority
         self.lag.seed((ax / k, ay / k))
-        lean = (((1.0, 0.0, 0.0), -ax), ((0.0, 1.0, 0.0), -ay))
+        wind = (((1.0, 0.0, 0.0), -ax), ((0.0, 1.0, 0.0), -ay))
         for _ in range(TAKEOVER_WEIGHT):
-            self._fit_disturbance(lean, 1.0)
+            self._fit_disturbance(wind, 1.0)
 
     def _window(self, t0: float, t1: float) -> list[tuple[float, Accel]]:
         """(dt, modelled actual acceleration) of the ticks in (t0, t1]."""
@@ -450,12 +440,10 @@ class PositionController:
         if odo.t is None or odo.t == self._obs_t:
             return
         self._obs_t = odo.t
-        if odo.tilt is not None:
-            roll, pitch = odo.tilt
-            c, s = math.cos(odo.yaw), math.sin(odo.yaw)
-            fwd, right = GRAVITY * math.tan(pitch), GRAVITY * math.tan(roll)
+        reported = _reported_accel(odo)
+        if reported is not None:
             before = self.lag.latency
-            self.lag.observe(odo.t, (c * fwd + s * right, s * fwd - c * right))
+            self.lag.observe(odo.t, reported)
             if self.lag.latency != before:
                 self._last_meas = None  # the events' times moved: do not pair across
         if p.t_dob <= 0.0:
@@ -496,8 +484,10 @@ class PositionController:
                 for j in range(3):
                     a[i][j] += phi[i] * phi[j]
         prior = (1e-3, 1e-3, DRAG_PRIOR)  # wind free; the drag error stays near 0 unless seen
-        m = [[a[i][j] + (prior[i] if i == j else 0.0) for j in range(3)] for i in range(3)]
-        wx, wy, dd = _solve3(m, b)
+        try:
+            wx, wy, dd = np.linalg.solve(np.array(a) + np.diag(prior), np.array(b)).tolist()
+        except np.linalg.LinAlgError:
+            return
         lim = p.dob_limit
         self.disturbance = (max(-lim, min(lim, wx)), max(-lim, min(lim, wy)))
         self.drag = max(0.5 * p.drag, min(2.0 * p.drag, p.drag + dd))
