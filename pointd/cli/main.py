@@ -57,8 +57,11 @@ def _config_path(given: str | None) -> str:
 
 
 def _scenario_names() -> list[str]:
+    """Every scenario `pointd sim` runs: the thesis's studies and the other ways in."""
+    from pointd.sim import modalities
     from pointd.sim.scenarios import SCENARIOS
 
+    modalities.register()
     return list(SCENARIOS)
 
 
@@ -351,7 +354,9 @@ def analyze(recordings: tuple[str, ...], out: str, group: str | None, subject: s
 @click.argument("recording", type=click.Path(exists=True, dir_okay=False))
 @click.option("-o", "--out", default=None, type=click.Path(dir_okay=False), help="Output file.")
 def recover(recording: str, out: str | None) -> None:
-    """Rewrite a recording cut short by a kill so MCAP readers and Foxglove open it."""
+    """Make a recording cut short by a kill readable.
+
+    Rewrites it so MCAP readers and Foxglove open it (up to its last flush)."""
     from pointd.record.recorder import recover as recover_file
 
     try:
