@@ -10,7 +10,8 @@ with lag, tremor, wobble and IMU drift seen through the thesis model), then find
 * heading: the robot was set down facing away from the operator with a placement error
   uniform in +-`PLACEMENT_DEG` (our assumption: the thesis gives none), the operator points
   at it and holds still for `engage_hold_s`; the last ray fixes the frame
-  (pointd.core.frames.frame_from_heading).
+  (pointd.core.frames.frame_from_heading), which refuses a ray too level with the robot's
+  height to give a range (counted as refused; the user is told to point from above).
 * markers: the robot carries an ArUco cube (8 cm faces); the operator aims the wrist camera
   (a 600 px focal length) at it; the detection's pose has 1 deg of rotation noise and the
   depth error of 1 px of corner noise; the system places the camera from its body model
@@ -155,6 +156,7 @@ def _global(rng: np.random.Generator, sigma_m: float, sigma_deg: float) -> tuple
 
 def _stats(xs: list[float]) -> dict:
     a = np.asarray(xs, dtype=float)
+    a = a[np.isfinite(a)]  # refused replicas are counted apart
     return {
         "median": float(np.median(a)),
         "p90": float(np.percentile(a, 90)),
@@ -176,6 +178,7 @@ def compare(rng: np.random.Generator, replicas: int) -> dict:
     for name, (fn, t_frame) in runs.items():
         heads, robots = zip(*(fn() for _ in range(replicas)), strict=True)
         out[name] = {
+            "refused": int(sum(not math.isfinite(h) for h in heads)),
             "head_error_m": _stats(list(heads)),
             "robot_error_m": _stats(list(robots)),
             "time_to_frame_s": t_frame,
@@ -186,13 +189,13 @@ def compare(rng: np.random.Generator, replicas: int) -> dict:
 def table(res: dict) -> str:
     """A markdown table of `compare`'s result."""
     lines = [
-        "| method | time to frame | head error med / p90 / worst (m) | robot error med / p90 / worst (m) |",
-        "|---|---|---|---|",
+        "| method | time to frame | refused | head error med / p90 / worst (m) | robot error med / p90 / worst (m) |",
+        "|---|---|---|---|---|",
     ]
     for name, r in res.items():
         h, b = r["head_error_m"], r["robot_error_m"]
         lines.append(
-            f"| {name} | {r['time_to_frame_s']:g} s | {h['median']:.2f} / {h['p90']:.2f} / {h['worst']:.2f} "
+            f"| {name} | {r['time_to_frame_s']:g} s | {r['refused']} | {h['median']:.2f} / {h['p90']:.2f} / {h['worst']:.2f} "
             f"| {b['median']:.2f} / {b['p90']:.2f} / {b['worst']:.2f} |"
         )
     return "\n".join(lines)

@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from drivers.passive import PassiveObserver
+
 log = logging.getLogger(__name__)
 
 MISSING = "fiducial markers need the 'markers' extra: pip install 'pointd[markers]' (OpenCV)"
@@ -99,7 +101,7 @@ class Detector:
         return out
 
 
-class ArucoCamera:
+class ArucoCamera(PassiveObserver):
     """The daemon observer: a capture thread feeding marker detections to the engine."""
 
     def __init__(
@@ -156,15 +158,6 @@ class ArucoCamera:
 
         self._thread = threading.Thread(target=run, name="aruco-camera", daemon=True)
         self._thread.start()
-
-    def on_input(self, t: float, kind: str, name: str, obj: object) -> None:
-        """Not used."""
-
-    def on_tick(self, t: float, snapshot: Any, actions: Any) -> None:
-        """Not used."""
-
-    def on_events(self, events: Any) -> None:
-        """Not used."""
 
     def close(self) -> None:
         """Stop the capture thread."""

@@ -32,6 +32,7 @@ from typing import Any
 
 import serial
 
+from drivers.passive import PassiveObserver
 from pointd.core.laser import LaserAim, TurretSpec
 
 log = logging.getLogger(__name__)
@@ -173,7 +174,7 @@ class LaserTurret:
                 log.warning("laser %s: could not switch off: %s", self.spec.name, exc)
 
 
-class LaserTurrets:
+class LaserTurrets(PassiveObserver):
     """The daemon observer for every `[[turrets]]` entry (see module docstring)."""
 
     def __init__(self, turrets: Mapping[str, LaserTurret]) -> None:
@@ -202,15 +203,6 @@ class LaserTurrets:
         t = self.turrets.get(aim.turret)
         if t is not None:
             t.submit(aim)
-
-    def on_input(self, t: float, kind: str, name: str, obj: object) -> None:
-        """Not used."""
-
-    def on_tick(self, t: float, snapshot: Any, actions: Any) -> None:
-        """Not used: aims reach `submit` through the supervisor's dispatch."""
-
-    def on_events(self, events: Any) -> None:
-        """Not used."""
 
     def close(self) -> None:
         """Lasers off, connections stopped."""

@@ -24,6 +24,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from drivers.passive import PassiveObserver
 from pointd.core.things import ThingSet
 
 log = logging.getLogger(__name__)
@@ -93,7 +94,7 @@ def lights_from_config(things: list[Mapping[str, Any]], base_topic: str = "zigbe
     return out
 
 
-class MqttThings:
+class MqttThings(PassiveObserver):
     """Carries `ThingSet` actions to MQTT lights and their state reports back to the engine."""
 
     def __init__(
@@ -134,15 +135,6 @@ class MqttThings:
         self._sup = supervisor
         supervisor.extra_actions[ThingSet] = self.send
         self._task = asyncio.create_task(self._run(), name="mqtt-things")
-
-    def on_input(self, t: float, kind: str, name: str, obj: object) -> None:
-        """Not used."""
-
-    def on_tick(self, t: float, snapshot: Any, actions: Any) -> None:
-        """Not used: actions reach `send` through the supervisor's dispatch."""
-
-    def on_events(self, events: Any) -> None:
-        """Not used."""
 
     def close(self) -> None:
         """Stop the client."""

@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from drivers.passive import PassiveObserver
 from pointd.core.speech import GRAMMAR, NUMBER_WORDS, WAKE_WORDS
 
 log = logging.getLogger(__name__)
@@ -91,7 +92,7 @@ class SpokenCommands:
         return entry
 
 
-class VoskListener:
+class VoskListener(PassiveObserver):
     """Microphone -> Vosk -> `say` commands (see module docstring)."""
 
     def __init__(
@@ -152,15 +153,6 @@ class VoskListener:
     def feed(self, pcm: bytes) -> None:
         """Feed 16-bit mono PCM at `samplerate` (instead of a microphone: files, tests)."""
         self._audio.put((time.monotonic(), pcm))
-
-    def on_input(self, t: float, kind: str, name: str, obj: object) -> None:
-        """Not used."""
-
-    def on_tick(self, t: float, snapshot: Any, actions: Any) -> None:
-        """Not used."""
-
-    def on_events(self, events: Any) -> None:
-        """Not used."""
 
     def close(self) -> None:
         """Stop the microphone and the recognizer."""

@@ -21,6 +21,7 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
+from drivers.passive import PassiveObserver
 from pointd.runtime.wire import key
 
 log = logging.getLogger(__name__)
@@ -45,7 +46,7 @@ def parse_pose(payload: bytes) -> tuple[float, float, float, float] | None:
     return (p[0], p[1], p[2], yaw)
 
 
-class UserPoses:
+class UserPoses(PassiveObserver):
     """Subscribes to the configured users' pose keys (see module docstring)."""
 
     def __init__(self, node: str, users: Sequence[str]) -> None:
@@ -74,15 +75,6 @@ class UserPoses:
 
             self._subs.append(bus.session.declare_subscriber(key(self.node, "user", user, "pose"), on_sample))
         log.info("tracking: poses of %s on %s", ", ".join(self.users), key(self.node, "user", "*", "pose"))
-
-    def on_input(self, t: float, kind: str, name: str, obj: object) -> None:
-        """Not used."""
-
-    def on_tick(self, t: float, snapshot: Any, actions: Any) -> None:
-        """Not used."""
-
-    def on_events(self, events: Any) -> None:
-        """Not used."""
 
     def close(self) -> None:
         """Undeclare the subscribers."""

@@ -12,7 +12,13 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from pointd.core.frames import compose, frame_from_heading, frame_from_world, invert
+from pointd.core.frames import (
+    MIN_HEADING_ELEVATION_DEG,
+    compose,
+    frame_from_heading,
+    frame_from_world,
+    invert,
+)
 from pointd.core.geometry import rot_z
 from pointd.core.interaction import to_h, to_r
 from pointd.core.pointing import Ray
@@ -53,9 +59,10 @@ def test_heading_recovers_the_frame_from_an_exact_ray(dist, bearing, z, robot_ya
     p_r = to_r(true, p_h)
     eyes = np.array([0.0, 0.0, 1.6])
     ray = Ray(eyes, (p_h - eyes) / np.linalg.norm(p_h - eyes))
-    if abs(ray.direction[2]) < 1e-3:
-        return  # level with the eyes: no intersection with the robot's height to speak of
     est = frame_from_heading(ray, p_r, robot_yaw_r)
+    if abs(ray.direction[2]) < math.sin(math.radians(MIN_HEADING_ELEVATION_DEG)):
+        assert est is None  # too level with the robot's height to give a range
+        return
     assert est is not None
     np.testing.assert_allclose(to_h(est, p_r), p_h, atol=1e-6)
     assert math.isclose(math.cos(est[3] - frame_yaw), 1.0, abs_tol=1e-9)

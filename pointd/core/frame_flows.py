@@ -80,7 +80,7 @@ class FrameFlows:
             del self.heading[user]
             frame = frame_from_heading(u.ray, r.position_r(), r.pose.yaw)
             if frame is None:
-                core.buzz(fx, u, "refused", t, robot=name, reason="point at the robot (below the horizon)")
+                core.buzz(fx, u, "refused", t, robot=name, reason="no range from this ray: point at the robot from above (land it, or stand closer)")
                 core.set_phase(fx, u, UserPhase.READY, t)
                 continue
             r.frames[user] = frame

@@ -26,11 +26,18 @@ from pointd.core.surfaces import HorizontalPlane
 Frame = tuple[float, float, float, float]
 LOCALIZATION_METHODS = ("motion", "heading", "global")
 
+#: A heading fix needs the ray this steep (deg) against the robot's height: a ray near level
+#: with it puts the robot anywhere along a long stretch (range error ~ d * ray error / tan).
+#: On the simulated population a hovering robot near eye height gave range errors up to 5 m.
+MIN_HEADING_ELEVATION_DEG = 10.0
+
 
 def frame_from_heading(ray: Ray, robot_r: np.ndarray, robot_yaw_r: float) -> Frame | None:
     """T_hr from one ray at a robot that faces away from the user; None if the ray misses its
-    height (pointing above a landed robot, or below a hovering one from above)."""
+    height (pointing above a landed robot) or meets it too shallowly to give a range."""
     p_r = np.asarray(robot_r, dtype=float)
+    if abs(float(ray.direction[2])) < math.sin(math.radians(MIN_HEADING_ELEVATION_DEG)):
+        return None
     hit = HorizontalPlane(float(p_r[2])).intersect(ray)
     if hit is None or math.hypot(hit[0], hit[1]) < 0.3:
         return None  # behind the user, or (nearly) on top of them: no bearing

@@ -70,9 +70,18 @@ from pointd.sim.scenarios import (
 KNOWN = (0.0, 0.0, 0.0, 0.0)  # co-localized: T_hr known (motion capture in the thesis)
 
 
+def _scenario(cls: type[Scenario] = Scenario, **kw: object) -> Scenario:
+    """A scenario with the studies' participant (body, model, lag, tremor) and defaults."""
+    base: dict = dict(
+        robots=(), targets=(), order=(), interaction=InteractionConfig(), safety=SafetyConfig(),
+        true_body=TRUE_BODY, model_body=MODEL_BODY, person=dict(PERSON),
+    )  # fmt: skip
+    return cls(**{**base, **kw})
+
+
 def speech() -> Scenario:
     """Spoken selection and motion commands with pointing (see module docstring)."""
-    return Scenario(
+    return _scenario(
         name="speech",
         description="speech (ch. 5.1.1): 'You and another 1!', 'Go there!', 'Land!' with pointing",
         robots=(
@@ -84,9 +93,6 @@ def speech() -> Scenario:
         order=(),
         interaction=InteractionConfig(land_by_pointing=False),
         safety=SafetyConfig(geofence_min=(-3.5, -3.5, 0.0), geofence_max=(3.5, 3.5, 2.5)),
-        true_body=TRUE_BODY,
-        model_body=MODEL_BODY,
-        person=dict(PERSON),
         time_limit_s=90.0,
     )
 
@@ -215,39 +221,44 @@ class ThingsScenario(Scenario):
 
 def things() -> Scenario:
     """Pointing at smart lights (see module docstring)."""
-    return ThingsScenario(
+    return _scenario(
+        ThingsScenario,
         name="things",
         description="things (ch. 7.2): point at a light and hold still to switch it",
-        robots=(),
-        targets=(),
-        order=(),
-        interaction=InteractionConfig(),
-        safety=SafetyConfig(),
-        true_body=TRUE_BODY,
-        model_body=MODEL_BODY,
-        person=dict(PERSON),
         time_limit_s=60.0,
     )
 
 
-class ThingsWorld(World):
+class CarrierWorld(World):
+    """A world with one more simulated device: `carry` gets the actions of type `CARRIES`."""
+
+    CARRIES: type = type(None)
+
+    def carry(self, action: object) -> None:
+        """Carry out one action of type `CARRIES` (subclasses)."""
+        raise NotImplementedError
+
+    def dispatch(self, actions: list[Action]) -> None:
+        for a in actions:
+            if isinstance(a, self.CARRIES):
+                self.carry(a)
+        super().dispatch([a for a in actions if not isinstance(a, self.CARRIES)])
+
+
+class ThingsWorld(CarrierWorld):
     """The world plus simulated lights that report their state, as a Zigbee2MQTT bulb does."""
+
+    CARRIES = ThingSet
 
     def __init__(self, *args: object, **kw: object) -> None:
         super().__init__(*args, **kw)
         self.lights: dict[str, tuple[bool, float]] = {s.name: (False, 1.0) for s in THINGS}
         self.light_log: list[tuple[float, str, bool, float]] = []
 
-    def dispatch(self, actions: list[Action]) -> None:
-        rest = []
-        for a in actions:
-            if isinstance(a, ThingSet):
-                self.lights[a.thing] = (a.on, a.brightness if a.on else 0.0)
-                self.light_log.append((self.t, a.thing, a.on, a.brightness))
-                self.engine.on_thing_state(a.thing, a.on, a.brightness, self.t)
-            else:
-                rest.append(a)
-        super().dispatch(rest)
+    def carry(self, a: ThingSet) -> None:
+        self.lights[a.thing] = (a.on, a.brightness if a.on else 0.0)
+        self.light_log.append((self.t, a.thing, a.on, a.brightness))
+        self.engine.on_thing_state(a.thing, a.on, a.brightness, self.t)
 
 
 class ThingsParticipant(Participant):
@@ -329,7 +340,8 @@ class LaserScenario(Scenario):
 
 def laser() -> Scenario:
     """Laser-dot feedback (see module docstring)."""
-    return LaserScenario(
+    return _scenario(
+        LaserScenario,
         name="laser",
         description="laser dot (ch. 6.2): a ceiling turret shows the pointed floor spot",
         robots=(),
@@ -344,30 +356,23 @@ def laser() -> Scenario:
         order=("A", "B", "C", "D", "sky", "E"),
         interaction=InteractionConfig(),
         safety=SafetyConfig(),
-        true_body=TRUE_BODY,
-        model_body=MODEL_BODY,
-        person=dict(PERSON),
         time_limit_s=60.0,
     )
 
 
-class LaserWorld(World):
+class LaserWorld(CarrierWorld):
     """The world plus a simulated turret: where its dot falls on the floor, or off."""
+
+    CARRIES = LaserAim
 
     def __init__(self, *args: object, **kw: object) -> None:
         super().__init__(*args, **kw)
         self.aims: list[LaserAim] = []
         self.dot: np.ndarray | None = None
 
-    def dispatch(self, actions: list[Action]) -> None:
-        rest = []
-        for a in actions:
-            if isinstance(a, LaserAim):
-                self.aims.append(a)
-                self.dot = _dot(TURRET, a) if a.on else None
-            else:
-                rest.append(a)
-        super().dispatch(rest)
+    def carry(self, a: LaserAim) -> None:
+        self.aims.append(a)
+        self.dot = _dot(TURRET, a) if a.on else None
 
 
 def _dot(spec: TurretSpec, aim: LaserAim) -> np.ndarray | None:
@@ -467,7 +472,8 @@ class GlobalScenario(FrameScenario):
 
 def heading() -> Scenario:
     """Predefined heading (see module docstring)."""
-    return HeadingScenario(
+    return _scenario(
+        HeadingScenario,
         name="heading",
         description="predefined heading (ch. 4.3): the robot faces away; one pointing fixes the frame",
         robots=(RobotSetup("cf1", HEADING_START, (0.0, 0.0, 0.0, HEADING_YAW), known=False),),
@@ -475,9 +481,6 @@ def heading() -> Scenario:
         order=("goal",),
         interaction=InteractionConfig(land_by_pointing=False),
         safety=SafetyConfig(geofence_min=(-3.5, -3.5, 0.0), geofence_max=(3.5, 3.5, 2.5)),
-        true_body=TRUE_BODY,
-        model_body=MODEL_BODY,
-        person=dict(PERSON),
         time_limit_s=60.0,
     )
 
@@ -489,7 +492,8 @@ def _global_frame() -> tuple[float, float, float, float]:
 
 def global_() -> Scenario:
     """Global reference frame (see module docstring)."""
-    return GlobalScenario(
+    return _scenario(
+        GlobalScenario,
         name="global",
         description="global frame (ch. 4.1): robot and user tracked in one world frame",
         robots=(RobotSetup("cf1", HEADING_START, _global_frame(), known=False),),
@@ -497,9 +501,6 @@ def global_() -> Scenario:
         order=("goal",),
         interaction=InteractionConfig(land_by_pointing=False),
         safety=SafetyConfig(geofence_min=(-3.5, -3.5, 0.0), geofence_max=(3.5, 3.5, 2.5)),
-        true_body=TRUE_BODY,
-        model_body=MODEL_BODY,
-        person=dict(PERSON),
         time_limit_s=60.0,
     )
 
