@@ -7,7 +7,8 @@ with lag, tremor, wobble and IMU drift seen through the thesis model), then find
 
 * following: the robot flies its localization pattern, the operator follows it for the
   daemon's minimum window (`loc_min_duration_s`, 4 s) and for 10 s; pointd's solver.
-* heading: the robot was set down facing away from the operator with a placement error
+* heading: the robot was set down facing away from the operator (on the floor: the take-off
+  press fixes the frame; hovering: a press and a still hold) with a placement error
   uniform in +-`PLACEMENT_DEG` (our assumption: the thesis gives none), the operator points
   at it and holds still for `engage_hold_s`; the last ray fixes the frame
   (pointd.core.frames.frame_from_heading), which refuses a ray too level with the robot's
@@ -83,23 +84,24 @@ def _following(rng: np.random.Generator, duration: float) -> tuple[float, float]
     return _errors(frame, rob.yaw, rob.translation, case.starts_r[0])
 
 
-def _hovering(rng: np.random.Generator) -> tuple[np.ndarray, float, np.ndarray]:
-    """A robot hovering in front of the operator: its position in {H}, true yaw and trans."""
+def _hovering(rng: np.random.Generator, on_floor: bool = False) -> tuple[np.ndarray, float, np.ndarray]:
+    """A robot hovering (or landed) in front of the operator: its position in {H} and bearing."""
     dist = float(rng.uniform(*PATTERN_DISTANCE))
     bearing = float(rng.uniform(-math.pi, math.pi))
-    p_h = np.array([dist * math.cos(bearing), dist * math.sin(bearing), rng.uniform(*PATTERN_ALTITUDE)])
+    z = 0.0 if on_floor else rng.uniform(*PATTERN_ALTITUDE)
+    p_h = np.array([dist * math.cos(bearing), dist * math.sin(bearing), z])
     return p_h, bearing, p_h
 
 
-def _heading(rng: np.random.Generator) -> tuple[float, float]:
-    p_h, bearing, _ = _hovering(rng)
+def _heading(rng: np.random.Generator, on_floor: bool = False) -> tuple[float, float]:
+    p_h, bearing, _ = _hovering(rng, on_floor)
     body_yaw_h = bearing + math.radians(float(rng.uniform(-PLACEMENT_DEG, PLACEMENT_DEG)))
     # its odometry frame: any origin, any yaw; the robot's own heading in {R} follows from it
     yaw, trans = random_frame(rng)
     trans = np.array([trans[0], trans[1], 0.0])  # same floor
     robot_r = (p_h - trans) @ _rz(yaw)
     robot_yaw_r = body_yaw_h - yaw
-    t = ray_times(_IC.engage_hold_s)
+    t = ray_times(1.0 if on_floor else _IC.engage_hold_s)  # the press, or the still hold
     origins, dirs = follow(rng, lambda tt: np.tile(p_h, (len(tt), 1)), t)
     ray = Ray(origins[-1], dirs[-1] / np.linalg.norm(dirs[-1]))
     frame = frame_from_heading(ray, robot_r, robot_yaw_r)
@@ -169,7 +171,8 @@ def compare(rng: np.random.Generator, replicas: int) -> dict:
     runs = {
         f"following {_IC.loc_min_duration_s:g} s": (lambda: _following(rng, _IC.loc_min_duration_s), _IC.loc_min_duration_s),
         "following 10 s": (lambda: _following(rng, 10.0), 10.0),
-        "heading": (lambda: _heading(rng), _IC.engage_hold_s),
+        "heading, on the floor": (lambda: _heading(rng, on_floor=True), 0.0),
+        "heading, hovering": (lambda: _heading(rng), _IC.engage_hold_s),
         "markers": (lambda: _markers(rng), 3 / 15.0),
         "global mocap": (lambda: _global(rng, *TRACKERS["mocap"]), 0.0),
         "global phone": (lambda: _global(rng, *TRACKERS["phone"]), 0.0),

@@ -128,3 +128,21 @@ def test_localization_key_reaches_the_engine_not_the_driver():
     assert "sim2" in build_robots(cfg)  # the sim driver, strict about keys, never saw it
     with pytest.raises(ConfigError, match=r"^robots\[1\].localization"):
         parse_config(_config('localization = "magic"\n'))
+
+
+def test_heading_frame_is_fixed_by_the_take_off_press_at_the_landed_robot():
+    w = World(modalities.heading(), seed=1)
+    w.watch = "cf1"
+    w.person.follow()  # the participant points at the robot on the floor
+    for _ in range(100):
+        w.step()
+    w.person.press(w.t)
+    for _ in range(5):
+        w.step()
+    fixed = [e for e in w.events if e.kind == "identified"]
+    assert len(fixed) == 1 and fixed[0].data["on_ground"] and fixed[0].data["method"] == "heading"
+    assert w.state("cf1") == "taking_off"  # the same press took off
+    true = modalities.heading().robots[0].frame
+    est = w.engine.core.robots["cf1"].frames[w.user]
+    p_r = w.robots["cf1"].true_position
+    assert np.linalg.norm(to_h(est, p_r) - to_h(true, p_r)) < 0.4  # the floor spot, pointed at

@@ -3,11 +3,14 @@
 * "global" robots: whenever the user's pose in the world frame is known (fixed in the config
   or streamed, `Engine.on_user_pose`), every such robot's frame for that user is T_wh^-1; the
   trigger then starts point-to-engage as for a co-localized robot (5.1).
-* "heading" robots: a trigger press while the only hovering robot of unknown frame is a
-  heading robot starts a selection instead of the patterns: the user points at it and holds
-  still (`engage_hold_s`); the ray fixes the frame (pointd.core.frames.frame_from_heading)
-  and the robot is engaged at once (a jump and a buzz, as always). Pointing into the sky
-  is refused. Pure.
+* "heading" robots, best on the ground (4.3: the interaction starts from the robot's back):
+  the take-off press while pointing at the landed robot fixes its frame from that ray, and
+  the take-off goes on as usual; later presses select it by pointing as a co-localized robot.
+  A heading robot already hovering with no frame: a trigger press (it must be the only
+  hovering robot of unknown frame) starts a selection instead of the patterns: the user
+  points at it and holds still (`engage_hold_s`), the ray fixes the frame and the robot is
+  engaged at once. A ray too level with the robot's height gives no range and is refused
+  (on the simulated population that is half the hovering cases; none on the ground). Pure.
 """
 
 from __future__ import annotations
@@ -16,7 +19,14 @@ from dataclasses import dataclass, field
 
 from pointd.core.frames import Frame, frame_from_heading, frame_from_world
 from pointd.core.gestures import StillnessDetector
-from pointd.core.interaction import SELECTABLE, Effects, Interaction, RobotTrack, UserPhase
+from pointd.core.interaction import (
+    SELECTABLE,
+    Effects,
+    Interaction,
+    RobotMode,
+    RobotTrack,
+    UserPhase,
+)
 
 
 @dataclass
@@ -50,6 +60,19 @@ class FrameFlows:
         u = core.users[user]
         if u.phase not in (UserPhase.IDLE, UserPhase.READY) or core.is_stale(u, t):
             return False
+        landed = [
+            r for r in core.available(user)
+            if r.mode == RobotMode.LANDED and user not in r.frames and r.spec.localization == "heading"
+        ]  # fmt: skip
+        if len(landed) == 1 and landed[0].pose is not None and u.ray is not None:
+            r = landed[0]
+            frame = frame_from_heading(u.ray, r.position_r(), r.pose.yaw)
+            if frame is not None:
+                r.frames[user] = frame
+                self.found_t[r.name] = t
+                fx.event(t, "identified", user=user, robot=r.name, frame=list(frame),
+                         method="heading", on_ground=True, residual_deg=None, others={})  # fmt: skip
+            return False  # the press still takes off
         r = self.heading_candidate(core, user)
         if r is None:
             return False

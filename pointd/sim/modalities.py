@@ -18,8 +18,9 @@ Scenarios
   which the dot lets them correct), and checks the beam went off (never up) for the sky.
 
 * ``heading`` (ch. 4.3): one robot placed in front of the participant facing away from them
-  (10 deg off, as a hurried placement would be); after take-off a press, one pointing gesture
-  held still fixes the frame and engages it; the participant steers it to a point.
+  (10 deg off, as a hurried placement would be); the take-off press, pointing at it on the
+  floor, fixes the frame; after take-off pointing and holding still engages it; the
+  participant steers it to a point.
 * ``global`` (ch. 4.1): the robot's odometry is the world frame and the participant's pose in
   it is known (a tracker 5 cm / 2 deg off): no localization step; point, hold, steer.
 
@@ -519,8 +520,14 @@ class FrameParticipant(Participant):
 
     def update(self) -> None:
         w, sc = self.w, self.w.scenario
-        if self.phase == "start":
-            self.press_to_take_off(self.robot, "press: the robot takes off")
+        if self.phase == "start":  # point at the robot on the floor first, then press
+            w.watch = self.robot
+            w.person.follow()
+            self.goto("aiming")
+        elif self.phase == "aiming" and self.since() >= 2.0:
+            w.person.press(w.t)
+            w.say("press while pointing at the robot: it takes off")
+            self.goto("taking_off")
         elif self.phase == "taking_off":
             if w.state(self.robot) == "autonomous" and self.since() > 1.0:
                 w.person.press(w.t + 0.2)
