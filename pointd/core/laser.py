@@ -14,21 +14,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 
 from pointd.core.pointing import Ray
 from pointd.core.surfaces import GroundPlane
+from pointd.core.things import EffectsSink
 from pointd.core.types import Vec3
 
 #: A new aim goes out only when it moved this much (deg); the dot need not jitter the servos.
 MIN_STEP_DEG = 0.1
-
-
-class _Effects(Protocol):
-    def act(self, action: object) -> None: ...
-    def event(self, t: float, kind: str, **data: object) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -86,7 +81,7 @@ class LaserFlow:
     specs: tuple[TurretSpec, ...]
     last: dict[str, LaserAim] = field(default_factory=dict)
 
-    def step(self, fx: _Effects, rays: dict[str, Ray | None], t: float) -> None:
+    def step(self, fx: EffectsSink, rays: dict[str, Ray | None], t: float) -> None:
         """One tick: `rays` holds each fresh user's ray (None or absent: no dot)."""
         first = next(iter(rays), None)
         for spec in self.specs:

@@ -27,8 +27,9 @@ from pointd.core.types import Haptic, Vec3
 THING_ACTIONS = ("toggle", "on", "off")
 
 
-class _Effects(Protocol):
-    """The interaction's Effects collector (not imported: settings imports this module)."""
+class EffectsSink(Protocol):
+    """The interaction's Effects collector, as the modules settings imports may name it
+    (pointd.core.interaction imports settings, so they cannot import it)."""
 
     def act(self, action: object) -> None: ...
     def event(self, t: float, kind: str, **data: object) -> None: ...
@@ -179,7 +180,7 @@ class ThingsFlow:
         aim = self.aims.get(user)
         return aim.before[0] if aim is not None and aim.thing == thing else self.states[thing].on
 
-    def latch(self, fx: _Effects, user: str, spec: ThingSpec, t: float, how: str) -> None:
+    def latch(self, fx: EffectsSink, user: str, spec: ThingSpec, t: float, how: str) -> None:
         """Carry out the thing's action now (vibration, event)."""
         on = self._target(spec, self._was_on(user, spec.name))
         fx.act(ThingSet(spec.name, on, 1.0))
@@ -190,7 +191,7 @@ class ThingsFlow:
         self.latched[user] = spec.name
         self.aims.pop(user, None)
 
-    def _restore(self, fx: _Effects, user: str, t: float) -> None:
+    def _restore(self, fx: EffectsSink, user: str, t: float) -> None:
         aim = self.aims.pop(user, None)
         if aim is None:
             return
@@ -198,7 +199,7 @@ class ThingsFlow:
         fx.act(ThingSet(aim.thing, bool(on), brightness))
         fx.event(t, "thing_preview_end", user=user, thing=aim.thing)
 
-    def step_user(self, fx: _Effects, user: str, ray: Ray | None, free: bool, t: float) -> None:
+    def step_user(self, fx: EffectsSink, user: str, ray: Ray | None, free: bool, t: float) -> None:
         """One tick for `user` (`free`: not busy with a robot, fresh IMU)."""
         spec = self.pointed(ray) if free else None
         if self.latched.get(user) is not None and (spec is None or spec.name != self.latched[user]):
@@ -223,7 +224,7 @@ class ThingsFlow:
         if aim.still.update(t, ray.direction):
             self.latch(fx, user, spec, t, how="still")
 
-    def press(self, fx: _Effects, user: str, ray: Ray | None, t: float) -> bool:
+    def press(self, fx: EffectsSink, user: str, ray: Ray | None, t: float) -> bool:
         """A press of the things button: latch the thing pointed at; False if none."""
         spec = self.pointed(ray)
         if spec is None:
