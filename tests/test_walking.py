@@ -113,7 +113,8 @@ async def test_poses_over_zenoh_move_the_users_frame():
         frame0 = sup.engine.core.robots["sim1"].frames["alice"]  # sim.toml: x = 2.0, y = 0.5
         snap = lambda: sup.engine.snapshot(sup.clock())  # noqa: E731
         pub.put(json.dumps({"position": [0.0, 0.0, 0.0], "yaw": 0.0}))
-        await wait_until(lambda: "alice" in snap()["frames"]["user_poses"], 10, "the first pose")
+        motion = sup.engine.extras.walking  # a tick has taken the first pose as the reference
+        await wait_until(lambda: motion.applied.get("alice") == (0.0, 0.0, 0.0, 0.0), 10, "the first pose")
         pub.put(json.dumps({"position": [1.0, 0.0, 0.0], "yaw": 0.0}))  # one metre forward
         await wait_until(lambda: snap()["frames"]["walked_m"].get("alice") == 1.0, 10, "the walk")
         frame1 = sup.engine.core.robots["sim1"].frames["alice"]
