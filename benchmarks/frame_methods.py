@@ -7,10 +7,12 @@ with lag, tremor, wobble and IMU drift seen through the thesis model), then find
 
 * following: the robot flies its localization pattern, the operator follows it for the
   daemon's minimum window (`loc_min_duration_s`, 4 s) and for 10 s; pointd's solver.
-* heading: the robot was set down facing away from the operator with a placement error
+* heading: the robot was set down facing away from the operator (on the floor: the take-off
+  press fixes the frame; hovering: a press and a still hold) with a placement error
   uniform in +-`PLACEMENT_DEG` (our assumption: the thesis gives none), the operator points
   at it and holds still for `engage_hold_s`; the last ray fixes the frame
-  (pointd.core.frames.frame_from_heading).
+  (pointd.core.frames.frame_from_heading), which refuses a ray too level with the robot's
+  height to give a range (counted as refused; the user is told to point from above).
 * markers: the robot carries an ArUco cube (8 cm faces); the operator aims the wrist camera
   (a 600 px focal length) at it; the detection's pose has 1 deg of rotation noise and the
   depth error of 1 px of corner noise; the system places the camera from its body model
@@ -82,23 +84,24 @@ def _following(rng: np.random.Generator, duration: float) -> tuple[float, float]
     return _errors(frame, rob.yaw, rob.translation, case.starts_r[0])
 
 
-def _hovering(rng: np.random.Generator) -> tuple[np.ndarray, float, np.ndarray]:
-    """A robot hovering in front of the operator: its position in {H}, true yaw and trans."""
+def _hovering(rng: np.random.Generator, on_floor: bool = False) -> tuple[np.ndarray, float, np.ndarray]:
+    """A robot hovering (or landed) in front of the operator: its position in {H} and bearing."""
     dist = float(rng.uniform(*PATTERN_DISTANCE))
     bearing = float(rng.uniform(-math.pi, math.pi))
-    p_h = np.array([dist * math.cos(bearing), dist * math.sin(bearing), rng.uniform(*PATTERN_ALTITUDE)])
+    z = 0.0 if on_floor else rng.uniform(*PATTERN_ALTITUDE)
+    p_h = np.array([dist * math.cos(bearing), dist * math.sin(bearing), z])
     return p_h, bearing, p_h
 
 
-def _heading(rng: np.random.Generator) -> tuple[float, float]:
-    p_h, bearing, _ = _hovering(rng)
+def _heading(rng: np.random.Generator, on_floor: bool = False) -> tuple[float, float]:
+    p_h, bearing, _ = _hovering(rng, on_floor)
     body_yaw_h = bearing + math.radians(float(rng.uniform(-PLACEMENT_DEG, PLACEMENT_DEG)))
     # its odometry frame: any origin, any yaw; the robot's own heading in {R} follows from it
     yaw, trans = random_frame(rng)
     trans = np.array([trans[0], trans[1], 0.0])  # same floor
     robot_r = (p_h - trans) @ _rz(yaw)
     robot_yaw_r = body_yaw_h - yaw
-    t = ray_times(_IC.engage_hold_s)
+    t = ray_times(1.0 if on_floor else _IC.engage_hold_s)  # the press, or the still hold
     origins, dirs = follow(rng, lambda tt: np.tile(p_h, (len(tt), 1)), t)
     ray = Ray(origins[-1], dirs[-1] / np.linalg.norm(dirs[-1]))
     frame = frame_from_heading(ray, robot_r, robot_yaw_r)
@@ -155,6 +158,7 @@ def _global(rng: np.random.Generator, sigma_m: float, sigma_deg: float) -> tuple
 
 def _stats(xs: list[float]) -> dict:
     a = np.asarray(xs, dtype=float)
+    a = a[np.isfinite(a)]  # refused replicas are counted apart
     return {
         "median": float(np.median(a)),
         "p90": float(np.percentile(a, 90)),
@@ -167,7 +171,8 @@ def compare(rng: np.random.Generator, replicas: int) -> dict:
     runs = {
         f"following {_IC.loc_min_duration_s:g} s": (lambda: _following(rng, _IC.loc_min_duration_s), _IC.loc_min_duration_s),
         "following 10 s": (lambda: _following(rng, 10.0), 10.0),
-        "heading": (lambda: _heading(rng), _IC.engage_hold_s),
+        "heading, on the floor": (lambda: _heading(rng, on_floor=True), 0.0),
+        "heading, hovering": (lambda: _heading(rng), _IC.engage_hold_s),
         "markers": (lambda: _markers(rng), 3 / 15.0),
         "global mocap": (lambda: _global(rng, *TRACKERS["mocap"]), 0.0),
         "global phone": (lambda: _global(rng, *TRACKERS["phone"]), 0.0),
@@ -176,6 +181,7 @@ def compare(rng: np.random.Generator, replicas: int) -> dict:
     for name, (fn, t_frame) in runs.items():
         heads, robots = zip(*(fn() for _ in range(replicas)), strict=True)
         out[name] = {
+            "refused": int(sum(not math.isfinite(h) for h in heads)),
             "head_error_m": _stats(list(heads)),
             "robot_error_m": _stats(list(robots)),
             "time_to_frame_s": t_frame,
@@ -186,13 +192,13 @@ def compare(rng: np.random.Generator, replicas: int) -> dict:
 def table(res: dict) -> str:
     """A markdown table of `compare`'s result."""
     lines = [
-        "| method | time to frame | head error med / p90 / worst (m) | robot error med / p90 / worst (m) |",
-        "|---|---|---|---|",
+        "| method | time to frame | refused | head error med / p90 / worst (m) | robot error med / p90 / worst (m) |",
+        "|---|---|---|---|---|",
     ]
     for name, r in res.items():
         h, b = r["head_error_m"], r["robot_error_m"]
         lines.append(
-            f"| {name} | {r['time_to_frame_s']:g} s | {h['median']:.2f} / {h['p90']:.2f} / {h['worst']:.2f} "
+            f"| {name} | {r['time_to_frame_s']:g} s | {r['refused']} | {h['median']:.2f} / {h['p90']:.2f} / {h['worst']:.2f} "
             f"| {b['median']:.2f} / {b['p90']:.2f} / {b['worst']:.2f} |"
         )
     return "\n".join(lines)

@@ -12,7 +12,13 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from pointd.core.frames import compose, frame_from_heading, frame_from_world, invert
+from pointd.core.frames import (
+    MIN_HEADING_ELEVATION_DEG,
+    compose,
+    frame_from_heading,
+    frame_from_world,
+    invert,
+)
 from pointd.core.geometry import rot_z
 from pointd.core.interaction import to_h, to_r
 from pointd.core.pointing import Ray
@@ -53,9 +59,10 @@ def test_heading_recovers_the_frame_from_an_exact_ray(dist, bearing, z, robot_ya
     p_r = to_r(true, p_h)
     eyes = np.array([0.0, 0.0, 1.6])
     ray = Ray(eyes, (p_h - eyes) / np.linalg.norm(p_h - eyes))
-    if abs(ray.direction[2]) < 1e-3:
-        return  # level with the eyes: no intersection with the robot's height to speak of
     est = frame_from_heading(ray, p_r, robot_yaw_r)
+    if abs(ray.direction[2]) < math.sin(math.radians(MIN_HEADING_ELEVATION_DEG)):
+        assert est is None  # too level with the robot's height to give a range
+        return
     assert est is not None
     np.testing.assert_allclose(to_h(est, p_r), p_h, atol=1e-6)
     assert math.isclose(math.cos(est[3] - frame_yaw), 1.0, abs_tol=1e-9)
@@ -121,3 +128,21 @@ def test_localization_key_reaches_the_engine_not_the_driver():
     assert "sim2" in build_robots(cfg)  # the sim driver, strict about keys, never saw it
     with pytest.raises(ConfigError, match=r"^robots\[1\].localization"):
         parse_config(_config('localization = "magic"\n'))
+
+
+def test_heading_frame_is_fixed_by_the_take_off_press_at_the_landed_robot():
+    w = World(modalities.heading(), seed=1)
+    w.watch = "cf1"
+    w.person.follow()  # the participant points at the robot on the floor
+    for _ in range(100):
+        w.step()
+    w.person.press(w.t)
+    for _ in range(5):
+        w.step()
+    fixed = [e for e in w.events if e.kind == "identified"]
+    assert len(fixed) == 1 and fixed[0].data["on_ground"] and fixed[0].data["method"] == "heading"
+    assert w.state("cf1") == "taking_off"  # the same press took off
+    true = modalities.heading().robots[0].frame
+    est = w.engine.core.robots["cf1"].frames[w.user]
+    p_r = w.robots["cf1"].true_position
+    assert np.linalg.norm(to_h(est, p_r) - to_h(true, p_r)) < 0.4  # the floor spot, pointed at

@@ -18,8 +18,9 @@ Scenarios
   which the dot lets them correct), and checks the beam went off (never up) for the sky.
 
 * ``heading`` (ch. 4.3): one robot placed in front of the participant facing away from them
-  (10 deg off, as a hurried placement would be); after take-off a press, one pointing gesture
-  held still fixes the frame and engages it; the participant steers it to a point.
+  (10 deg off, as a hurried placement would be); the take-off press, pointing at it on the
+  floor, fixes the frame; after take-off pointing and holding still engages it; the
+  participant steers it to a point.
 * ``global`` (ch. 4.1): the robot's odometry is the world frame and the participant's pose in
   it is known (a tracker 5 cm / 2 deg off): no localization step; point, hold, steer.
 
@@ -70,9 +71,18 @@ from pointd.sim.scenarios import (
 KNOWN = (0.0, 0.0, 0.0, 0.0)  # co-localized: T_hr known (motion capture in the thesis)
 
 
+def _scenario(cls: type[Scenario] = Scenario, **kw: object) -> Scenario:
+    """A scenario with the studies' participant (body, model, lag, tremor) and defaults."""
+    base: dict = dict(
+        robots=(), targets=(), order=(), interaction=InteractionConfig(), safety=SafetyConfig(),
+        true_body=TRUE_BODY, model_body=MODEL_BODY, person=dict(PERSON),
+    )  # fmt: skip
+    return cls(**{**base, **kw})
+
+
 def speech() -> Scenario:
     """Spoken selection and motion commands with pointing (see module docstring)."""
-    return Scenario(
+    return _scenario(
         name="speech",
         description="speech (ch. 5.1.1): 'You and another 1!', 'Go there!', 'Land!' with pointing",
         robots=(
@@ -84,9 +94,6 @@ def speech() -> Scenario:
         order=(),
         interaction=InteractionConfig(land_by_pointing=False),
         safety=SafetyConfig(geofence_min=(-3.5, -3.5, 0.0), geofence_max=(3.5, 3.5, 2.5)),
-        true_body=TRUE_BODY,
-        model_body=MODEL_BODY,
-        person=dict(PERSON),
         time_limit_s=90.0,
     )
 
@@ -215,39 +222,44 @@ class ThingsScenario(Scenario):
 
 def things() -> Scenario:
     """Pointing at smart lights (see module docstring)."""
-    return ThingsScenario(
+    return _scenario(
+        ThingsScenario,
         name="things",
         description="things (ch. 7.2): point at a light and hold still to switch it",
-        robots=(),
-        targets=(),
-        order=(),
-        interaction=InteractionConfig(),
-        safety=SafetyConfig(),
-        true_body=TRUE_BODY,
-        model_body=MODEL_BODY,
-        person=dict(PERSON),
         time_limit_s=60.0,
     )
 
 
-class ThingsWorld(World):
+class CarrierWorld(World):
+    """A world with one more simulated device: `carry` gets the actions of type `CARRIES`."""
+
+    CARRIES: type = type(None)
+
+    def carry(self, action: object) -> None:
+        """Carry out one action of type `CARRIES` (subclasses)."""
+        raise NotImplementedError
+
+    def dispatch(self, actions: list[Action]) -> None:
+        for a in actions:
+            if isinstance(a, self.CARRIES):
+                self.carry(a)
+        super().dispatch([a for a in actions if not isinstance(a, self.CARRIES)])
+
+
+class ThingsWorld(CarrierWorld):
     """The world plus simulated lights that report their state, as a Zigbee2MQTT bulb does."""
+
+    CARRIES = ThingSet
 
     def __init__(self, *args: object, **kw: object) -> None:
         super().__init__(*args, **kw)
         self.lights: dict[str, tuple[bool, float]] = {s.name: (False, 1.0) for s in THINGS}
         self.light_log: list[tuple[float, str, bool, float]] = []
 
-    def dispatch(self, actions: list[Action]) -> None:
-        rest = []
-        for a in actions:
-            if isinstance(a, ThingSet):
-                self.lights[a.thing] = (a.on, a.brightness if a.on else 0.0)
-                self.light_log.append((self.t, a.thing, a.on, a.brightness))
-                self.engine.on_thing_state(a.thing, a.on, a.brightness, self.t)
-            else:
-                rest.append(a)
-        super().dispatch(rest)
+    def carry(self, a: ThingSet) -> None:
+        self.lights[a.thing] = (a.on, a.brightness if a.on else 0.0)
+        self.light_log.append((self.t, a.thing, a.on, a.brightness))
+        self.engine.on_thing_state(a.thing, a.on, a.brightness, self.t)
 
 
 class ThingsParticipant(Participant):
@@ -329,7 +341,8 @@ class LaserScenario(Scenario):
 
 def laser() -> Scenario:
     """Laser-dot feedback (see module docstring)."""
-    return LaserScenario(
+    return _scenario(
+        LaserScenario,
         name="laser",
         description="laser dot (ch. 6.2): a ceiling turret shows the pointed floor spot",
         robots=(),
@@ -344,30 +357,23 @@ def laser() -> Scenario:
         order=("A", "B", "C", "D", "sky", "E"),
         interaction=InteractionConfig(),
         safety=SafetyConfig(),
-        true_body=TRUE_BODY,
-        model_body=MODEL_BODY,
-        person=dict(PERSON),
         time_limit_s=60.0,
     )
 
 
-class LaserWorld(World):
+class LaserWorld(CarrierWorld):
     """The world plus a simulated turret: where its dot falls on the floor, or off."""
+
+    CARRIES = LaserAim
 
     def __init__(self, *args: object, **kw: object) -> None:
         super().__init__(*args, **kw)
         self.aims: list[LaserAim] = []
         self.dot: np.ndarray | None = None
 
-    def dispatch(self, actions: list[Action]) -> None:
-        rest = []
-        for a in actions:
-            if isinstance(a, LaserAim):
-                self.aims.append(a)
-                self.dot = _dot(TURRET, a) if a.on else None
-            else:
-                rest.append(a)
-        super().dispatch(rest)
+    def carry(self, a: LaserAim) -> None:
+        self.aims.append(a)
+        self.dot = _dot(TURRET, a) if a.on else None
 
 
 def _dot(spec: TurretSpec, aim: LaserAim) -> np.ndarray | None:
@@ -467,7 +473,8 @@ class GlobalScenario(FrameScenario):
 
 def heading() -> Scenario:
     """Predefined heading (see module docstring)."""
-    return HeadingScenario(
+    return _scenario(
+        HeadingScenario,
         name="heading",
         description="predefined heading (ch. 4.3): the robot faces away; one pointing fixes the frame",
         robots=(RobotSetup("cf1", HEADING_START, (0.0, 0.0, 0.0, HEADING_YAW), known=False),),
@@ -475,9 +482,6 @@ def heading() -> Scenario:
         order=("goal",),
         interaction=InteractionConfig(land_by_pointing=False),
         safety=SafetyConfig(geofence_min=(-3.5, -3.5, 0.0), geofence_max=(3.5, 3.5, 2.5)),
-        true_body=TRUE_BODY,
-        model_body=MODEL_BODY,
-        person=dict(PERSON),
         time_limit_s=60.0,
     )
 
@@ -489,7 +493,8 @@ def _global_frame() -> tuple[float, float, float, float]:
 
 def global_() -> Scenario:
     """Global reference frame (see module docstring)."""
-    return GlobalScenario(
+    return _scenario(
+        GlobalScenario,
         name="global",
         description="global frame (ch. 4.1): robot and user tracked in one world frame",
         robots=(RobotSetup("cf1", HEADING_START, _global_frame(), known=False),),
@@ -497,9 +502,6 @@ def global_() -> Scenario:
         order=("goal",),
         interaction=InteractionConfig(land_by_pointing=False),
         safety=SafetyConfig(geofence_min=(-3.5, -3.5, 0.0), geofence_max=(3.5, 3.5, 2.5)),
-        true_body=TRUE_BODY,
-        model_body=MODEL_BODY,
-        person=dict(PERSON),
         time_limit_s=60.0,
     )
 
@@ -518,8 +520,14 @@ class FrameParticipant(Participant):
 
     def update(self) -> None:
         w, sc = self.w, self.w.scenario
-        if self.phase == "start":
-            self.press_to_take_off(self.robot, "press: the robot takes off")
+        if self.phase == "start":  # point at the robot on the floor first, then press
+            w.watch = self.robot
+            w.person.follow()
+            self.goto("aiming")
+        elif self.phase == "aiming" and self.since() >= 2.0:
+            w.person.press(w.t)
+            w.say("press while pointing at the robot: it takes off")
+            self.goto("taking_off")
         elif self.phase == "taking_off":
             if w.state(self.robot) == "autonomous" and self.since() > 1.0:
                 w.person.press(w.t + 0.2)
