@@ -198,8 +198,14 @@ def run(config_path: str | None, live: bool) -> None:
     sys.exit(asyncio.run(run_daemon(config, imus, robots, live=live)))
 
 
-@cli.command()
-@click.argument("scenario", default="study3d", type=click.Choice(_scenario_names()))
+@cli.command(
+    help="Run a simulated session, print its metrics.\n\nSCENARIO is one of: "
+    + ", ".join(_scenario_names())
+    + " (default study3d).\n\nExit 1 if the SCENARIO did not pass."
+)
+@click.argument(
+    "scenario", default="study3d", metavar="[SCENARIO]", type=click.Choice(_scenario_names())
+)
 @click.option("--json", "json_out", is_flag=True, help="Print the metrics as JSON.")
 @click.option("--realtime", is_flag=True, help="Pace at wall-clock rate (demos).")
 @click.option(
