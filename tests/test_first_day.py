@@ -569,3 +569,99 @@ def test_layout_follows_the_configured_names(tmp_path: Path) -> None:
     shipped = json.loads((ROOT / "config" / "foxglove-layout.json").read_text())
     fresh = CliRunner().invoke(cli, ["layout", "--config", str(SIM_TOML)])
     assert shipped == json.loads(fresh.output)
+
+
+# -- 9. localization visible; the demo config's person can be driven ---------------------------
+
+
+def test_localization_progress_failure_and_stale_estimates() -> None:
+    from pointd.core.engine import InteractionConfig
+    from tests.test_interaction import FRAME, World
+
+    ic = InteractionConfig(loc_max_duration_s=6.0)
+    w = World({"cf1": FRAME}, known=False, interaction=ic)
+    w.click()
+    w.run(2.0, (3.0, 0.0, 1.0))
+    w.engine.command("localize", {}, w.t)
+    w.run(5.0, (0.5, 3.0, 0.2))  # the arm points somewhere else: no robot follows it
+    snap = w.state()["localization"]["cf1"]
+    assert snap["state"] == "localizing" and snap["residual_deg"] is not None
+    progress = [e for e in w.events if e.kind == "localization_progress"]
+    assert progress and "uncertainty" in progress[-1].data["robots"]["cf1"]
+    w.run(2.0, (0.5, 3.0, 0.2))
+    failed = [e for e in w.events if e.kind == "localization_failed"]
+    assert failed and "follow the moving robot" in failed[0].data["reason"]
+    snap = w.state()["localization"]["cf1"]
+    assert snap["state"] == "failed" and snap["estimate"] is None  # no stale estimate left
+
+
+def test_configured_frames_are_not_reported_as_bad_localization() -> None:
+    from tests.test_interaction import FRAME, World
+
+    snap = World({"cf1": FRAME}).state()["localization"]["cf1"]
+    assert snap["state"] == "configured" and snap["good_enough"] is True
+
+
+def test_watch_shows_localization_with_units() -> None:
+    from pointd.cli.pointctl import render_state
+
+    text = render_state(
+        {
+            "t": 1.0,
+            "localization": {
+                "sim1": {"state": "localizing", "elapsed_s": 3.0, "residual_deg": 2.5,
+                         "estimate": [2.0, 0.5, 0.0, 0.1], "uncertainty": 0.12,
+                         "good_enough": False},
+                "sim2": {"state": "failed", "reason": "no robot's residual fell"},
+            },
+        }
+    )  # fmt: skip
+    assert "x 2.00 m" in text and "yaw 5.7 deg" in text and "residual 2.5 deg" in text
+    assert "+/- 0.12 m" in text and "failed: no robot" in text
+
+
+async def test_demo_person_is_localized_engaged_and_steers_without_landing() -> None:
+    """`pointd run --config config/sim.toml`: take off, localize, then the person steers."""
+    import asyncio
+    import tomllib
+
+    from pointd.runtime.config import build_devices, parse_config
+    from pointd.runtime.daemon import Supervisor
+    from tests.peers import wait_until
+
+    doc = tomllib.loads(SIM_TOML.read_text())
+    doc["bus"] = {"enabled": False}
+    config = parse_config(doc)
+    imus, robots = build_devices(config)
+    events: list = []
+
+    class Tap:
+        def on_input(self, *_a: object) -> None: ...
+        def on_tick(self, *_a: object) -> None: ...
+        def on_events(self, evs: list) -> None:
+            events.extend(evs)
+
+        def close(self) -> None: ...
+
+    sup = Supervisor(config, imus=imus, robots=robots, observers=[Tap()])
+    stop = asyncio.Event()
+    task = asyncio.create_task(sup.run(stop))
+    try:
+        await wait_until(lambda: sup.running, 20.0, "the daemon")
+        sup.engine.command("takeoff", {"robot": "sim1"}, sup.clock())
+        state = lambda: sup.engine.snapshot(sup.clock())["robots"]["sim1"]["state"]  # noqa: E731
+        await wait_until(lambda: state() == "autonomous", 20.0, "sim1 airborne")
+        sup.engine.command("localize", {"robot": "sim1"}, sup.clock())
+        await wait_until(lambda: any(e.kind == "engaged" for e in events), 40.0, "engaged")
+        assert [e for e in events if e.kind == "identified"][0].data["robot"] == "sim1"
+        start = sup.engine.snapshot(sup.clock())["robots"]["sim1"]["pose"]["position"]
+        t_engaged = sup.clock()
+        await wait_until(lambda: sup.clock() - t_engaged > 10.0, 30.0, "10 s of steering")
+        kinds = {e.kind for e in events if e.t >= t_engaged}
+        assert not kinds & {"landing_countdown", "landing", "landed"}, kinds
+        assert state() == "following"
+        now = sup.engine.snapshot(sup.clock())["robots"]["sim1"]["pose"]["position"]
+        assert float(np.linalg.norm(np.subtract(now, start))) > 0.2  # it was steered
+    finally:
+        stop.set()
+        await asyncio.wait_for(task, 20)

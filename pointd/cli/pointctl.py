@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import shutil
 import subprocess
 import sys
@@ -208,12 +209,27 @@ def render_state(state: dict) -> str:
         )
     out.append("LOCALIZATION")
     for name, loc in (state.get("localization") or {}).items():
-        residual = loc.get("residual_deg", loc.get("residual"))
-        out.append(
-            f"  {name:<10} residual={fmt(residual)} estimate={_vec(loc.get('estimate'))} "
-            f"good={fmt(loc.get('good_enough'))}"
-        )
+        out.append(f"  {name:<10} {_localization_line(loc)}")
     return "\n".join(out)
+
+
+def _localization_line(loc: dict) -> str:
+    """One robot's localization with units: state, T_hr (m, deg), residual and uncertainty."""
+    what = loc.get("state") or "not localized"
+    if what == "failed":
+        return f"failed: {loc.get('reason', '')}"
+    est = loc.get("estimate")
+    parts = [what]
+    if est:
+        x, y, z, yaw = (float(v) for v in est[:4])
+        parts.append(f"T_hr x {x:.2f} m, y {y:.2f} m, z {z:.2f} m, yaw {math.degrees(yaw):.1f} deg")
+    if loc.get("residual_deg") is not None:
+        parts.append(f"residual {float(loc['residual_deg']):.1f} deg")
+    if loc.get("uncertainty") is not None:
+        parts.append(f"+/- {float(loc['uncertainty']):.2f} m")
+    if what == "localizing" and loc.get("elapsed_s") is not None:
+        parts.append(f"{float(loc['elapsed_s']):.0f} s, {'good' if loc.get('good_enough') else 'not yet good'}")
+    return "  ".join(parts)
 
 
 def _systemctl(*argv: str) -> int:

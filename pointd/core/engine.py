@@ -12,6 +12,7 @@ LED and haptic mapping in `pointd.core.feedback`.
 Event kinds (data is JSON-able): user_state, robot_state, imu_stale, imu_fresh,
 imu_jump, reconnected, robot_lost, link_restored, returned, takeoff_failed,
 takeoff_refused, battery_low, battery_critical, emergency_reset,
+localization_progress, localization_failed,
 airborne, selecting, localizing, identified, engaged, jumped, workspace,
 refused, clutch, landing_countdown, landing_tick, landing_cancelled, landing,
 land_above, landed, released, hold, cancelled, emergency_stop, calibrated,
@@ -420,11 +421,18 @@ class Engine:
                 "frame": None if frame is None else {"user": frame_user, "T_hr": list(frame)},
                 "pattern": r.pattern if r.mode == RobotMode.LOCALIZING else None,
             }
-        for name in self.core.robots:
+        for name, r in self.core.robots.items():
+            if r.spec.frame is not None:  # configured, not estimated: nothing to wait for
+                loc.setdefault(
+                    name,
+                    {"state": "configured", "residual_deg": None, "estimate": list(r.spec.frame),
+                     "uncertainty": None, "good_enough": True},
+                )  # fmt: skip
             loc.setdefault(
                 name,
-                {"residual_deg": None, "estimate": None, "uncertainty": None, "good_enough": False},
-            )
+                {"state": None, "residual_deg": None, "estimate": None, "uncertainty": None,
+                 "good_enough": False},
+            )  # fmt: skip
         return {"t": t, "users": users, "robots": robots, "localization": loc}
 
     def drain_events(self) -> list[Event]:

@@ -11,7 +11,8 @@ IMU (`create_imu`): ``name``; ``rate_hz`` (50); ``seed`` (0); ``lag_s`` (0.3);
 ``tremor_deg`` (0.5); ``drift_deg_per_min`` (0); ``shoulder_offset`` (0.18, the
 simulated person's true lateral shoulder offset); ``arm`` ("right"); ``mount``
 (as in `pointd.core.pointing.mount_rotation`); ``target`` ([x, y, z] in {H}: point
-there from the start, else the arm rests); ``battery`` (1.0).
+there from the start, else the arm rests); ``battery`` (1.0); ``follow`` (the name of a
+sim robot in the same config: the scripted demo person, see `DemoScript`).
 
 Robot (`create_robot`): ``name``; ``rate_hz`` (50); ``seed`` (0); ``position``
 ([x, y, z] start in {R}, default origin); ``max_speed`` (1.0); ``max_accel`` (2.0);
@@ -31,11 +32,13 @@ import asyncio
 import logging
 import math
 import time
+import weakref
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
+from pointd.core import feedback
 from pointd.core.pointing import BodyModel
 from pointd.core.types import (
     Battery,
@@ -54,6 +57,70 @@ log = logging.getLogger(__name__)
 
 Clock = Callable[[], float]
 BATTERY_PERIOD_S = 1.0
+
+#: The sim robots built in this process, by name: what a demo person (`follow`) looks at.
+SIM_ROBOTS: weakref.WeakValueDictionary[str, SimRobotDevice] = weakref.WeakValueDictionary()
+
+
+class DemoScript:
+    """A person who can be driven without hands on a keyboard: the `follow` IMU option.
+
+    They watch one sim robot and follow it with the arm, so localization from motion sees the
+    robot's pattern in the rays and can succeed (`pointctl localize`). When their wearable
+    vibrates "engaged" they steer it: the arm sweeps a loop that starts at the robot, `az_deg`
+    wide and `el_deg` high as seen from the eyes, one lap per `period_s`; its angular speed
+    never drops to zero, so the arm is never still long enough to start the landing
+    countdown. "released", "landed" or "hold" vibrations send them back to following. They
+    react to what they feel, as a person would.
+    """
+
+    def __init__(
+        self,
+        person: SimPerson,
+        robot: str,
+        az_deg: float = 25.0,
+        el_deg: float = 15.0,
+        period_s: float = 8.0,
+    ) -> None:
+        self.person = person
+        self.robot = robot
+        self.az = math.radians(az_deg)
+        self.el = math.radians(el_deg)
+        self.period_s = period_s
+        self.steering = False
+        person.follow()
+        self._steer = (feedback.haptic_for("engaged"),)
+        self._stop = tuple(feedback.haptic_for(k) for k in ("released", "landed", "hold"))
+
+    def seen(self) -> np.ndarray | None:
+        """Where the person sees the robot (its true position in {H}), None if not built."""
+        dev = SIM_ROBOTS.get(self.robot)
+        return None if dev is None else np.asarray(dev.robot.true_position_h, dtype=float)
+
+    def felt(self, t: float, haptic: Haptic) -> None:
+        """React to a vibration of the wearable at time `t`."""
+        if haptic in self._steer and not self.steering:
+            start = self.seen()
+            if start is None:
+                return
+            eyes = np.asarray(self.person.body.eyes, dtype=float)
+            d = start - eyes
+            dist = float(np.linalg.norm(d))
+            az0, el0 = math.atan2(d[1], d[0]), math.asin(max(-1.0, min(1.0, d[2] / dist)))
+            w = 2 * math.pi / self.period_s
+
+            def aim(now: float) -> np.ndarray:
+                a = w * (now - t)
+                az, el = az0 + self.az * math.sin(a), el0 + self.el * (1 - math.cos(a))
+                return eyes + dist * np.array(
+                    [math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)]
+                )
+
+            self.person.follow(aim)
+            self.steering = True
+        elif haptic in self._stop and self.steering:
+            self.person.follow()
+            self.steering = False
 
 
 def _rate(value: object) -> float:
@@ -99,6 +166,7 @@ class SimImu:
         self.led: Led | None = None
         self.haptics: list[tuple[float, Haptic]] = []
         self.samples_sent = 0
+        self.script: DemoScript | None = None
 
     async def run(self, sink: ImuSink) -> None:
         """Stream samples and button events into `sink` until cancelled."""
@@ -108,7 +176,10 @@ class SimImu:
 
         def step(now: float) -> None:
             nonlocal last_battery
-            seen = self.robot_position() if self.robot_position is not None else None
+            if self.robot_position is not None:
+                seen = self.robot_position()
+            else:
+                seen = None if self.script is None else self.script.seen()
             sink.on_sample(self.person.step(now, seen))
             self.samples_sent += 1
             for event in self.person.button_events(now):
@@ -127,8 +198,11 @@ class SimImu:
         self.led = led
 
     async def vibrate(self, haptic: Haptic) -> None:
-        """Record the vibration request with its time."""
-        self.haptics.append((self.clock(), haptic))
+        """Record the vibration request with its time (a demo person reacts to it)."""
+        now = self.clock()
+        self.haptics.append((now, haptic))
+        if self.script is not None:
+            self.script.felt(now, haptic)
 
 
 class SimRobotDevice:
@@ -239,7 +313,7 @@ def _frame(value: object) -> tuple[float, float, float, float]:
 IMU_KEYS = {
     "name", "kind", "arm", "mount", "transport", "address", "device_name",
     "rate_hz", "seed", "lag_s", "tremor_deg", "drift_deg_per_min", "shoulder_offset",
-    "target", "battery",
+    "target", "battery", "follow",
 }  # fmt: skip
 #: Keys a sim robot table may hold: ours plus those the runtime reads for every robot.
 ROBOT_KEYS = {
@@ -274,13 +348,18 @@ def create_imu(cfg: dict, **kw: Any) -> SimImu:
         )
         if "target" in cfg:
             person.point_at(_vec3(cfg["target"], "target"))
-    return SimImu(
+    imu = SimImu(
         name,
         person,
         rate_hz=cfg.get("rate_hz", 50.0),
         battery=float(cfg.get("battery", 1.0)),
         **kw,
     )
+    if "follow" in cfg:
+        if not isinstance(cfg["follow"], str) or not cfg["follow"]:
+            raise ValueError(f"follow: must be a sim robot's name, got {cfg['follow']!r}")
+        imu.script = DemoScript(person, cfg["follow"])
+    return imu
 
 
 def create_robot(cfg: dict, **kw: Any) -> SimRobotDevice:
@@ -297,4 +376,6 @@ def create_robot(cfg: dict, **kw: Any) -> SimRobotDevice:
             frame=_frame(cfg["frame"]) if "frame" in cfg else (0.0, 0.0, 0.0, 0.0),
             seed=int(cfg.get("seed", 0)),
         )
-    return SimRobotDevice(name, robot, rate_hz=cfg.get("rate_hz", 50.0), **kw)
+    device = SimRobotDevice(name, robot, rate_hz=cfg.get("rate_hz", 50.0), **kw)
+    SIM_ROBOTS[name] = device
+    return device

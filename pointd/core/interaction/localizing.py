@@ -69,8 +69,10 @@ class LocalizationFlow:
     def end_localization(
         self, fx: Effects, u: UserTrack, t: float, keep: str | None = None
     ) -> None:
-        """Send every pattern robot except `keep` back to its start pose and hover."""
+        """Send every pattern robot except `keep` back to its start pose and hover; the
+        running estimates are dropped (a result or a failure is reported by the caller)."""
         names = [] if u.localizer is None else u.localizer.names
+        u.loc_report = {}
         for name in names:
             r = self.robots[name]
             if name == keep:
@@ -119,7 +121,23 @@ class LocalizationFlow:
                     u.localizer.add_pose(name, tp + delay, pos)
         elapsed = t - u.loc_t0
         if elapsed >= self.ic.loc_max_duration_s:
+            names = list(u.localizer.names)
+            last = {n: rep.get("residual_deg") for n, rep in u.loc_report.items()}
             self.end_localization(fx, u, t)
+            reason = (
+                f"no robot's residual fell below {self.ic.loc_residual_deg:g} deg with "
+                f"uncertainty under {self.ic.loc_uncertainty_m:g} m in {elapsed:.0f} s: "
+                "follow the moving robot with the arm"
+            )
+            u.loc_report = {
+                n: {"state": "failed", "reason": reason, "residual_deg": None, "estimate": None,
+                    "uncertainty": None, "good_enough": False}
+                for n in names
+            }  # fmt: skip
+            fx.event(
+                t, "localization_failed", user=u.name, reason=reason, elapsed_s=elapsed,
+                last_residual_deg=last,
+            )  # fmt: skip
             self.buzz(fx, u, "refused", t, reason="localization did not converge")
             self.set_phase(fx, u, UserPhase.READY, t)
             return
@@ -129,6 +147,8 @@ class LocalizationFlow:
         ident = u.localizer.estimate(t)
         u.loc_report = {
             name: {
+                "state": "localizing",
+                "elapsed_s": elapsed,
                 "residual_deg": math.degrees(est.residual),
                 "estimate": [float(v) for v in est.params],
                 "uncertainty": float(est.uncertainty) if math.isfinite(est.uncertainty) else None,
@@ -136,6 +156,16 @@ class LocalizationFlow:
             }
             for name, est in ident.ranking
         }
+        fx.event(
+            t,
+            "localization_progress",
+            user=u.name,
+            elapsed_s=elapsed,
+            robots={
+                n: {k: rep[k] for k in ("residual_deg", "uncertainty", "good_enough")}
+                for n, rep in u.loc_report.items()
+            },
+        )
         if ident.chosen is None:
             return
         best = dict(ident.ranking)[ident.chosen]
@@ -143,7 +173,9 @@ class LocalizationFlow:
         frame = tuple(float(v) for v in best.params)
         r.frames[u.name] = frame
         others = {n: math.degrees(e.residual) for n, e in ident.ranking if n != ident.chosen}
+        result = {**u.loc_report[ident.chosen], "state": "identified"}
         self.end_localization(fx, u, t, keep=ident.chosen)
+        u.loc_report = {ident.chosen: result}
         fx.event(
             t,
             "identified",
@@ -153,6 +185,7 @@ class LocalizationFlow:
             residual_deg=math.degrees(best.residual),
             others=others,
             duration_s=elapsed,
+            uncertainty=result["uncertainty"],
             noise_refined=math.isfinite(best.score),
         )
         self.set_mode(fx, r, RobotMode.AUTONOMOUS, t)
