@@ -665,3 +665,88 @@ async def test_demo_person_is_localized_engaged_and_steers_without_landing() -> 
     finally:
         stop.set()
         await asyncio.wait_for(task, 20)
+
+
+# -- 16. the report's plots: a legend, the table's numbers, no box of one ---------------------
+
+
+@pytest.fixture(scope="module")
+def landing_analysis(tmp_path_factory: pytest.TempPathFactory) -> object:
+    from pointd.sim.runner import run_scenario
+
+    path = tmp_path_factory.mktemp("an") / "landing.mcap"
+    run_scenario("landing", record=str(path))
+    return analysis.analyze_recording(path)
+
+
+def _capture(monkeypatch: pytest.MonkeyPatch) -> list:
+    from pointd.record import report
+
+    figs: list = []
+
+    def keep(fig: object, path: Path) -> Path:
+        figs.append(fig)
+        return path
+
+    monkeypatch.setattr(report, "_save", keep)
+    return figs
+
+
+def test_trajectories_have_a_legend_per_session(
+    landing_analysis: object, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    import dataclasses
+
+    from pointd.record.report import plot_trajectories
+
+    other = dataclasses.replace(landing_analysis, path=str(tmp_path / "second.mcap"))
+    figs = _capture(monkeypatch)
+    plot_trajectories([landing_analysis, other], tmp_path / "t.png", None)
+    legend = figs[0].axes[0].get_legend()
+    assert legend is not None
+    texts = [t.get_text() for t in legend.get_texts()]
+    assert len(texts) == 2 and texts[0].startswith("landing") and texts[1].startswith("second")
+
+
+def test_localization_plot_ends_on_the_tables_values(
+    landing_analysis: object, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    from pointd.record.report import plot_localization
+
+    loc = next(x for x in landing_analysis.localization if x.identified_t is not None)
+    final = loc.final()
+    figs = _capture(monkeypatch)
+    plot_localization([landing_analysis], tmp_path / "l.png")
+    t_ident = loc.identified_t - loc.started_t
+    for ax, key in zip(figs[0].axes, ("residual_deg", "translation_m", "yaw_deg"), strict=False):
+        points = [
+            (float(x[0]), float(y[0]))
+            for ln in ax.lines
+            if len(x := ln.get_xdata()) == 1 and len(y := ln.get_ydata()) == 1
+        ]
+        assert any(abs(px - t_ident) < 1e-9 and abs(py - final[key]) < 1e-9 for px, py in points), (
+            key
+        )
+
+
+def test_no_box_is_drawn_for_a_single_value() -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pointd.record.report import _boxes
+
+    fig, ax = plt.subplots()
+    drawn: list = []
+    real = ax.boxplot
+
+    def spy(values: list, **kw: object) -> object:
+        drawn.append((values, kw.get("positions")))
+        return real(values, **kw)
+
+    ax.boxplot = spy  # type: ignore[method-assign]
+    _boxes(ax, {"one": [1.0], "three": [1.0, 2.0, 3.0]}, "x")
+    assert drawn == [([[1.0, 2.0, 3.0]], [2])]
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["one\nn=1", "three\nn=3"]
+    plt.close(fig)

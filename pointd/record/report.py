@@ -135,14 +135,13 @@ def plot_trajectories(
     for row, (g, sessions) in enumerate(groups.items()):
         plan, side = axes[row]
         targets: dict[str, np.ndarray] = {}
-        k = 0
-        for a in sessions:
+        for k, a in enumerate(sessions):  # one colour and one legend entry per session
             targets.update(a.targets)
-            for s in a.segments:
+            c = _color(k)
+            for j, s in enumerate(a.segments):
                 p = s.positions
-                c = _color(k)
-                k += 1
-                plan.plot(p[:, 0], p[:, 1], color=c, lw=0.9, alpha=0.8)
+                label = f"{a.name} ({len(a.segments)} segments)" if j == 0 else None
+                plan.plot(p[:, 0], p[:, 1], color=c, lw=0.9, alpha=0.8, label=label)
                 side.plot(np.hypot(p[:, 0], p[:, 1]), p[:, 2], color=c, lw=0.9, alpha=0.8)
         for name, t in targets.items():
             plan.plot(t[0], t[1], "k+", ms=12, mew=1.5)
@@ -162,14 +161,23 @@ def plot_trajectories(
         side.set_ylabel("height [m]")
         for ax in (plan, side):
             ax.grid(alpha=0.3)
+        plan.legend(fontsize=7, loc="best")
     return _save(fig, path)
 
 
 def _boxes(ax: Any, data: dict[str, list[float]], title: str) -> None:
+    """A box per column with at least two values (a box of one value says nothing); every
+    value is drawn as a dot, and each column is labelled with its n."""
     names = list(data)
     vals = [data[n] for n in names]
-    ax.boxplot(vals, showmeans=True)
-    ax.set_xticks(range(1, len(names) + 1), names, rotation=20)
+    boxed = [i for i, v in enumerate(vals) if len(v) >= 2]
+    if boxed:
+        ax.boxplot([vals[i] for i in boxed], positions=[i + 1 for i in boxed], showmeans=True)
+    ax.set_xlim(0.5, len(names) + 0.5)
+    ax.set_xticks(
+        range(1, len(names) + 1), [f"{n}\nn={len(v)}" for n, v in zip(names, vals, strict=True)],
+        rotation=20,
+    )  # fmt: skip
     for i, v in enumerate(vals):
         ax.plot(np.full(len(v), i + 1.0), v, ".", color=_color(i), alpha=0.6)
     ax.set_title(title)
@@ -278,6 +286,14 @@ def plot_localization(analyses: Sequence[SessionAnalysis], path: Path) -> Path |
         if err is not None:
             axes[1].plot(t, err["translation_m"], style, color=_color(i), label=label)
             axes[2].plot(t, err["yaw_deg"], style, color=_color(i), label=label)
+        # the identification itself, as the report's table gives it: the curves end there
+        final = loc.final()
+        if loc.identified_t is not None:
+            ti = loc.identified_t - t0
+            values = (final.get("residual_deg"), final.get("translation_m"), final.get("yaw_deg"))
+            for ax, v in zip(axes, values, strict=False):
+                if v is not None and math.isfinite(v) and v > 0:
+                    ax.plot([ti], [v], "o", color=_color(i), ms=5)
         for ax in axes:
             if loc.identified_t is not None:
                 ax.axvline(loc.identified_t - t0, color=_color(i), lw=0.8, alpha=0.6)
