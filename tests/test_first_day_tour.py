@@ -13,15 +13,14 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
 from pointd.cli.main import cli
+from tests.test_pointctl import daemon  # noqa: F401 - the shared `pointd run` fixture
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
@@ -37,12 +36,6 @@ def documented_codes() -> dict[int, str]:
 
 CODES = documented_codes()
 OK, FAILED, BAD_INPUT = 0, 1, 2
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def pointd(*argv: str, env: dict | None = None, cwd: Path | None = None, timeout: float = 120):
@@ -160,45 +153,28 @@ def test_every_subcommand_has_short_help(name: str) -> None:
     check(pointd(name, "-h"), OK, "Usage:")
 
 
-def test_tour_with_a_daemon(files: dict[str, Path]) -> None:
-    """`pointd run` on the simulated config, then what a user does next to it."""
+def test_tour_with_a_daemon(files: dict[str, Path], request: pytest.FixtureRequest) -> None:
+    """`pointd run` on the simulated config (test_pointctl's daemon), then what a user does
+    next to it; SIGTERM ends it with exit 0."""
+    proc, endpoint, _ = request.getfixturevalue("daemon")
     tmp = files["tmp"]
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    text = SIM_TOML.replace(
-        'listen = ["tcp/127.0.0.1:7448"]',
-        f'listen = ["{endpoint}"]\n[bus.security]\nenabled = false',
+    r = pointctl("--connect", endpoint, "status")
+    assert r.returncode == 0 and "running" in r.stdout and "Traceback" not in r.stderr
+    r = pointctl("--connect", endpoint, "status", "--json")
+    assert r.returncode == 0 and json.loads(r.stdout)["ok"]
+    # a second daemon on the same endpoint: one line, exit 1, the first one unharmed
+    cfg = tmp / "second.toml"
+    cfg.write_text(
+        SIM_TOML.replace(
+            'listen = ["tcp/127.0.0.1:7448"]',
+            f'listen = ["{endpoint}"]\n[bus.security]\nenabled = false',
+        )
     )
-    cfg = tmp / "daemon.toml"
-    cfg.write_text('node = "firstday"\n' + text)
-    log = (tmp / "daemon.log").open("w+")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "pointd", "run", "--config", str(cfg)],
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        cwd=tmp,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
-    )
-    try:
-        deadline = time.monotonic() + 30
-        while "running:" not in (tmp / "daemon.log").read_text():
-            assert proc.poll() is None, (tmp / "daemon.log").read_text()
-            assert time.monotonic() < deadline, "the daemon did not start"
-            time.sleep(0.1)
-        r = pointctl("--connect", endpoint, "status")
-        assert r.returncode == 0 and "running" in r.stdout and "Traceback" not in r.stderr
-        r = pointctl("--connect", endpoint, "status", "--json")
-        assert r.returncode == 0 and json.loads(r.stdout)["ok"]
-        check(pointd("check-config", str(cfg)), OK, "ok")
-        # a second daemon on the same endpoint: one line, exit 1, the first one unharmed
-        second = pointd("run", "--config", str(cfg), cwd=tmp, timeout=60)
-        check(second, FAILED)
-        assert proc.poll() is None
-        check(pointd("sim", "landing"), OK)  # a simulation next to a daemon
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        code = proc.wait(20)
-        log.close()
-    out = (tmp / "daemon.log").read_text()
-    assert code == OK and "Traceback" not in out, out[-2000:]
+    check(pointd("check-config", str(cfg)), OK, "ok")
+    check(pointd("run", "--config", str(cfg), cwd=tmp, timeout=60), FAILED)
+    assert proc.poll() is None
+    check(pointd("sim", "landing"), OK)  # a simulation next to a daemon
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(20) == OK
     r = pointctl("--connect", endpoint, "--timeout", "2", "status")
     assert r.returncode == 3 and "Traceback" not in r.stdout + r.stderr  # README: 3 not running
