@@ -520,12 +520,17 @@ async def test_live_view_serves_both_subprotocols_with_a_schema_per_channel() ->
                 # and data flows through the relay
                 await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
                     {"id": 1, "channelId": channels["/tick"]["id"]}]}))  # fmt: skip
-                view.telemetry.log("/tick", 0.1, {"t": 0.1})
-                while True:
-                    frame = await asyncio.wait_for(ws.recv(), 10)
-                    if isinstance(frame, bytes) and frame[0] == 1:
-                        assert json.loads(frame[13:])["t"] == 0.1
-                        break
+                # the subscription takes effect some time after it is sent: log until it has
+                deadline = asyncio.get_running_loop().time() + 30
+                frame = None
+                while not (isinstance(frame, bytes) and frame[0] == 1):
+                    assert asyncio.get_running_loop().time() < deadline, "no data frame"
+                    view.telemetry.log("/tick", 0.1, {"t": 0.1})
+                    try:
+                        frame = await asyncio.wait_for(ws.recv(), 0.2)
+                    except TimeoutError:
+                        continue
+                assert json.loads(frame[13:])["t"] == 0.1
     finally:
         view.close()
 
