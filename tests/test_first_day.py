@@ -520,12 +520,17 @@ async def test_live_view_serves_both_subprotocols_with_a_schema_per_channel() ->
                 # and data flows through the relay
                 await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
                     {"id": 1, "channelId": channels["/tick"]["id"]}]}))  # fmt: skip
-                view.telemetry.log("/tick", 0.1, {"t": 0.1})
-                while True:
-                    frame = await asyncio.wait_for(ws.recv(), 10)
-                    if isinstance(frame, bytes) and frame[0] == 1:
-                        assert json.loads(frame[13:])["t"] == 0.1
-                        break
+                # the subscription takes effect some time after it is sent: log until it has
+                deadline = asyncio.get_running_loop().time() + 30
+                frame = None
+                while not (isinstance(frame, bytes) and frame[0] == 1):
+                    assert asyncio.get_running_loop().time() < deadline, "no data frame"
+                    view.telemetry.log("/tick", 0.1, {"t": 0.1})
+                    try:
+                        frame = await asyncio.wait_for(ws.recv(), 0.2)
+                    except TimeoutError:
+                        continue
+                assert json.loads(frame[13:])["t"] == 0.1
     finally:
         view.close()
 
@@ -569,3 +574,184 @@ def test_layout_follows_the_configured_names(tmp_path: Path) -> None:
     shipped = json.loads((ROOT / "config" / "foxglove-layout.json").read_text())
     fresh = CliRunner().invoke(cli, ["layout", "--config", str(SIM_TOML)])
     assert shipped == json.loads(fresh.output)
+
+
+# -- 9. localization visible; the demo config's person can be driven ---------------------------
+
+
+def test_localization_progress_failure_and_stale_estimates() -> None:
+    from pointd.core.engine import InteractionConfig
+    from tests.test_interaction import FRAME, World
+
+    ic = InteractionConfig(loc_max_duration_s=6.0)
+    w = World({"cf1": FRAME}, known=False, interaction=ic)
+    w.click()
+    w.run(2.0, (3.0, 0.0, 1.0))
+    w.engine.command("localize", {}, w.t)
+    w.run(5.0, (0.5, 3.0, 0.2))  # the arm points somewhere else: no robot follows it
+    snap = w.state()["localization"]["cf1"]
+    assert snap["state"] == "localizing" and snap["residual_deg"] is not None
+    progress = [e for e in w.events if e.kind == "localization_progress"]
+    assert progress and "uncertainty" in progress[-1].data["robots"]["cf1"]
+    w.run(2.0, (0.5, 3.0, 0.2))
+    failed = [e for e in w.events if e.kind == "localization_failed"]
+    assert failed and "follow the moving robot" in failed[0].data["reason"]
+    snap = w.state()["localization"]["cf1"]
+    assert snap["state"] == "failed" and snap["estimate"] is None  # no stale estimate left
+
+
+def test_configured_frames_are_not_reported_as_bad_localization() -> None:
+    from tests.test_interaction import FRAME, World
+
+    snap = World({"cf1": FRAME}).state()["localization"]["cf1"]
+    assert snap["state"] == "configured" and snap["good_enough"] is True
+
+
+def test_watch_shows_localization_with_units() -> None:
+    from pointd.cli.pointctl import render_state
+
+    text = render_state(
+        {
+            "t": 1.0,
+            "localization": {
+                "sim1": {"state": "localizing", "elapsed_s": 3.0, "residual_deg": 2.5,
+                         "estimate": [2.0, 0.5, 0.0, 0.1], "uncertainty": 0.12,
+                         "good_enough": False},
+                "sim2": {"state": "failed", "reason": "no robot's residual fell"},
+            },
+        }
+    )  # fmt: skip
+    assert "x 2.00 m" in text and "yaw 5.7 deg" in text and "residual 2.5 deg" in text
+    assert "+/- 0.12 m" in text and "failed: no robot" in text
+
+
+async def test_demo_person_is_localized_engaged_and_steers_without_landing() -> None:
+    """`pointd run --config config/sim.toml`: take off, localize, then the person steers."""
+    import asyncio
+    import tomllib
+
+    from pointd.runtime.config import build_devices, parse_config
+    from pointd.runtime.daemon import Supervisor
+    from tests.peers import wait_until
+
+    doc = tomllib.loads(SIM_TOML.read_text())
+    doc["bus"] = {"enabled": False}
+    config = parse_config(doc)
+    imus, robots = build_devices(config)
+    events: list = []
+
+    class Tap:
+        def on_input(self, *_a: object) -> None: ...
+        def on_tick(self, *_a: object) -> None: ...
+        def on_events(self, evs: list) -> None:
+            events.extend(evs)
+
+        def close(self) -> None: ...
+
+    sup = Supervisor(config, imus=imus, robots=robots, observers=[Tap()])
+    stop = asyncio.Event()
+    task = asyncio.create_task(sup.run(stop))
+    try:
+        await wait_until(lambda: sup.running, 20.0, "the daemon")
+        sup.engine.command("takeoff", {"robot": "sim1"}, sup.clock())
+        state = lambda: sup.engine.snapshot(sup.clock())["robots"]["sim1"]["state"]  # noqa: E731
+        await wait_until(lambda: state() == "autonomous", 20.0, "sim1 airborne")
+        sup.engine.command("localize", {"robot": "sim1"}, sup.clock())
+        await wait_until(lambda: any(e.kind == "engaged" for e in events), 40.0, "engaged")
+        assert [e for e in events if e.kind == "identified"][0].data["robot"] == "sim1"
+        start = sup.engine.snapshot(sup.clock())["robots"]["sim1"]["pose"]["position"]
+        t_engaged = sup.clock()
+        await wait_until(lambda: sup.clock() - t_engaged > 10.0, 30.0, "10 s of steering")
+        kinds = {e.kind for e in events if e.t >= t_engaged}
+        assert not kinds & {"landing_countdown", "landing", "landed"}, kinds
+        assert state() == "following"
+        now = sup.engine.snapshot(sup.clock())["robots"]["sim1"]["pose"]["position"]
+        assert float(np.linalg.norm(np.subtract(now, start))) > 0.2  # it was steered
+    finally:
+        stop.set()
+        await asyncio.wait_for(task, 20)
+
+
+# -- 16. the report's plots: a legend, the table's numbers, no box of one ---------------------
+
+
+@pytest.fixture(scope="module")
+def landing_analysis(tmp_path_factory: pytest.TempPathFactory) -> object:
+    from pointd.sim.runner import run_scenario
+
+    path = tmp_path_factory.mktemp("an") / "landing.mcap"
+    run_scenario("landing", record=str(path))
+    return analysis.analyze_recording(path)
+
+
+def _capture(monkeypatch: pytest.MonkeyPatch) -> list:
+    from pointd.record import report
+
+    figs: list = []
+
+    def keep(fig: object, path: Path) -> Path:
+        figs.append(fig)
+        return path
+
+    monkeypatch.setattr(report, "_save", keep)
+    return figs
+
+
+def test_trajectories_have_a_legend_per_session(
+    landing_analysis: object, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    import dataclasses
+
+    from pointd.record.report import plot_trajectories
+
+    other = dataclasses.replace(landing_analysis, path=str(tmp_path / "second.mcap"))
+    figs = _capture(monkeypatch)
+    plot_trajectories([landing_analysis, other], tmp_path / "t.png", None)
+    legend = figs[0].axes[0].get_legend()
+    assert legend is not None
+    texts = [t.get_text() for t in legend.get_texts()]
+    assert len(texts) == 2 and texts[0].startswith("landing") and texts[1].startswith("second")
+
+
+def test_localization_plot_ends_on_the_tables_values(
+    landing_analysis: object, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    from pointd.record.report import plot_localization
+
+    loc = next(x for x in landing_analysis.localization if x.identified_t is not None)
+    final = loc.final()
+    figs = _capture(monkeypatch)
+    plot_localization([landing_analysis], tmp_path / "l.png")
+    t_ident = loc.identified_t - loc.started_t
+    for ax, key in zip(figs[0].axes, ("residual_deg", "translation_m", "yaw_deg"), strict=False):
+        points = [
+            (float(x[0]), float(y[0]))
+            for ln in ax.lines
+            if len(x := ln.get_xdata()) == 1 and len(y := ln.get_ydata()) == 1
+        ]
+        assert any(abs(px - t_ident) < 1e-9 and abs(py - final[key]) < 1e-9 for px, py in points), (
+            key
+        )
+
+
+def test_no_box_is_drawn_for_a_single_value() -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pointd.record.report import _boxes
+
+    fig, ax = plt.subplots()
+    drawn: list = []
+    real = ax.boxplot
+
+    def spy(values: list, **kw: object) -> object:
+        drawn.append((values, kw.get("positions")))
+        return real(values, **kw)
+
+    ax.boxplot = spy  # type: ignore[method-assign]
+    _boxes(ax, {"one": [1.0], "three": [1.0, 2.0, 3.0]}, "x")
+    assert drawn == [([[1.0, 2.0, 3.0]], [2])]
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["one\nn=1", "three\nn=3"]
+    plt.close(fig)
