@@ -254,3 +254,16 @@ def test_sim_passes_its_options_to_the_runner(monkeypatch):
     assert calls[-1][-1] == {"placement": None}
     r = CliRunner().invoke(cli, ["sim", "--placement", "1,2,0,90"])
     assert calls[-1][-1]["placement"] == pytest.approx((1.0, 2.0, 0.0, 1.5707963))
+
+
+def test_pointctl_version_short_help_and_login_not_clashing_with_the_person():
+    from click.testing import CliRunner
+
+    from pointd.cli.pointctl import cli
+
+    r = CliRunner().invoke(cli, ["--version"])
+    assert r.exit_code == 0 and r.output.startswith("pointctl, version ")
+    text = CliRunner().invoke(cli, ["-h"]).output
+    assert "--login" in text and "\n  --user" not in text  # the login is not the person
+    sub = CliRunner().invoke(cli, ["workspace", "-h"]).output
+    assert "-u, --user" in sub

@@ -22,6 +22,7 @@ return 0 done, 1 refused (the reason is printed; for estop: some robot could not
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import logging
 import math
@@ -435,7 +436,15 @@ def _systemctl(*argv: str) -> int:
 # -- CLI ----------------------------------------------------------------------------------
 
 
-@click.group()
+def _version() -> str:
+    try:
+        return importlib.metadata.version("pointd")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(_version(), "-V", "--version", prog_name="pointctl")
 @click.option(
     "--connect",
     default=None,
@@ -463,7 +472,12 @@ def _systemctl(*argv: str) -> int:
     "--cert", type=click.Path(exists=True, dir_okay=False), help="Client certificate (mTLS)."
 )
 @click.option("--key", type=click.Path(exists=True, dir_okay=False), help="Its private key.")
-@click.option("--user", "login_user", envvar="POINTD_USER", help="Zenoh login (env POINTD_USER).")
+@click.option(
+    "--login",
+    "login_user",
+    envvar="POINTD_USER",
+    help="Zenoh login name (env POINTD_USER); not the person, which commands take as -u/--user.",
+)
 @click.option("--password", envvar="POINTD_PASSWORD", help="Its password (env POINTD_PASSWORD).")
 @click.pass_context
 def cli(
