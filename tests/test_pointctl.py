@@ -267,3 +267,14 @@ def test_pointctl_version_short_help_and_login_not_clashing_with_the_person():
     assert "--login" in text and "\n  --user" not in text  # the login is not the person
     sub = CliRunner().invoke(cli, ["workspace", "-h"]).output
     assert "-u, --user" in sub
+
+
+def test_watch_labels_frames_and_shows_uptime_not_the_monotonic_clock():
+    from pointd.cli.pointctl import render_state
+
+    text = render_state(
+        {"t": 98765.4, "daemon": {"node": "lab", "uptime_s": 12.3},
+         "users": {"a": {"target": [1, 2, 3]}}, "robots": {"cf1": {"pose": [1, 2, 3]}}}
+    )  # fmt: skip
+    assert "up 12 s" in text and "98765" not in text
+    assert "target_H=(+1.00" in text and "pos_R=(+1.00" in text

@@ -374,13 +374,15 @@ def render_state(state: dict, dropped: int = 0) -> str:
         return _vec(v)
 
     daemon = _d(state.get("daemon"))
-    out = [f"pointd {_short(daemon.get('node', ''))}  t={_num(state.get('t', 0))}"]
+    up = daemon.get("uptime_s")
+    since = f"up {_num(up, '.0f')} s" if isinstance(up, int | float) else f"t={_num(state.get('t', 0))}"
+    out = [f"pointd {_short(daemon.get('node', ''))}  {since}  (positions in m: _H user frame, _R robot frame)"]
     out.append("USERS")
     for name, u in _d(state.get("users")).items():
         u = _d(u)
         out.append(
             f"  {_short(name):<10} {fmt(u.get('state')):<12} ws={fmt(u.get('workspace')):<9} "
-            f"robot={fmt(u.get('engaged_robot')):<8} target={_vec(u.get('target'))} "
+            f"robot={fmt(u.get('engaged_robot')):<8} target_H={_vec(u.get('target'))} "
             f"link={_link(u.get('link'))} batt={_battery(u.get('battery'))}"
         )
     out.append("ROBOTS")
@@ -388,7 +390,7 @@ def render_state(state: dict, dropped: int = 0) -> str:
         r = _d(r)
         out.append(
             f"  {_short(name):<10} {fmt(r.get('state')):<12} {fmt(r.get('flight_state')):<10} "
-            f"pos={_vec(r.get('pose'))} link={_link(r.get('link'))} "
+            f"pos_R={_vec(r.get('pose'))} link={_link(r.get('link'))} "
             f"batt={_battery(r.get('battery'))}"
         )
     out.append("LOCALIZATION")
