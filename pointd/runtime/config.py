@@ -49,6 +49,7 @@ from pointd.runtime.modalities_config import (
     parse_tracking,
     parse_turrets,
 )
+from pointd.runtime.fleet import parse_fleet
 from pointd.runtime.poses import PoseSourceConfig, PoseSourceError, wrap_robot
 from pointd.runtime.security import SecurityConfig, parse_security
 
@@ -68,6 +69,7 @@ ROBOT_KINDS = {
     "mavlink": "drivers.mavlink",
     "bebop": "drivers.bebop",
     "sim": "pointd.sim.devices",
+    "remote": "pointd.runtime.fleet",  # a robot of another daemon in the fleet (docs/fleet.md)
 }
 BUS_MODES = ("peer", "client", "router")
 ON_STOP = ("hover", "land")
@@ -563,6 +565,7 @@ TOP_KEYS = {
     "speech",
     "tracking",
     "camera",
+    "fleet",
 }
 
 
@@ -592,6 +595,11 @@ def parse_config(data: dict, *, source: str | None = None) -> Config:
         markers = parse_camera(data)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    try:
+        parse_fleet(data)
+    except ValueError as exc:
+        key, _, reason = str(exc).partition(": ")
+        raise _fail(key, reason) from None
     users, imus = [], []
     for i, entry in enumerate(_array_of_tables(data, "users")):
         spec, imu = _parse_user(entry, f"users[{i}]")
