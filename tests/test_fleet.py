@@ -6,7 +6,6 @@ lab serves cf1, field serves bb1, ops has the person alice and uses both as remo
 from __future__ import annotations
 
 import asyncio
-import math
 import time
 
 import numpy as np
@@ -101,3 +100,107 @@ async def test_robot_daemon_geofence_applies_to_remote_setpoints():
             await asyncio.sleep(0.02)
         assert lab.fleet.server.gates["cf1"].clipped > 0
         assert peak < 1.2 + 0.1, peak
+
+
+async def test_1000_simultaneous_engage_races_end_with_exactly_one_owner():
+    """ops and field ask lab for cf1 at the same instant, 1000 times: one lease each time."""
+    async with FleetRig() as rig:
+        lab, field, ops = await three(rig)
+        a, b = ops.fleet, field.fleet
+        key = ops.fleet.remotes["r1"].key("ctl", "acquire")
+        wins = {"ops": 0, "field": 0}
+        for i in range(1000):
+            replies = await asyncio.gather(
+                a.query(key, {"node": "ops", "user": "alice"}),
+                b.query(key, {"node": "field", "user": "bob"}),
+                return_exceptions=True,
+            )
+            granted = [r for r in replies if isinstance(r, dict)]
+            refused = [r for r in replies if isinstance(r, DeviceError)]
+            assert len(granted) == 1 and len(refused) == 1, (i, replies)
+            assert "is held by" in str(refused[0])
+            holder = granted[0]["holder"].split("/")[0]
+            wins[holder] += 1
+            assert lab.fleet.server.leases["cf1"].holder == granted[0]["holder"]
+            await (a if holder == "ops" else b).query(
+                key.replace("acquire", "release"), {"lease": granted[0]["lease"]}
+            )
+            assert "cf1" not in lab.fleet.server.leases
+        assert sum(wins.values()) == 1000
+
+
+async def test_handover_and_operator_takeover():
+    async with FleetRig() as rig:
+        lab, field, ops = await three(rig, ops_fleet={})
+        boss = await rig.start(rig.config("boss", users=[sim_user("carol")], robots=[remote_robot("b2", "field/bb1", BB1_FRAME)]))
+        await fly(ops, "r2", field, "bb1")
+        await engage(ops, "r2", field, "bb1")
+        # without the operator role an acquire is refused while alice holds it
+        rr = boss.fleet.remotes["b2"]
+        with pytest.raises(DeviceError, match="held by ops/alice"):
+            await rr.acquire("carol")
+        # boss has the operator role on field: takeover, logged, alice feels it
+        await rr.acquire("carol", takeover=True)
+        assert field.fleet.server.leases["bb1"].holder == "boss/carol"
+        await wait_until(lambda: ops.sup.engine.core.users["alice"].robot is None, 5, "alice released")
+        assert any(e["kind"] == "lease_lost" and "taken_over" in e["reason"] for e in ops.fleet.events)
+        assert ops.fleet.remotes["r2"].lease is None
+        # handover back: carol releases, alice engages again
+        await rr.release()
+        await engage(ops, "r2", field, "bb1")
+        assert field.fleet.server.leases["bb1"].holder == "ops/alice"
+        kinds = [e["kind"] for e in field.fleet.events]
+        assert kinds == ["granted", "taken_over", "granted", "released", "granted"], kinds
+
+
+@pytest.mark.parametrize("fault", ["kill", "router"])
+async def test_setpoints_stop_robot_holds_within_half_a_second(fault):
+    async with FleetRig() as rig:
+        lab, field, ops = await three(rig)
+        await fly(ops, "r1", lab, "cf1")
+        await engage(ops, "r1", lab, "cf1")
+        ops.sup.imus["alice"].person.point_at(np.array([2.0, -0.5, 1.0]))
+        await wait_until(lambda: lab.fleet.server.accepted > 10, 5, "streaming")
+        t0 = time.monotonic()
+        if fault == "kill":
+            await rig.kill("ops")
+        else:
+            await rig.router_down()
+        await wait_until(lambda: "cf1" in lab.fleet.server.last_hold, 3, "hold")
+        held_after = lab.fleet.server.last_hold["cf1"] - t0
+        assert held_after < 0.5, held_after
+        assert "cf1" not in lab.fleet.server.leases
+        await wait_until(lambda: lab.sup.robots["cf1"].inner.robot.flight_state == FlightState.FLYING, 2, "hovering")
+        here = pos(lab, "cf1").copy()
+        await asyncio.sleep(0.6)
+        assert np.linalg.norm(pos(lab, "cf1") - here) < 0.1  # holds, does not follow old data
+        if fault == "router":
+            await rig.router_up()
+            await wait_until(lambda: ops.sup.engine.core.users["alice"].robot is None, 5, "alice must re-engage")
+            await wait_until(lambda: ops.fleet.remotes["r1"].state_rx > time.monotonic() - 0.2, 10, "state again")
+            assert ops.fleet.remotes["r1"].lease is None
+            await wait_until(lambda: ops.sup.engine.core.robots["r1"].mode.value == "autonomous", 10, "r1 back")
+            await engage(ops, "r1", lab, "cf1")  # re-engage works after the partition
+
+
+async def test_restarted_daemons_rejoin_without_a_jump():
+    async with FleetRig() as rig:
+        lab, field, ops = await three(rig)
+        await fly(ops, "r1", lab, "cf1")
+        sim = lab.sup.robots["cf1"].inner  # the vehicle outlives its daemon
+        here = np.asarray(sim.robot.true_position).copy()
+        # the user's daemon restarts: the robot is adopted hovering, nothing moves it
+        await rig.stop("ops")
+        ops = await rig.start(ops.data)
+        await wait_until(lambda: ops.sup.engine.core.robots["r1"].mode.value == "autonomous", 10, "adopted")
+        await asyncio.sleep(0.5)
+        assert np.linalg.norm(sim.robot.true_position - here) < 0.1
+        # the robot's daemon restarts (SIGKILL): same vehicle, new epoch, it stays where it is
+        await rig.kill("lab")
+        lab = await rig.start(lab.data, robots={"cf1": sim})
+        await wait_until(lambda: lab.sup.engine.core.robots["cf1"].mode.value == "autonomous", 10, "lab adopts cf1")
+        await wait_until(lambda: ops.fleet.remotes["r1"].epoch == lab.fleet.epoch, 10, "new epoch seen")
+        await asyncio.sleep(0.5)
+        assert np.linalg.norm(sim.robot.true_position - here) < 0.1
+        await engage(ops, "r1", lab, "cf1")
+        assert lab.fleet.server.leases["cf1"].holder == "ops/alice"

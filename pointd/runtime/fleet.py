@@ -555,6 +555,7 @@ class RemoteRobot:
                 up = link.get("state") == "connected"
                 if up != link_ok:
                     link_ok = up
+                    flight = None  # the engine forgets the flight state of a lost robot: repeat it
                     sink.on_link(LinkStatus(LinkState.CONNECTED if up else LinkState.DISCONNECTED, quality=link.get("quality"), detail=f"fleet via {self.node}: {link.get('detail', '')}"))
                 pose = msg.get("pose")
                 if isinstance(pose, dict):

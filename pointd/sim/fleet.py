@@ -145,7 +145,7 @@ class FleetRig:
             await asyncio.wait_for(m.task, 15)
 
     async def close(self) -> None:
-        for node in list(self.members):
+        for node in reversed(list(self.members)):
             with contextlib.suppress(Exception):
                 await self.stop(node)
         await self.router_down()
