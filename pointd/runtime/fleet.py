@@ -73,6 +73,10 @@ STALE_STATE_S = 0.5
 PEOPLE_TTL_S = 1.0
 
 
+class FleetJoinError(RuntimeError):
+    """The fleet session could not be opened (router unreachable, certificate refused)."""
+
+
 def fleet_key(node: str, *parts: str) -> str:
     """`pointd/<node>/fleet/<parts...>`."""
     return "/".join(("pointd", node, "fleet", *parts))
@@ -641,9 +645,11 @@ class RemoteRobot:
             return
         await self._ctl("hover")
 
-    async def jump(self) -> None:
-        """The engage jump: take the lease for the engaging user first."""
+    async def _ensure_lease(self) -> None:
+        """The engine engaged a user here: take the lease for that user before acting."""
         assert self.fleet is not None
+        if self._acquiring is not None:
+            await asyncio.shield(self._acquiring)
         owner = self.fleet.owner_of(self.name)
         if owner is not None and (self.lease is None or self.lease_user != owner):
             try:
@@ -651,9 +657,14 @@ class RemoteRobot:
             except DeviceError as exc:
                 self.fleet.refused(self.name, owner, str(exc))
                 raise
+
+    async def jump(self) -> None:
+        """The engage jump (after taking the lease)."""
+        await self._ensure_lease()
         await self._ctl("jump")
 
     async def set_led(self, led: Led) -> None:
+        await self._ensure_lease()
         await self._ctl("led", mode=str(led.mode), rgb=list(led.rgb))
 
     async def emergency_stop(self) -> None:
@@ -711,7 +722,14 @@ class FleetNode:
 
     async def start(self, sup: Any) -> None:
         self.sup, self.loop = sup, asyncio.get_running_loop()
-        self.session = s = await asyncio.to_thread(zenoh.open, self.config.zenoh())
+        try:
+            self.session = s = await asyncio.to_thread(zenoh.open, self.config.zenoh())
+        except Exception as exc:  # zenoh.ZError: one line that says what to check
+            where = ", ".join(self.config.connect or self.config.listen)
+            raise FleetJoinError(
+                f"fleet: cannot join through {where}: {exc}; check that the router runs and, with "
+                "TLS, that tls_ca/tls_cert/tls_key are this daemon's fleet certificate"
+            ) from None
         local = {}
         for name, dev in list(sup.robots.items()):
             if isinstance(dev, RemoteRobot):
@@ -879,3 +897,53 @@ class FleetNode:
             with contextlib.suppress(Exception):
                 self.session.close()
             self.session = None
+
+
+# -- access control on the fleet router ---------------------------------------------------
+
+_DECLARE = ("declare_subscriber", "declare_queryable", "declare_liveliness_subscriber")
+
+
+def _allow(rid: str, flow: str, messages: Sequence[str], keys: Sequence[str]) -> dict[str, Any]:
+    return {"id": rid, "permission": "allow", "flows": [flow], "messages": list(messages), "key_exprs": list(keys)}
+
+
+def fleet_access_control(daemons: Sequence[str], dashboards: Sequence[str] = ()) -> dict[str, Any]:
+    """The router's Zenoh `access_control` section for a fleet, deny by default.
+
+    Subjects are certificate common names (mTLS): each daemon's CN is its node name. A daemon
+    may speak only for itself (its robots' state, its events, its ctl queryable, its liveliness
+    token), may send setpoints and people to any robot and query any robot's ctl; only the
+    robot's own daemon receives setpoints (so nobody else sees a lease token). Dashboards only
+    read state, events and liveliness. Which daemon's setpoints move a robot is decided by
+    the robot's daemon (the lease token): an ACL is static, a lease is not.
+    """
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    read = ["pointd/*/fleet/robots/*/state", "pointd/*/fleet/events"]
+    alive = ["pointd/*/fleet/alive"]
+    for d in daemons:
+        mine = f"pointd/{d}/fleet"
+        ids = [f"{d}-{i}" for i in range(8)]
+        rules += [
+            _allow(ids[0], "ingress", ["put"], [f"{mine}/robots/*/state", f"{mine}/events", "pointd/*/fleet/robots/*/setpoint", f"pointd/*/fleet/robots/*/people/{d}"]),
+            _allow(ids[1], "ingress", ["declare_subscriber"], [*read, f"{mine}/robots/*/setpoint", f"{mine}/robots/*/people/**"]),
+            _allow(ids[2], "ingress", ["declare_queryable", "reply"], [f"{mine}/robots/*/ctl/*"]),
+            _allow(ids[3], "ingress", ["query"], ["pointd/*/fleet/robots/*/ctl/*"]),
+            _allow(ids[4], "ingress", ["liveliness_token"], [f"{mine}/alive"]),
+            _allow(ids[5], "ingress", ["declare_liveliness_subscriber", "liveliness_query"], alive),
+            _allow(ids[6], "egress", ["put"], [*read, f"{mine}/robots/*/setpoint", f"{mine}/robots/*/people/**"]),
+            _allow(ids[7], "egress", ["query", "reply", "liveliness_token", *_DECLARE], ["pointd/*/fleet/**"]),
+        ]
+        subjects.append({"id": f"cn-{d}", "cert_common_names": [d]})
+        policies.append({"id": f"daemon-{d}", "rules": ids, "subjects": [f"cn-{d}"]})
+    if dashboards:
+        rules += [
+            _allow("dash-in", "ingress", ["declare_subscriber"], read),
+            _allow("dash-alive", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], alive),
+            _allow("dash-out", "egress", ["put", "liveliness_token", *_DECLARE], [*read, *alive]),
+        ]
+        subjects.append({"id": "dashboards", "cert_common_names": list(dashboards)})
+        policies.append({"id": "dashboards", "rules": ["dash-in", "dash-alive", "dash-out"], "subjects": ["dashboards"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
