@@ -204,3 +204,35 @@ async def test_restarted_daemons_rejoin_without_a_jump():
         assert np.linalg.norm(sim.robot.true_position - here) < 0.1
         await engage(ops, "r1", lab, "cf1")
         assert lab.fleet.server.leases["cf1"].holder == "ops/alice"
+
+
+async def test_pointd_sim_fleet_scenario():
+    from pointd.sim.fleet import fleet_scenario
+
+    lines: list[str] = []
+    out = await fleet_scenario(lines.append)
+    assert all(h < 0.5 for h in out["hold_after_partition_s"].values()), out
+    assert min(out["moved_m"].values()) > 0.2
+    assert out["events"]["field"][:3] == ["granted", "released", "granted"], out["events"]
+    assert "revoked" in out["events"]["lab"] and "hold" in out["events"]["lab"]
+    assert lines[-1] == "router back: bob re-engaged cf1"
+
+
+async def test_pointctl_status_fleet_lists_daemons_robots_and_owners():
+    from click.testing import CliRunner
+
+    from pointd.cli.pointctl import cli
+
+    async with FleetRig() as rig:
+        lab, field, ops = await three(rig)
+        await fly(ops, "r1", lab, "cf1")
+        await engage(ops, "r1", lab, "cf1")
+        await asyncio.sleep(1.1)  # one summary period
+        res = await asyncio.to_thread(CliRunner().invoke, cli, ["--connect", rig.endpoint, "status", "--fleet"])
+        assert res.exit_code == 0, res.output
+        lines = res.output.splitlines()
+        assert any(ln.startswith("daemon ops: users alice (following -> r1)") for ln in lines), lines
+        assert any(ln.startswith("robot lab/cf1: autonomous (flying)") and ln.endswith("owner ops/alice") for ln in lines), lines
+        assert any(ln.startswith("robot field/bb1: landed") and ln.endswith("owner free") for ln in lines), lines
+    res = await asyncio.to_thread(CliRunner().invoke, cli, ["--connect", rig.endpoint, "--timeout", "1", "status", "--fleet"])
+    assert res.exit_code == 3 and "Traceback" not in res.output

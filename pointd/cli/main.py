@@ -59,7 +59,7 @@ def _config_path(given: str | None) -> str:
 def _scenario_names() -> list[str]:
     from pointd.sim.scenarios import SCENARIOS
 
-    return list(SCENARIOS)
+    return [*SCENARIOS, "fleet"]  # fleet: several daemons, pointd.sim.fleet
 
 
 def _version() -> str:
@@ -125,6 +125,11 @@ async def run_daemon(config: Config, imus: dict, robots: dict, *, live: bool = F
     except RuntimeError as exc:  # a missing optional extra: say which
         log.error("pointd: %s", exc)
         return 2
+    from pointd.runtime.fleet import FleetNode  # a [fleet] table: join it (docs/fleet.md)
+
+    fleet = FleetNode.from_config(config)
+    if fleet is not None:
+        observers.append(fleet)
     sup = Supervisor(config, imus=imus, robots=robots, observers=observers)
     try:
         return await sup.run()
@@ -231,6 +236,10 @@ def sim(
     """Run a simulated session, print its metrics.
 
     Exit 1 if the SCENARIO did not pass."""
+    if scenario == "fleet":  # three daemons through a router on loopback (pointd.sim.fleet)
+        from pointd.sim.fleet import run_fleet_cli
+
+        sys.exit(run_fleet_cli(json_out))
     from pointd.sim.runner import run_cli
 
     frame = None

@@ -484,11 +484,46 @@ def cli(
 
 @cli.command()
 @click.option("--json", "as_json", is_flag=True, help="Print the full reply as JSON.")
+@click.option("--fleet", is_flag=True, help="Every daemon, user, robot and owner of the fleet (--connect the router).")
 @click.pass_obj
-def status(ctx: Ctx, as_json: bool) -> None:
+def status(ctx: Ctx, as_json: bool, fleet: bool) -> None:
     """Is the daemon running? Exit 0 running, 3 not running, 4 unknown."""
+    if fleet:
+        sys.exit(fleet_status(ctx, as_json))
     code = run_command(ctx, "status", {}, as_json=as_json)
     sys.exit(EXIT_UNKNOWN if code == EXIT_REFUSED else code)
+
+
+def fleet_status(ctx: Ctx, as_json: bool) -> int:
+    """`status --fleet`: one line per daemon and per robot, with its owner (pointd.runtime.fleet)."""
+    from pointd.runtime.fleet import collect_fleet
+
+    try:
+        with session(ctx) as s:
+            seen = collect_fleet(s, min(ctx.left(), 1.5))
+    except (NotRunning, Unknown) as exc:
+        return _fail(exc)
+    if not seen["alive"]:
+        click.echo(f"no fleet daemon answers at {ctx.connect}", err=True)
+        return EXIT_NOT_RUNNING
+    if as_json:
+        click.echo(json.dumps(seen, indent=2, sort_keys=True))
+        return EXIT_OK
+    for node in seen["alive"]:
+        info = seen["nodes"].get(node, {})
+        users = ", ".join(
+            f"{u} ({v.get('state')}{' -> ' + v['engaged_robot'] if v.get('engaged_robot') else ''})"
+            for u, v in sorted(info.get("users", {}).items())
+        )
+        remotes = ", ".join(f"{n}={uri}" for n, uri in sorted(info.get("remotes", {}).items()))
+        click.echo(f"daemon {node}: users {users or 'none'}; robots {', '.join(info.get('robots', [])) or 'none'}"
+                   + (f"; remote {remotes}" if remotes else ""))  # fmt: skip
+    for name, st in sorted(seen["robots"].items()):
+        o = st.get("owner")
+        owner = "free" if not o else f"{o.get('node')}/{o.get('user')}"
+        click.echo(f"robot {name}: {st.get('mode')} ({st.get('flight')}), link {_link(st.get('link'))}, "
+                   f"battery {_battery(st.get('battery'))}, owner {owner}")  # fmt: skip
+    return EXIT_OK
 
 
 @cli.command()

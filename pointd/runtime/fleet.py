@@ -14,6 +14,7 @@ Keys (`pointd/<node>/fleet/...`, node = the robot's daemon):
   robots/<robot>/setpoint   put by the lease holder: {"lease", "seq", "p", "people", "ts"}
   robots/<robot>/ctl/<verb> queryable: acquire, release, takeover, takeoff, land, hover, jump,
                             led, estop; payload JSON, reply {"ok": true, ...} or an error reply
+  node                      1 Hz: the daemon's users (and what they fly), robots, remote robots
   events                    lease events: granted, released, revoked, taken_over, hold
   alive                     liveliness token of the daemon's fleet session
 
@@ -45,7 +46,7 @@ import zenoh
 from pointd.core.actions import Hover, Jump, RobotLed
 from pointd.core.engine import CommandError
 from pointd.core.fleetgate import IDENTITY, FleetGate, GateLimits, person_in_r
-from pointd.core.interaction import SELECTABLE, Effects
+from pointd.core.interaction import SELECTABLE, Effects, RobotMode
 from pointd.core.types import (
     Battery,
     FlightState,
@@ -275,6 +276,7 @@ class FleetServer:
         self.last_hold: dict[str, float] = {}
         self._state_seq = 0
         self._last_state = -math.inf
+        self._last_summary = -math.inf
 
     # -- Zenoh side (threads) -> loop
 
@@ -492,6 +494,19 @@ class FleetServer:
         self._state_seq += 1
         for robot in self.robots:
             self.fleet.put(fleet_key(self.fleet.node, "robots", robot, "state"), dumps(self.state(robot, now)))
+        if now - self._last_summary >= 1.0:
+            self._last_summary = now
+            self.fleet.put(fleet_key(self.fleet.node, "node"), dumps(self.summary()))
+
+    def summary(self) -> dict:
+        """Who this daemon is: its users (and what they fly), its robots and its remote robots."""
+        users = {
+            u.name: {"state": str(u.phase), "engaged_robot": u.robot, "stale": u.stale}
+            for u in self.sup.engine.core.users.values()
+        }
+        remotes = {n: f"{r.node}/{r.robot}" for n, r in self.fleet.remotes.items()}
+        return {"node": self.fleet.node, "epoch": self.fleet.epoch, "role": self.fleet.config.role,
+                "users": users, "robots": sorted(self.robots), "remotes": remotes}  # fmt: skip
 
 
 # -- the user's side ----------------------------------------------------------------------
@@ -638,12 +653,15 @@ class RemoteRobot:
         self.fleet.put(self.key("setpoint"), dumps(msg))
         self.sent += 1
 
-    async def hover(self) -> None:
-        """Hold: through the robot's daemon, unless someone else holds it (not ours to hold)."""
+    def _theirs(self) -> bool:
+        """Someone else holds this robot: hovering it or setting its LED is not ours to do."""
         owner = (self.state or {}).get("owner")
-        if self.lease is None and isinstance(owner, dict) and self.fleet is not None and owner.get("node") != self.fleet.node:
-            return
-        await self._ctl("hover")
+        return self.lease is None and isinstance(owner, dict) and self.fleet is not None and owner.get("node") != self.fleet.node
+
+    async def hover(self) -> None:
+        """Hold: through the robot's daemon, unless someone else holds it."""
+        if not self._theirs():
+            await self._ctl("hover")
 
     async def _ensure_lease(self) -> None:
         """The engine engaged a user here: take the lease for that user before acting."""
@@ -665,7 +683,8 @@ class RemoteRobot:
 
     async def set_led(self, led: Led) -> None:
         await self._ensure_lease()
-        await self._ctl("led", mode=str(led.mode), rgb=list(led.rgb))
+        if not self._theirs():
+            await self._ctl("led", mode=str(led.mode), rgb=list(led.rgb))
 
     async def emergency_stop(self) -> None:
         await self._ctl("estop")
@@ -868,10 +887,23 @@ class FleetNode:
             if owner is None and rr.lease is not None and name not in self._releasing:
                 self._spawn(name, rr.release())
             track = self.sup.engine.core.robots[name]
+            if track.mode == RobotMode.LANDED and track.flight == FlightState.FLYING and track.contact_checked:
+                self._adopt(name, track)
             rr.people = [list(person_in_r(f)) for f in track.frames.values()]
             if rr.people and now - self._people_at.get(name, -math.inf) >= 0.1:
                 self._people_at[name] = now
                 self.put(rr.key("people", self.node), dumps({"people": rr.people}))
+
+    def _adopt(self, name: str, track: Any) -> None:
+        """Another daemon took this remote robot off: here it is hovering on its own, not landed
+        (the engine only learns of take-offs it asked for, or at first contact)."""
+        fx, t = Effects(), self.sup.clock()
+        self.sup.engine.core.set_mode(fx, track, RobotMode.AUTONOMOUS, t)
+        for a in fx.actions:
+            self.sup.dispatch(a)
+        for te, kind, data in fx.events:
+            self.sup.event(kind, t_engine=te, **data)
+        self.sup.event("airborne", robot=name, adopted=True, by="fleet")
 
     def _spawn(self, name: str, coro: Any) -> None:
         self._releasing.add(name)
@@ -921,13 +953,13 @@ def fleet_access_control(daemons: Sequence[str], dashboards: Sequence[str] = ())
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
-    read = ["pointd/*/fleet/robots/*/state", "pointd/*/fleet/events"]
+    read = ["pointd/*/fleet/robots/*/state", "pointd/*/fleet/events", "pointd/*/fleet/node"]
     alive = ["pointd/*/fleet/alive"]
     for d in daemons:
         mine = f"pointd/{d}/fleet"
         ids = [f"{d}-{i}" for i in range(8)]
         rules += [
-            _allow(ids[0], "ingress", ["put"], [f"{mine}/robots/*/state", f"{mine}/events", "pointd/*/fleet/robots/*/setpoint", f"pointd/*/fleet/robots/*/people/{d}"]),
+            _allow(ids[0], "ingress", ["put"], [f"{mine}/robots/*/state", f"{mine}/events", f"{mine}/node", "pointd/*/fleet/robots/*/setpoint", f"pointd/*/fleet/robots/*/people/{d}"]),
             _allow(ids[1], "ingress", ["declare_subscriber"], [*read, f"{mine}/robots/*/setpoint", f"{mine}/robots/*/people/**"]),
             _allow(ids[2], "ingress", ["declare_queryable", "reply"], [f"{mine}/robots/*/ctl/*"]),
             _allow(ids[3], "ingress", ["query"], ["pointd/*/fleet/robots/*/ctl/*"]),
@@ -947,3 +979,35 @@ def fleet_access_control(daemons: Sequence[str], dashboards: Sequence[str] = ())
         subjects.append({"id": "dashboards", "cert_common_names": list(dashboards)})
         policies.append({"id": "dashboards", "rules": ["dash-in", "dash-alive", "dash-out"], "subjects": ["dashboards"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def collect_fleet(session: zenoh.Session, wait_s: float = 1.2) -> dict:
+    """What the fleet says about itself within `wait_s` (blocking): daemons alive, their
+    summaries and every robot's latest state. For `pointctl status --fleet` and dashboards."""
+    nodes: dict[str, dict] = {}
+    robots: dict[str, dict] = {}
+    alive = set()
+    for reply in session.liveliness().get(fleet_key("*", "alive"), timeout=min(wait_s, 1.0)):
+        if reply.ok is not None:
+            alive.add(str(reply.ok.key_expr).split("/")[1])
+
+    def on_node(smp: zenoh.Sample) -> None:
+        msg = _loads(smp.payload)
+        if isinstance(msg.get("node"), str):
+            nodes[msg["node"]] = msg
+
+    def on_robot(smp: zenoh.Sample) -> None:
+        msg = _loads(smp.payload)
+        if isinstance(msg.get("node"), str) and isinstance(msg.get("robot"), str):
+            robots[f"{msg['node']}/{msg['robot']}"] = msg
+
+    subs = [
+        session.declare_subscriber(fleet_key("*", "node"), on_node),
+        session.declare_subscriber(fleet_key("*", "robots", "*", "state"), on_robot),
+    ]
+    deadline = time.monotonic() + wait_s
+    while time.monotonic() < deadline and not (alive and alive <= set(nodes) and len(robots) >= sum(len(n.get("robots", [])) for n in nodes.values())):
+        time.sleep(0.05)
+    for sub in subs:
+        sub.undeclare()
+    return {"alive": sorted(alive), "nodes": nodes, "robots": robots}
