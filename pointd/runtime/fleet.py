@@ -11,7 +11,8 @@ A daemon with a `[fleet]` table joins the fleet through a Zenoh router (or peers
 
 Keys (`pointd/<node>/fleet/...`, node = the robot's daemon):
   robots/<robot>/state      JSON, `state_hz`: pose, flight, link, battery, mode, owner, epoch
-  robots/<robot>/setpoint   put by the lease holder: {"lease", "seq", "p", "people", "ts"}
+  robots/<robot>/setpoint   put by the lease holder: {"lease", "seq", "p", "people", "t"} (t: the
+                            sender's monotonic stamp of the sample it came from; informational)
   robots/<robot>/ctl/<verb> queryable: acquire, release, takeover, takeoff, land, hover, jump,
                             led, estop; payload JSON, reply {"ok": true, ...} or an error reply
   node                      1 Hz: the daemon's users (and what they fly), robots, remote robots
@@ -274,8 +275,8 @@ class FleetServer:
         self.rejected = 0
         self.holds = 0
         self.last_hold: dict[str, float] = {}
-        self._state_seq = 0
-        self._last_state = -math.inf
+        self._seq: dict[str, int] = {}
+        self._due: dict[str, float] = {}
         self._last_summary = -math.inf
 
     # -- Zenoh side (threads) -> loop
@@ -465,9 +466,7 @@ class FleetServer:
             track = self._engine_robot(robot)
             if track.mode not in SELECTABLE and track.mode.value not in ("taking_off", "landed"):
                 self._end(robot, "revoked", reason=f"robot is {track.mode}")
-        if now - self._last_state >= 1.0 / self.fleet.config.state_hz:
-            self._last_state = now
-            self._publish(now)
+        self._publish(now)
 
     def state(self, robot: str, now: float) -> dict:
         wrap, track = self.robots[robot], self._engine_robot(robot)
@@ -485,15 +484,22 @@ class FleetServer:
             link = {"state": str(wrap.link.state), "quality": wrap.link.quality, "detail": wrap.link.detail}
         battery = None if wrap.battery is None else {"fraction": wrap.battery.fraction, "volts": wrap.battery.volts}
         return {
-            "node": self.fleet.node, "robot": robot, "epoch": self.fleet.epoch, "seq": self._state_seq,
+            "node": self.fleet.node, "robot": robot, "epoch": self.fleet.epoch, "seq": self._seq.get(robot, 0),
             "pose": pose, "flight": str(wrap.flight), "link": link, "battery": battery,
             "mode": str(track.mode), "owner": owner,
         }  # fmt: skip
 
     def _publish(self, now: float) -> None:
-        self._state_seq += 1
-        for robot in self.robots:
-            self.fleet.put(fleet_key(self.fleet.node, "robots", robot, "state"), dumps(self.state(robot, now)))
+        """Each robot's state at `state_hz`, the robots' phases spread over the period so one
+        tick never serialises them all (a burst would delay the setpoints behind it)."""
+        period = 1.0 / self.fleet.config.state_hz
+        if not self._due:
+            self._due = {r: now + i * period / len(self.robots) for i, r in enumerate(self.robots)}
+        for robot, due in self._due.items():
+            if now >= due:
+                self._due[robot] = due + period if now - due < period else now + period
+                self._seq[robot] = self._seq.get(robot, 0) + 1
+                self.fleet.put(fleet_key(self.fleet.node, "robots", robot, "state"), dumps(self.state(robot, now)))
         if now - self._last_summary >= 1.0:
             self._last_summary = now
             self.fleet.put(fleet_key(self.fleet.node, "node"), dumps(self.summary()))
@@ -558,6 +564,7 @@ class RemoteRobot:
         sub = self.fleet.session.declare_subscriber(self.key("state"), on_state)
         link_ok: bool | None = None
         flight: FlightState | None = None
+        battery_seen: object = None
         try:
             while True:
                 try:
@@ -586,7 +593,9 @@ class RemoteRobot:
                         flight = fs
                         sink.on_flight_state(fs)
                 b = msg.get("battery")
-                if isinstance(b, dict) and msg.get("seq", 0) % 25 == 0:
+                seq = msg.get("seq")
+                if isinstance(b, dict) and (battery_seen is None or (isinstance(seq, int) and seq % 25 == 0)):
+                    battery_seen = seq
                     sink.on_battery(Battery(b.get("fraction"), b.get("volts")))
         finally:
             sub.undeclare()
@@ -649,7 +658,7 @@ class RemoteRobot:
             self.dropped += 1
             return
         self.seq += 1
-        msg = {"lease": self.lease, "seq": self.seq, "p": list(setpoint.position), "people": self.people, "ts": time.monotonic()}
+        msg = {"lease": self.lease, "seq": self.seq, "p": list(setpoint.position), "people": self.people, "t": setpoint.t}
         self.fleet.put(self.key("setpoint"), dumps(msg))
         self.sent += 1
 
