@@ -57,6 +57,8 @@ class Fleet:
     def __init__(self, rig: FleetRig, n: int, m: int, u: int) -> None:
         self.rig, self.n, self.m, self.u = rig, n, m, u
         self.lat: list[float] = []
+        self.queue: list[float] = []  # Zenoh thread hand-over -> handled on the robot daemon's loop
+        self.wire: list[float] = []  # sample arrival at the user's daemon -> Zenoh callback at the robot's
         self.members: list = []
 
     def config(self, i: int) -> dict:
@@ -73,8 +75,29 @@ class Fleet:
                 self.lat.append(t - ts)
 
         member.fleet.on_setpoint = on_setpoint
+        post, handler = member.fleet.post, member.fleet.server._on_setpoint
+
+        def timed_post(fn, *args) -> None:  # split the latency: Zenoh delivery vs the loop's queue
+            if fn != handler or not self.recording:
+                return post(fn, *args)
+            t_post = time.monotonic()
+            try:
+                ts = json.loads(args[1]).get("t")
+            except ValueError:
+                ts = None
+
+            def run(*a) -> None:
+                self.queue.append(time.monotonic() - t_post)
+                if isinstance(ts, float):
+                    self.wire.append(t_post - ts)
+                fn(*a)
+
+            post(run, *args)
+
+        member.fleet.post = timed_post
 
     recording = False
+    engagements = 0
 
     async def start(self) -> None:
         for i in range(self.n):
@@ -96,7 +119,13 @@ class Fleet:
             srv = self.server_of(i)
             for k in range(self.u):
                 r, user = f"r{k}", f"u{i}_{k}"
-                await _until(lambda m=m, r=r: m.sup.engine.core.robots[r].mode.value == "autonomous", 20, f"d{i}/{r} airborne")
+                if m.fleet.remotes[r].lease is not None and m.sup.engine.core.users[user].robot == r:
+                    continue
+                self.engagements += 1
+                tr = m.sup.engine.core.robots[r]
+                await _until(lambda tr=tr: tr.mode.value == "autonomous", 20,
+                             f"d{i}/{r} airborne (mode {tr.mode}, flight {tr.flight}, link {tr.link}, "
+                             f"pose age {m.sup.clock() - tr.pose.t:.2f} s, state {m.fleet.remotes[r].state})")  # fmt: skip
                 await _until(lambda m=m, user=user: not m.sup.engine.core.is_stale(m.sup.engine.core.users[user], m.sup.clock()), 5, "IMU")
                 await m.sup.serve("engage", {"user": user, "robot": r})
                 await _until(lambda srv=srv, k=k: f"cf{k}" in srv.fleet.server.leases, 5, f"lease cf{k}")
@@ -145,6 +174,9 @@ async def races(rig: FleetRig, members: list, trials: int) -> dict:
 
 async def partitions(fleet: Fleet, count: int) -> dict:
     holds: list[float] = []
+    before = fleet.engagements
+    await fleet.engage_all()  # any lost since (a user's IMU stale on a loaded machine: the engine releases)
+    out = {"reengaged_first": fleet.engagements - before}
     for _ in range(count):
         servers = [fleet.server_of(i) for i in range(fleet.n)]
         leased = [(srv, r) for srv in servers for r in list(srv.fleet.server.leases)]
@@ -162,7 +194,7 @@ async def partitions(fleet: Fleet, count: int) -> dict:
             for k in range(fleet.u):
                 await _until(lambda m=m, u=f"u{i}_{k}": m.sup.engine.core.users[u].robot is None, 10, "released")
         await fleet.engage_all()
-    return _pct(holds)
+    return {**_pct(holds), **out}
 
 
 async def kill_hold(fleet: Fleet) -> dict:
@@ -193,18 +225,25 @@ async def main(args: argparse.Namespace) -> dict:
         cpu = (time.process_time() - c0) / (time.monotonic() - w0)
         fleet.recording = False
         out["sample_to_setpoint"] = _pct(fleet.lat)
+        out["sample_to_zenoh_callback"] = _pct(fleet.wire)
+        out["loop_queue"] = _pct(fleet.queue)
         out["setpoints_per_s"] = len(fleet.lat) / args.seconds
         out["cpu_cores"] = cpu
         out["streams"] = fleet.streaming()
-        print(f"{args.daemons} daemons x {args.robots} robots, {fleet.streaming()} cross-daemon streams: "
+        out["streams_engaged"] = args.daemons * args.users
+        print(f"{args.daemons} daemons x {args.robots} robots, {fleet.streaming()}/{args.daemons * args.users} cross-daemon streams: "
               f"sample-to-setpoint p50 {out['sample_to_setpoint']['p50_ms']:.2f} ms, p99 {out['sample_to_setpoint']['p99_ms']:.2f} ms, "
               f"max {out['sample_to_setpoint']['max_ms']:.2f} ms ({len(fleet.lat)} setpoints); CPU {cpu:.2f} cores")  # fmt: skip
+        w, q = out["sample_to_zenoh_callback"], out["loop_queue"]
+        print(f"  of which sample -> Zenoh callback p50 {w['p50_ms']:.2f} / p99 {w['p99_ms']:.2f} ms, "
+              f"waiting for the robot daemon's loop p50 {q['p50_ms']:.2f} / p99 {q['p99_ms']:.2f} ms")  # fmt: skip
         out["races"] = await races(rig, fleet.members, args.races)
         r = out["races"]
         print(f"engage races: {r['exactly_one_owner']}/{r['trials']} with exactly one owner; race p50 {r['race']['p50_ms']:.2f} ms, max {r['race']['max_ms']:.2f} ms")
         out["hold_after_partition"] = await partitions(fleet, args.partitions)
         h = out["hold_after_partition"]
-        print(f"hold after partition: p50 {h['p50_ms']:.0f} ms, max {h['max_ms']:.0f} ms ({h['n']} robot-holds)")
+        print(f"hold after partition: p50 {h['p50_ms']:.0f} ms, max {h['max_ms']:.0f} ms ({h['n']} robot-holds; "
+              f"{h['reengaged_first']} engagements lost while streaming, re-engaged first)")  # fmt: skip
         out["hold_after_kill"] = await kill_hold(fleet)
         k = out["hold_after_kill"]
         print(f"hold after killing a user daemon: p50 {k['p50_ms']:.0f} ms, max {k['max_ms']:.0f} ms")
@@ -230,6 +269,8 @@ def cli() -> None:
     p.add_argument("--quick", action="store_true", help="3 s, 200 races, 2 partitions")
     p.add_argument("--out", default="results/fleet.json")
     args = p.parse_args()
+    if args.robots <= args.users:
+        p.error("--robots must exceed --users (the races use a robot nobody flies)")
     if args.quick:
         args.seconds, args.races, args.partitions = 3.0, 200, 2
     out = asyncio.run(main(args))

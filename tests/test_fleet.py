@@ -139,14 +139,18 @@ async def test_handover_and_operator_takeover():
         rr = boss.fleet.remotes["b2"]
         with pytest.raises(DeviceError, match="held by ops/alice"):
             await rr.acquire("carol")
-        # boss has the operator role on field: takeover, logged, alice feels it
-        await rr.acquire("carol", takeover=True)
+        # boss has the operator role on field: `engage` with takeover, logged, alice feels it
+        await wait_until(lambda: boss.sup.engine.core.robots["b2"].mode.value == "autonomous", 5, "b2 seen hovering")
+        await wait_until(lambda: not boss.sup.engine.core.is_stale(boss.sup.engine.core.users["carol"], boss.sup.clock()), 5, "carol's IMU")
+        await boss.sup.serve("engage", {"user": "carol", "robot": "b2", "takeover": True})
+        await wait_until(lambda: "bb1" in field.fleet.server.leases and field.fleet.server.leases["bb1"].holder == "boss/carol", 5, "takeover")
         assert field.fleet.server.leases["bb1"].holder == "boss/carol"
         await wait_until(lambda: ops.sup.engine.core.users["alice"].robot is None, 5, "alice released")
         assert any(e["kind"] == "lease_lost" and "taken_over" in e["reason"] for e in ops.fleet.events)
         assert ops.fleet.remotes["r2"].lease is None
-        # handover back: carol releases, alice engages again
-        await rr.release()
+        # handover back: carol releases (pointctl release on boss), alice engages again
+        await boss.sup.serve("release", {"user": "carol"})
+        await wait_until(lambda: "bb1" not in field.fleet.server.leases, 5, "carol's lease released")
         await engage(ops, "r2", field, "bb1")
         assert field.fleet.server.leases["bb1"].holder == "ops/alice"
         kinds = [e["kind"] for e in field.fleet.events]

@@ -92,7 +92,7 @@ class FleetConfig:
     listen: tuple[str, ...] = ()
     mode: str = "client"
     state_hz: float = 25.0
-    hold_after_s: float = 0.25
+    hold_after_s: float = 0.3
     operators: tuple[str, ...] = ()
     role: str = "daemon"
     tls_ca: str | None = None
@@ -541,6 +541,7 @@ class RemoteRobot:
         self.people: list[list[float]] = []
         self._attached = asyncio.Event()
         self._acquiring: asyncio.Future | None = None
+        self.takeover_next = False  # the next lease request is a takeover (FleetNode.on_command)
 
     def attach(self, fleet: FleetNode) -> None:
         self.fleet = fleet
@@ -679,8 +680,9 @@ class RemoteRobot:
             await asyncio.shield(self._acquiring)
         owner = self.fleet.owner_of(self.name)
         if owner is not None and (self.lease is None or self.lease_user != owner):
+            takeover, self.takeover_next = self.takeover_next, False
             try:
-                await self.acquire(owner)
+                await self.acquire(owner, takeover=takeover)
             except DeviceError as exc:
                 self.fleet.refused(self.name, owner, str(exc))
                 raise
@@ -881,6 +883,12 @@ class FleetNode:
 
     def on_events(self, events: Sequence[Any]) -> None:
         return
+
+    def on_command(self, t: float, name: str, args: dict) -> None:
+        """`engage` with `"takeover": true` on a remote robot takes it over (operator role)."""
+        robot = args.get("robot")
+        if name == "engage" and args.get("takeover") is True and isinstance(robot, str) and robot in self.remotes:
+            self.remotes[robot].takeover_next = True
 
     def on_tick(self, t: float, snapshot: Any, actions: Sequence[Any]) -> None:
         now = time.monotonic()
