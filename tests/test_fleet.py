@@ -6,6 +6,7 @@ lab serves cf1, field serves bb1, ops has the person alice and uses both as remo
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 
 import numpy as np
@@ -240,3 +241,79 @@ async def test_pointctl_status_fleet_lists_daemons_robots_and_owners():
         assert any(ln.startswith("robot field/bb1: landed") and ln.endswith("owner free") for ln in lines), lines
     res = await asyncio.to_thread(CliRunner().invoke, cli, ["--connect", rig.endpoint, "--timeout", "1", "status", "--fleet"])
     assert res.exit_code == 3 and "Traceback" not in res.output
+
+
+def test_fleet_config_errors_name_the_key_and_the_default_has_no_fleet():
+    from pointd.runtime.config import ConfigError, build_robots, load_config, parse_config
+    from pointd.runtime.fleet import FleetNode
+
+    assert FleetNode.from_config(load_config("config/sim.toml")) is None  # the default is unchanged
+    base = {"node": "n", "robots": [{"name": "x", "kind": "remote", "uri": "lab/cf1"}]}
+    for fleet, msg in [
+        ({}, "fleet.connect: the fleet router's endpoint is needed"),
+        ({"connect": ["tcp/127.0.0.1:1"], "hold_after_s": 0.9}, "fleet.hold_after_s: must be a number in [0.05, 0.45]"),
+        ({"connect": ["tcp/127.0.0.1:1"], "tls_cert": "a.pem"}, "fleet.tls_cert: a certificate needs its key"),
+        ({"connect": ["tcp/127.0.0.1:1"], "colour": 1}, "fleet.colour: unknown key"),
+    ]:
+        with pytest.raises(ConfigError) as err:
+            parse_config({**base, "fleet": fleet})
+        assert str(err.value).startswith(msg), str(err.value)
+    cfg = parse_config({**base, "robots": [{"name": "x", "kind": "remote", "uri": "lab"}]})
+    with pytest.raises(ConfigError, match=r"robots\[0\]: remote driver refused the table: uri: must be '<node>/<robot>'"):
+        build_robots(cfg)
+
+
+async def test_sigkill_of_the_user_daemon_process_holds_the_robot_within_half_a_second():
+    import os
+    import signal
+    import sys
+    from pathlib import Path
+
+    async with FleetRig() as rig:
+        lab = await rig.start(rig.config("lab", robots=[sim_robot("cf1")]))
+        root = Path(__file__).resolve().parents[1]
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "tests.peers.fleet_user", rig.endpoint, cwd=root,
+            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
+        )  # fmt: skip
+        try:
+            line = await asyncio.wait_for(proc.stdout.readline(), 60)
+            assert line.strip() == b"streaming"
+            await wait_until(lambda: lab.fleet.server.accepted > 20, 10, "remote setpoints")
+            assert lab.fleet.server.leases["cf1"].holder == "ops/alice"
+            t0 = time.monotonic()
+            os.kill(proc.pid, signal.SIGKILL)
+            await wait_until(lambda: lab.fleet.server.last_hold.get("cf1", 0.0) > t0, 3, "hold")
+            held_after = lab.fleet.server.last_hold["cf1"] - t0
+            print(f"held {1000 * held_after:.0f} ms after SIGKILL")
+            assert held_after < 0.5, held_after
+            assert "cf1" not in lab.fleet.server.leases
+        finally:
+            if proc.returncode is None:
+                proc.kill()
+            await proc.wait()
+
+
+async def test_keep_out_around_a_person_of_a_third_daemon():
+    """bob (at field) stands where alice (at ops) points cf1: lab keeps cf1 out of bob's cylinder."""
+    async with FleetRig() as rig:
+        lab, field, ops = await three(rig)
+        alice_r = np.array([-2.0, -0.5])  # alice in cf1's {R} (CF1_FRAME)
+        radius = math.hypot(2.0, 0.5)  # her cylinder through cf1 at the origin of {R}
+        ang = math.atan2(0.5, 2.0) - 0.5
+        bob_r = alice_r + radius * np.array([math.cos(ang), math.sin(ang)])
+        bob = await rig.start(rig.config("crew", users=[sim_user("bob")],
+                                         robots=[remote_robot("c1", "lab/cf1", (-bob_r[0], -bob_r[1], 0.0, 0.0))]))  # fmt: skip
+        await wait_until(lambda: any("crew" in k for k in lab.fleet.server.people["cf1"]), 5, "bob's position at lab")
+        await fly(ops, "r1", lab, "cf1")
+        await engage(ops, "r1", lab, "cf1")
+        ops.sup.imus["alice"].person.point_at(np.array([bob_r[0] + 2.0, bob_r[1] + 0.5, 1.0]))
+        keep_out = lab.sup.config.engine.safety.keep_out_radius
+        closest = math.inf
+        t_end = time.monotonic() + 4.0
+        while time.monotonic() < t_end:
+            closest = min(closest, float(np.hypot(*(pos(lab, "cf1")[:2] - bob_r))))
+            await asyncio.sleep(0.02)
+        assert lab.fleet.server.gates["cf1"].clipped > 0
+        assert closest > keep_out - 0.1, (closest, keep_out)
+        assert bob.fleet.remotes["c1"].people  # crew reports bob for cf1
