@@ -58,8 +58,8 @@ def dashboard(rig: FleetRig, pki, stem: str = "dash") -> zenoh.Session:
 @pytest.fixture
 async def secure(pki):
     router_tls = tls_section(str(pki / "ca.pem"), str(pki / "router.pem"), str(pki / "router.key"), mtls=True, listen=True)
-    async with FleetRig(router_tls=router_tls, acl=fleet_access_control(DAEMONS, ["dash-1"])) as rig:
-        lab = await rig.start(rig.config("lab", robots=[sim_robot("cf1")], fleet=tls(pki, "lab")))
+    async with FleetRig(router_tls=router_tls, acl=fleet_access_control(DAEMONS, ["dash-1"], operators=["ops"])) as rig:
+        lab = await rig.start(rig.config("lab", robots=[sim_robot("cf1")], fleet={**tls(pki, "lab"), "operators": ["ops", "field"]}))
         field = await rig.start(rig.config("field", robots=[sim_robot("bb1")], fleet=tls(pki, "field")))
         ops = await rig.start(rig.config("ops", users=[sim_user("alice", target=(2.0, 0.5, 1.0))],
                                          robots=[remote_robot("r1", "lab/cf1", (2.0, 0.5, 0.0, 0.0))],
@@ -123,3 +123,16 @@ async def test_daemon_without_a_fleet_certificate_is_refused(secure, pki, stem):
         data["node"] = "ops-impostor"
     with pytest.raises(FleetJoinError, match="cannot join"):
         await rig.start(data)
+
+
+async def test_only_an_operator_certificate_may_take_over(secure, pki):
+    """lab lists field as an operator, but field's certificate has no takeover right at the
+    router, so claiming to be someone in the payload does not help it."""
+    rig, lab, field, ops = secure
+    key = fleet_key("lab", "robots", "cf1", "ctl")
+    granted = await ops.fleet.query(f"{key}/acquire", {"node": "ops", "user": "alice"})
+    with pytest.raises(DeviceError, match="no answer"):
+        await field.fleet.query(f"{key}/takeover", {"node": "ops", "user": "mallory"})
+    assert lab.fleet.server.leases["cf1"].token == granted["lease"]
+    again = await ops.fleet.query(f"{key}/takeover", {"node": "ops", "user": "carol"})
+    assert lab.fleet.server.leases["cf1"].holder == "ops/carol" and again["lease"] != granted["lease"]

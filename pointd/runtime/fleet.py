@@ -957,15 +957,18 @@ def _allow(rid: str, flow: str, messages: Sequence[str], keys: Sequence[str]) ->
     return {"id": rid, "permission": "allow", "flows": [flow], "messages": list(messages), "key_exprs": list(keys)}
 
 
-def fleet_access_control(daemons: Sequence[str], dashboards: Sequence[str] = ()) -> dict[str, Any]:
+def fleet_access_control(
+    daemons: Sequence[str], dashboards: Sequence[str] = (), operators: Sequence[str] = ()
+) -> dict[str, Any]:
     """The router's Zenoh `access_control` section for a fleet, deny by default.
 
     Subjects are certificate common names (mTLS): each daemon's CN is its node name. A daemon
     may speak only for itself (its robots' state, its events, its ctl queryable, its liveliness
     token), may send setpoints and people to any robot and query any robot's ctl; only the
     robot's own daemon receives setpoints (so nobody else sees a lease token). Dashboards only
-    read state, events and liveliness. Which daemon's setpoints move a robot is decided by
-    the robot's daemon (the lease token): an ACL is static, a lease is not.
+    read state, events and liveliness. Only `operators` may ask for a takeover (a payload's
+    `node` is not authenticated, the certificate is). Which daemon's setpoints move a robot is
+    decided by the robot's daemon (the lease token): an ACL is static, a lease is not.
     """
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
@@ -979,7 +982,7 @@ def fleet_access_control(daemons: Sequence[str], dashboards: Sequence[str] = ())
             _allow(ids[0], "ingress", ["put"], [f"{mine}/robots/*/state", f"{mine}/events", f"{mine}/node", "pointd/*/fleet/robots/*/setpoint", f"pointd/*/fleet/robots/*/people/{d}"]),
             _allow(ids[1], "ingress", ["declare_subscriber"], [*read, f"{mine}/robots/*/setpoint", f"{mine}/robots/*/people/**"]),
             _allow(ids[2], "ingress", ["declare_queryable", "reply"], [f"{mine}/robots/*/ctl/*"]),
-            _allow(ids[3], "ingress", ["query"], ["pointd/*/fleet/robots/*/ctl/*"]),
+            _allow(ids[3], "ingress", ["query"], [f"pointd/*/fleet/robots/*/ctl/{v}" for v in VERBS if v != "takeover" or d in operators]),
             _allow(ids[4], "ingress", ["liveliness_token"], [f"{mine}/alive"]),
             _allow(ids[5], "ingress", ["declare_liveliness_subscriber", "liveliness_query"], alive),
             _allow(ids[6], "egress", ["put"], [*read, f"{mine}/robots/*/setpoint", f"{mine}/robots/*/people/**"]),
