@@ -259,7 +259,7 @@ def test_fleet_config_errors_name_the_key_and_the_default_has_no_fleet():
             parse_config({**base, "fleet": fleet})
         assert str(err.value).startswith(msg), str(err.value)
     cfg = parse_config({**base, "robots": [{"name": "x", "kind": "remote", "uri": "lab"}]})
-    with pytest.raises(ConfigError, match=r"robots\[0\]: remote driver refused the table: uri: must be '<node>/<robot>'"):
+    with pytest.raises(ConfigError, match=r"robots\[0\]\.uri: must be '<node>/<robot>'"):
         build_robots(cfg)
 
 

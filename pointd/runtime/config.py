@@ -42,6 +42,7 @@ from pointd.core.engine import (
 from pointd.core.frames import LOCALIZATION_METHODS
 from pointd.core.pointing import BodyModel, mount_rotation
 from pointd.runtime.devices import ImuSource, Robot
+from pointd.runtime.fleet import parse_fleet
 from pointd.runtime.modalities_config import (
     parse_camera,
     parse_speech,
@@ -49,7 +50,6 @@ from pointd.runtime.modalities_config import (
     parse_tracking,
     parse_turrets,
 )
-from pointd.runtime.fleet import parse_fleet
 from pointd.runtime.poses import PoseSourceConfig, PoseSourceError, wrap_robot
 from pointd.runtime.security import SecurityConfig, parse_security
 
