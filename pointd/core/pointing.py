@@ -22,6 +22,17 @@ right-handed user, i.e. -y); 0 reproduces the thesis model exactly.
 
 The eye-finger ray starts at the eyes and passes through the fingertip; the
 shoulder-finger (arm-rooted) ray starts at the shoulder along the arm.
+
+Body from stature (`BodyModel.from_height`): segment lengths as fractions of standing height H
+from Drillis & Contini (1966), the table reproduced in Winter, *Biomechanics and Motor Control
+of Human Movement* (4th ed. 2009, fig. 4.1): shoulder (acromion) height 0.818 H, eye height
+0.936 H, upper arm 0.186 H, forearm 0.146 H, hand 0.108 H, shoulder breadth 0.259 H. The
+shoulder-to-fingertip length of a straight arm is then 0.440 H; for the thesis's operator
+(head top 1.83 m, 4.4.4) that is 0.81 m against the 0.69 m of eq. 3.13. People point with a
+slightly bent elbow and a curled finger, so `ARM_REACH` (0.88: the thesis's 0.69 m over the
+0.78 m a straight arm has at the stature its shoulder height of 1.45 m implies) shortens it;
+the per-person truth is what body calibration (pointd.core.calibration) fits. `pitch_offset` adds a constant elevation bias
+to the arm (radians, up positive): an IMU strapped at a slant, fitted by the same calibration.
 """
 
 from __future__ import annotations
@@ -47,6 +58,17 @@ MOUNT_PRESETS: dict[str, np.ndarray] = {
 }
 
 MODELS = ("eye-finger", "shoulder-finger")
+
+#: Drillis & Contini (1966) proportions of stature H (see the module docstring).
+SHOULDER_HEIGHT_RATIO = 0.818
+EYE_HEIGHT_RATIO = 0.936
+ARM_RATIO = 0.186 + 0.146 + 0.108
+SHOULDER_BREADTH_RATIO = 0.259
+#: The pointing shoulder joint's distance from the body's midline: half the shoulder breadth
+#: less the joint centre's depth under the acromion (0.19 m at 1.80 m; eq. 3.13 uses 0.18 m).
+SHOULDER_OFFSET_RATIO = 0.105
+#: A pointing arm's eye-finger reach as a share of its straight shoulder-fingertip length.
+ARM_REACH = 0.88
 
 
 @dataclass(frozen=True)
@@ -77,6 +99,31 @@ class BodyModel:
                 "arm_length: must exceed the shoulder-to-eye distance "
                 f"({math.hypot(self.shoulder_to_eye, self.shoulder_offset):.3f} m)"
             )
+
+    @classmethod
+    def from_height(
+        cls, height: float, handedness: str = "right", **overrides: float
+    ) -> BodyModel:
+        """The body of a person `height` metres tall from standard proportions (module
+        docstring); any of shoulder_height, shoulder_to_eye, arm_length, shoulder_offset in
+        `overrides` (not None) replaces the derived value. The lateral shoulder offset is
+        derived too: with it 0 (the thesis model), the eye-finger bias of eq. 3.13 changes with
+        the bearing and height of the target, and on the simulated population that alone raised
+        the median localization head error from 0.05 to 0.31 m (benchmarks/localization.py)."""
+        if not (isinstance(height, int | float) and math.isfinite(height) and 0.5 < height < 2.6):
+            raise ValueError(f"height: must be a stature in metres (0.5-2.6), got {height!r}")
+        derived = {
+            "shoulder_height": SHOULDER_HEIGHT_RATIO * height,
+            "shoulder_to_eye": (EYE_HEIGHT_RATIO - SHOULDER_HEIGHT_RATIO) * height,
+            "arm_length": ARM_REACH * ARM_RATIO * height,
+            "shoulder_offset": SHOULDER_OFFSET_RATIO * height,
+        }
+        for key, value in overrides.items():
+            if key not in derived:
+                raise ValueError(f"{key}: not a body length")
+            if value is not None:
+                derived[key] = value
+        return cls(**{k: round(float(v), 4) for k, v in derived.items()}, handedness=handedness)
 
     @property
     def shoulder(self) -> np.ndarray:
@@ -139,11 +186,15 @@ class PointingModel:
         mount: object = None,
         model: str = "eye-finger",
         yaw_offset: float = 0.0,
+        pitch_offset: float = 0.0,
     ) -> None:
         if model not in MODELS:
             raise ValueError(f"model: must be one of {MODELS}, got {model!r}")
         if not math.isfinite(yaw_offset):
             raise ValueError(f"yaw_offset: must be finite, got {yaw_offset!r}")
+        if not (math.isfinite(pitch_offset) and abs(pitch_offset) < 0.5):
+            raise ValueError(f"pitch_offset: must be within +-0.5 rad, got {pitch_offset!r}")
+        self.pitch_offset = float(pitch_offset)
         self.body = body if body is not None else BodyModel()
         self.mount = mount_rotation(mount)
         self.model = model
@@ -155,7 +206,7 @@ class PointingModel:
     def __repr__(self) -> str:
         return (
             f"PointingModel(body={self.body!r}, model={self.model!r}, "
-            f"yaw_offset={self.yaw_offset:.4f})"
+            f"yaw_offset={self.yaw_offset:.4f}, pitch_offset={self.pitch_offset:.4f})"
         )
 
     def arm_directions(self, qs: ArrayLike) -> np.ndarray:
@@ -163,7 +214,10 @@ class PointingModel:
         R = quat_to_matrix(qs)
         d_world = R @ self._arm_sensor
         d = d_world @ self._rz.T
-        return d / np.linalg.norm(d, axis=-1, keepdims=True)
+        d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+        if self.pitch_offset:
+            d = _pitched(d, self.pitch_offset)
+        return d
 
     def arm_direction(self, q: ArrayLike) -> np.ndarray:
         """Unit arm vector (shoulder -> fingertip) in {H}, yaw offset applied."""
@@ -207,8 +261,21 @@ class PointingModel:
 
     def with_yaw_offset(self, yaw_offset: float) -> PointingModel:
         """A copy of this model with another yaw offset."""
-        return PointingModel(self.body, self.mount, self.model, yaw_offset)
+        return PointingModel(self.body, self.mount, self.model, yaw_offset, self.pitch_offset)
 
     def with_body(self, body: BodyModel) -> PointingModel:
         """A copy of this model with another body model."""
-        return PointingModel(body, self.mount, self.model, self.yaw_offset)
+        return PointingModel(body, self.mount, self.model, self.yaw_offset, self.pitch_offset)
+
+    def with_pitch_offset(self, pitch_offset: float) -> PointingModel:
+        """A copy of this model with another pitch offset (radians, up positive)."""
+        return PointingModel(self.body, self.mount, self.model, self.yaw_offset, pitch_offset)
+
+
+def _pitched(d: np.ndarray, pitch: float) -> np.ndarray:
+    """Unit vectors (..., 3) with their elevation raised by `pitch`, clamped short of vertical."""
+    horiz = np.hypot(d[..., 0], d[..., 1])
+    el = np.clip(np.arctan2(d[..., 2], horiz) + pitch, -1.55, 1.55)
+    az = np.arctan2(d[..., 1], d[..., 0])
+    ce = np.cos(el)
+    return np.stack([ce * np.cos(az), ce * np.sin(az), np.sin(el)], axis=-1)

@@ -132,7 +132,10 @@ class SimPerson:
     The arm is the true eye-finger stance of `body` (which may have an offset
     shoulder), reaches its desired direction through a first-order lag of
     ``lag_s``, carries band-limited tremor (``tremor_deg`` RMS per axis, cutoff
-    ``tremor_hz``), and the IMU heading drifts by ``drift_deg_per_min``.
+    ``tremor_hz``) and a slow wobble (``wobble_deg`` RMS per axis, correlation time
+    ``wobble_tau_s``: the arm drifting off and being brought back), the IMU heading drifts by
+    ``drift_deg_per_min`` and a slanted strap adds ``pitch_bias_deg`` to the reported
+    elevation. pointd.sim.population draws all of these per person.
     Deterministic for a given `seed`.
     """
 
@@ -145,6 +148,9 @@ class SimPerson:
         tremor_deg: float = 0.5,
         tremor_hz: float = 2.0,
         drift_deg_per_min: float = 0.0,
+        wobble_deg: float = 0.0,
+        wobble_tau_s: float = 0.5,
+        pitch_bias_deg: float = 0.0,
         correction_gain: float = 0.8,
         max_correction_deg: float = 30.0,
         seed: int | np.random.Generator | None = 0,
@@ -152,6 +158,7 @@ class SimPerson:
         for name, value in (
             ("lag_s", lag_s),
             ("tremor_deg", tremor_deg),
+            ("wobble_deg", wobble_deg),
             ("correction_gain", correction_gain),
             ("max_correction_deg", max_correction_deg),
         ):
@@ -161,6 +168,10 @@ class SimPerson:
             raise ValueError(f"tremor_hz: must be positive, got {tremor_hz!r}")
         if not math.isfinite(drift_deg_per_min):
             raise ValueError("drift_deg_per_min: must be finite")
+        if not (math.isfinite(wobble_tau_s) and wobble_tau_s > 0):
+            raise ValueError(f"wobble_tau_s: must be positive, got {wobble_tau_s!r}")
+        if not (math.isfinite(pitch_bias_deg) and abs(pitch_bias_deg) < 20):
+            raise ValueError(f"pitch_bias_deg: must be within +-20, got {pitch_bias_deg!r}")
         self.body = body if body is not None else BodyModel(shoulder_offset=0.18)
         self.mount = mount_rotation(mount)
         self._mount_t = self.mount.T.copy()
@@ -168,6 +179,10 @@ class SimPerson:
         self.tremor = math.radians(tremor_deg)
         self.tremor_hz = float(tremor_hz)
         self.drift_rate = math.radians(drift_deg_per_min) / 60.0
+        self.wobble = math.radians(wobble_deg)
+        self.wobble_tau = float(wobble_tau_s)
+        self.pitch_bias = math.radians(pitch_bias_deg)
+        self._wobble_state = np.zeros(2)
         self.gain = float(correction_gain)
         self.max_correction = math.radians(max_correction_deg)
         self.rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
@@ -342,6 +357,17 @@ class SimPerson:
         self._tremor_state = a * self._tremor_state + math.sqrt(1 - a * a) * self.tremor * noise
         return self._tremor_state
 
+    def _advance_wobble(self, dt: float) -> np.ndarray:
+        if self.wobble == 0.0:
+            return self._wobble_state
+        if self._t_last is None:  # start in the stationary distribution
+            self._wobble_state = self.wobble * self.rng.standard_normal(2)
+            return self._wobble_state
+        a = math.exp(-dt / self.wobble_tau)
+        noise = self.rng.standard_normal(2)
+        self._wobble_state = a * self._wobble_state + math.sqrt(1 - a * a) * self.wobble * noise
+        return self._wobble_state
+
     def step(self, t: float, robot_position_H: ArrayLike | None = None) -> Sample:
         """Advance to time `t` (seconds, non-decreasing) and return the IMU sample.
 
@@ -374,8 +400,9 @@ class SimPerson:
             n = float(np.linalg.norm(blended))
             self._arm = blended / n if n > 1e-9 else desired
         az, el = _az_el(self._arm)
-        jitter = self._advance_tremor(dt)
-        shown = _from_az_el(az + jitter[0], max(-1.55, min(1.55, el + jitter[1])))
+        jitter = self._advance_tremor(dt) + self._advance_wobble(dt)
+        el_shown = el + jitter[1] + self.pitch_bias
+        shown = _from_az_el(az + jitter[0], max(-1.55, min(1.55, el_shown)))
         self._t_last = t
         q = _arm_quaternion(shown, self._mount_t, self.yaw_drift(t))
         return Sample(t=t, q=q)
