@@ -18,6 +18,7 @@ from pointd.core.engine import (
     RobotSpec,
     UserSpec,
 )
+from pointd.core.interaction import VERTICAL_AMPLITUDE
 from pointd.core.pointing import BodyModel
 from pointd.core.types import ButtonEvent, FlightState, Pose, Sample
 from pointd.sim.scenarios import World as SimWorld
@@ -160,9 +161,10 @@ def test_two_robots_localize_with_opposite_vertical_waves():
     }
     n = min(len(z["cf1"]), len(z["cf2"]))
     assert n > 100
-    # Each robot's height wave is 0.15 m (0.25 x the 0.6 m radius) and the two move opposite.
+    # Each robot's height wave is VERTICAL_AMPLITUDE x the radius and the two move opposite.
+    wave = VERTICAL_AMPLITUDE * InteractionConfig().pattern_radius
     for name in z:
-        assert np.ptp(z[name][:n]) == pytest.approx(0.3, abs=0.02)
+        assert np.ptp(z[name][:n]) == pytest.approx(2 * wave, abs=0.02)
     a, b = z["cf1"][:n] - z["cf1"][:n].mean(), z["cf2"][:n] - z["cf2"][:n].mean()
     assert float(np.corrcoef(a, b)[0, 1]) < -0.95
 

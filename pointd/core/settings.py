@@ -6,6 +6,7 @@ them from TOML (pointd.runtime.config), the simulator and the tests build them d
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -18,12 +19,15 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class UserSpec:
-    """A person: name, body model (for the eye-finger ray) and IMU mount."""
+    """A person: name, body model (for the eye-finger ray) and IMU mount; a stored body
+    calibration (pointd.core.calibration) also sets the yaw origin and pitch bias (radians)."""
 
     name: str
     body: BodyModel
     mount: object = None
     model: str = "eye-finger"
+    yaw_offset: float = 0.0
+    pitch_offset: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -101,11 +105,15 @@ class InteractionConfig:
     pointed spot (horizontally), so the user lands where they see the robot, and
     never starts in the first `land_after_engage_s`. A following arm trails the
     robot: `loc_ray_delay_s` pairs each ray with the robot pose that long before
-    it (a human pursuit lag; 0 disables). With `clutch` the robot follows only
+    it (a human pursuit lag; 0 disables); "auto" (the default) estimates it once a
+    robot is identified, and only where the window constrains it (a held-out test,
+    pointd.core.localization.held_out_lag), else uses 0. With `clutch` the robot follows only
     while `clutch_button` is held (release = hover in place); `trigger_button`
     takes off, starts the interaction and, while held, switches to the
     secondary workspace (dead man's handle); if both are the same button, the
-    workspace changes only by command.
+    workspace changes only by command. `calibrate_button` (None: by command
+    only), pressed while ready, starts body calibration with the nearest
+    hovering robot whose frame is known (pointd.core.interaction.calibrating).
     """
 
     engage_hold_s: float = 3.0
@@ -131,7 +139,7 @@ class InteractionConfig:
     follow_mode: str = "workspace"
     ground_follow_height: float | None = None
     loc_residual_deg: float = 10.0
-    loc_ray_delay_s: float = 0.25
+    loc_ray_delay_s: float | str = "auto"
     loc_uncertainty_m: float = 0.3
     loc_separation: float = 1.5
     loc_window_s: float = 10.0
@@ -142,7 +150,8 @@ class InteractionConfig:
     loc_max_duration_s: float = 25.0
     loc_check_period_s: float = 0.5
     loc_noise_model: bool = False
-    pattern_radius: float = 0.6
+    calibrate_button: int | None = None
+    pattern_radius: float = 0.75
     pattern_period_s: float = 7.0
 
     def __post_init__(self) -> None:
@@ -169,7 +178,12 @@ class InteractionConfig:
         ):
             if not 0 < getattr(self, name) < 90:
                 raise ValueError(f"{name}: must be in (0, 90) degrees, got {getattr(self, name)!r}")
-        for name in ("loc_ray_delay_s", "land_after_engage_s", "land_settle_m"):
+        delay = self.loc_ray_delay_s
+        if isinstance(delay, str) and delay != "auto":
+            raise ValueError(f"loc_ray_delay_s: must be 'auto' or seconds >= 0, got {delay!r}")
+        if not isinstance(delay, str) and not (math.isfinite(delay) and 0 <= delay <= 1.0):
+            raise ValueError(f"loc_ray_delay_s: must be 'auto' or 0-1 s, got {delay!r}")
+        for name in ("land_after_engage_s", "land_settle_m"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)!r}")
 

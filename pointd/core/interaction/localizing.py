@@ -44,6 +44,7 @@ class LocalizationFlow:
             uncertainty_bound=ic.loc_uncertainty_m,
             min_duration=ic.loc_min_duration_s,
             noise=PointingNoise() if ic.loc_noise_model else None,
+            auto_lag=ic.loc_ray_delay_s == "auto",
         )
         u.loc_report = {}
         u.loc_poses = {}
@@ -111,7 +112,7 @@ class LocalizationFlow:
         u.localizer.add_ray(t, u.ray.origin, u.ray.direction)
         # Poses are released `loc_ray_delay_s` late and stamped so, which pairs each
         # ray with the robot position the (lagging) arm actually shows.
-        delay = self.ic.loc_ray_delay_s
+        delay = 0.0 if self.ic.loc_ray_delay_s == "auto" else float(self.ic.loc_ray_delay_s)
         for name, buf in u.loc_poses.items():
             while buf and buf[0][0] + delay <= t + 1e-9:
                 tp, pos = buf.popleft()
@@ -143,6 +144,13 @@ class LocalizationFlow:
         frame = tuple(float(v) for v in best.params)
         r.frames[u.name] = frame
         others = {n: math.degrees(e.residual) for n, e in ident.ranking if n != ident.chosen}
+        test = u.localizer.lag_test
+        if test is not None:
+            lag = test.lag
+        elif self.ic.loc_ray_delay_s == "auto":
+            lag = 0.0
+        else:
+            lag = float(self.ic.loc_ray_delay_s)
         self.end_localization(fx, u, t, keep=ident.chosen)
         fx.event(
             t,
@@ -154,6 +162,8 @@ class LocalizationFlow:
             others=others,
             duration_s=elapsed,
             noise_refined=math.isfinite(best.score),
+            lag_s=lag,
+            lag_t_stat=None if test is None else test.t_stat,
         )
         self.set_mode(fx, r, RobotMode.AUTONOMOUS, t)
         self.engage(fx, u, r, t, how="localized")

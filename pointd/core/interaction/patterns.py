@@ -21,7 +21,12 @@ PATTERN_RATES = {"circle": 1.0, "triangle": 0.7, "eight": 1.3, "arc": 0.85}
 #: thesis's sessions 2 s identification stops near 80%); vertical motion is seen the same from
 #: every bearing, and a yaw turn of the robot frame cannot flip or shift it, so opposite
 #: signatures cannot be confused. Measured by benchmarks/localization.py (patterns section).
-VERTICAL_AMPLITUDE = 0.25
+#: The wave also makes the arm's lag observable: on a circle alone a lag is the same as turning
+#: the frame about the circle's centre. At 0.4 x radius (was 0.25) the held-out lag estimate
+#: (pointd.core.localization.held_out_lag) is within 0.07 s of the truth for 90% of the
+#: simulated population (0.12 s at 0.25), and the 5 s head error with it drops from 0.25 to
+#: 0.19 m median (benchmarks/localization.py, daemon path; 20 people x 2 sessions).
+VERTICAL_AMPLITUDE = 0.4
 VERTICAL_RATE = 0.35
 
 # --------------------------------------------------------------------------- patterns

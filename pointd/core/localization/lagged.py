@@ -4,16 +4,38 @@ by time, lagged solves, ranking of candidate robots.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from pointd.core.localization.noise import PointingNoise, refine_correlated
-from pointd.core.localization.solver import Estimate, localize
+from pointd.core.localization.solver import Estimate, _rz, localize
 
 DEFAULT_LAGS = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3)  # s, the arm trailing the robot
 MIN_LAG_WINDOW = 2.5  # s: shorter windows do not constrain the lag (benchmark: it overfits)
+#: The held-out lag test (held_out_lag): blocks of this many seconds, at least this many of them,
+#: and the paired t statistic (per-block held-out differences) a lag must reach against lag 0.
+#: 0 means: the lag with the lower held-out error wins. Chosen on the simulated population
+#: (20 people x 2 sessions, 5 s windows): median head error 0.19 m with 0, 0.24 m with 1, and
+#: 2 almost never let a lag through (0.31 m, as lag 0); the held-out split is what keeps the
+#: lag from fitting noise.
+LAG_BLOCK_S = 1.0
+LAG_MIN_BLOCKS = 4
+LAG_T_STAT = 0.0
+
+
+@dataclass(frozen=True)
+class LagTest:
+    """What held_out_lag decided: the lag used, the best lag tried, and the evidence."""
+
+    lag: float
+    best: float
+    t_stat: float
+    blocks: int
+    held_out_deg: dict[float, float]
 
 def identify(
     origins: ArrayLike,
@@ -181,3 +203,69 @@ def _rank_key(est: Estimate, noise: PointingNoise | None) -> float:
 # ------------------------------------------------------------------------------------------------
 # Correlated pointing noise
 # ------------------------------------------------------------------------------------------------
+
+
+def _angles(o: NDArray, d: NDArray, p_h: NDArray) -> NDArray[np.float64]:
+    v = p_h - o
+    return np.arctan2(np.linalg.norm(np.cross(d, v), axis=1), np.einsum("ij,ij->i", d, v))
+
+
+def held_out_lag(
+    ray_times: ArrayLike,
+    origins: ArrayLike,
+    directions: ArrayLike,
+    pose_times: ArrayLike,
+    positions: ArrayLike,
+    lags: Iterable[float] = DEFAULT_LAGS,
+    max_gap: float = 0.5,
+    initial: Estimate | None = None,
+    *,
+    block_s: float = LAG_BLOCK_S,
+    min_blocks: int = LAG_MIN_BLOCKS,
+    t_stat: float = LAG_T_STAT,
+) -> tuple[float, Estimate, LagTest]:
+    """The arm's lag, but only where the window constrains it; else 0 (the smallest lag).
+
+    Why a test: the mean angle always drops a little when a free lag is added, so fitting the
+    lag to a short or noisy window makes frames worse (localize_lagged on recorded sessions:
+    3 s windows 0.52 -> 0.89 m median). Here the window is cut into `block_s` blocks, even and
+    odd blocks form two folds, and for every lag the transform fitted on one fold predicts the
+    other (held out: the slow wobble, correlated over ~0.5 s, cannot be fitted into the block
+    it is judged on). The lag with the smallest held-out mean angle is used only if it beats
+    the smallest lag on held-out data (mean over blocks lower, and a paired t statistic of
+    the per-block differences of at least `t_stat`), over at least `min_blocks` blocks. Returns (lag, estimate on every pair at
+    that lag, the test's numbers).
+    """
+    lags = sorted(float(x) for x in lags)
+    if not lags:
+        raise ValueError("no lags to try")
+    tr = np.asarray(ray_times, dtype=float)
+    o, d = np.asarray(origins, dtype=float), np.asarray(directions, dtype=float)
+    common, points = _lagged_pairs(tr, pose_times, positions, lags, max_gap)
+    t, o, d = tr[common], o[common], d[common]
+    base = localize(o, d, points[0], initial=initial)
+    blocks = np.floor((t - t[0]) / block_s).astype(int) if len(t) else np.zeros(0, int)
+    n_blocks = int(blocks.max()) + 1 if len(t) else 0
+    fold = blocks % 2 == 0
+    if n_blocks < min_blocks or min(int(fold.sum()), int((~fold).sum())) < 10 or len(lags) == 1:
+        return lags[0], base, LagTest(lags[0], lags[0], 0.0, n_blocks, {})
+    per_block: dict[float, NDArray[np.float64]] = {}
+    guess = base
+    for lag, pts in zip(lags, points, strict=True):
+        err = np.empty(len(t))
+        for train in (fold, ~fold):
+            est = localize(o[train], d[train], pts[train], initial=guess)
+            test = ~train
+            err[test] = _angles(o[test], d[test], pts[test] @ _rz(est.yaw).T + est.translation)
+        guess = localize(o, d, pts, initial=guess)
+        per_block[lag] = np.array([err[blocks == k].mean() for k in range(n_blocks)])
+    totals = {lag: float(v.mean()) for lag, v in per_block.items()}
+    best = min(totals, key=totals.__getitem__)
+    diff = per_block[lags[0]] - per_block[best]
+    sd = float(diff.std(ddof=1)) if n_blocks > 1 else 0.0
+    stat = float(diff.mean()) / (sd / math.sqrt(n_blocks)) if sd > 0 else 0.0
+    lag = best if best != lags[0] and diff.mean() > 0 and stat >= t_stat else lags[0]
+    report = LagTest(lag, best, stat, n_blocks, {k: math.degrees(v) for k, v in totals.items()})
+    if lag == lags[0]:
+        return lag, base, report
+    return lag, localize(o, d, points[lags.index(lag)], initial=base), report

@@ -14,7 +14,14 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from pointd.core.localization.lagged import MIN_LAG_WINDOW, localize_lagged, pair_by_time
+from pointd.core.localization.lagged import (
+    DEFAULT_LAGS,
+    MIN_LAG_WINDOW,
+    LagTest,
+    held_out_lag,
+    localize_lagged,
+    pair_by_time,
+)
 from pointd.core.localization.noise import PointingNoise, refine_correlated
 from pointd.core.localization.solver import (
     _DEFAULT_THRESHOLD,
@@ -161,6 +168,22 @@ class OnlineLocalizer:
         self._last = est
         return est
 
+    def test_lag(
+        self, est: Estimate | None = None, lags: Iterable[float] = DEFAULT_LAGS
+    ) -> tuple[Estimate, LagTest]:
+        """Re-estimate with the arm's lag where the buffered window constrains it (held_out_lag,
+        warm-started from `est`); the lag found becomes `lag`. For a buffer fed at lag 0."""
+        if len(self._rays) < 3 or len(self._poses) < 2:
+            raise ValueError("test_lag: not enough buffered data")
+        tr = np.fromiter((r[0] for r in self._rays), float, len(self._rays))
+        o = np.array([r[1] for r in self._rays])
+        d = np.array([r[2] for r in self._rays])
+        tp = np.fromiter((q[0] for q in self._poses), float, len(self._poses))
+        pp = np.array([q[1] for q in self._poses])
+        lag, out, test = held_out_lag(tr, o, d, tp, pp, lags, self.max_pose_gap, est)
+        self._lag = lag
+        return out, test
+
     def _warm(self) -> NDArray[np.float64] | None:
         return None if self._last is None else self._last.params
 
@@ -224,6 +247,10 @@ class MultiLocalizer:
     the default because in the simulated landing scenario the lagged frames brought the
     diagonal passes ~0.1 m closer to the user.
 
+    With `auto_lag`, the chosen robot's estimate is re-fitted once, when it is chosen, with the
+    arm's lag where its window constrains it (OnlineLocalizer.test_lag, a held-out test; the
+    result is in `lag_test`); the buffers must then be fed at lag 0.
+
     With `noise` (a PointingNoise), the chosen robot's estimate is refined once, when it is
     chosen, by refine_correlated on its buffered pairs (one fit, milliseconds, so it can run in
     the 50 Hz loop; ranking every candidate that way at every check would not). Off by default
@@ -238,8 +265,11 @@ class MultiLocalizer:
         separation: float = 1.5,
         min_margin: float = math.radians(0.5),
         noise: PointingNoise | None = None,
+        auto_lag: bool = False,
         **online_kwargs: object,
     ) -> None:
+        self.auto_lag = bool(auto_lag)
+        self.lag_test: LagTest | None = None
         self.separation = float(separation)
         self.min_margin = float(min_margin)
         self.noise = noise
@@ -294,6 +324,12 @@ class MultiLocalizer:
             runner = ranking[1][1].residual
             if runner < self.separation * best.residual or runner - best.residual < self.min_margin:
                 return Identification(ranking, None, "candidates not clearly separated")
+        if self.auto_lag:
+            try:
+                best, self.lag_test = self._robots[name].test_lag(best)
+            except ValueError as exc:
+                log.warning("lag test skipped: %s", exc)
+            ranking[0] = (name, best)
         if self.noise is not None:
             ranking[0] = (name, self._refine(self._robots[name], best))
         return Identification(ranking, name, "ok")
