@@ -61,9 +61,10 @@ def _recorder(config: Config) -> Any | None:
 async def run_daemon(config: Config, imus: dict, robots: dict, *, live: bool = False) -> int:
     """Assemble the Supervisor with the bus (and recorder) and run it until stopped."""
     from pointd.runtime.bus import Bus
+    from pointd.runtime.calibrations import CalibrationStore, calibration_dir
     from pointd.runtime.daemon import Supervisor
 
-    observers: list[Any] = []
+    observers: list[Any] = [CalibrationStore(calibration_dir(config.calibration_dir))]
     if config.bus.enabled:
         observers.append(Bus.from_config(config))
     recorder = _recorder(config)
@@ -129,6 +130,7 @@ def run(config_path: str, live: bool) -> None:
 @click.option("--record", default=None, type=click.Path(dir_okay=False), help="MCAP output.")
 @click.option("--live", is_flag=True, help="Serve the live 3D view (implies --realtime).")
 @click.option("--port", default=8765, show_default=True, type=int, help="Live view port.")
+@click.option("--people", default=None, help="Run it for N simulated people (or seeds A-B).")
 def sim(
     scenario: str,
     json_out: bool,
@@ -138,10 +140,13 @@ def sim(
     record: str | None,
     live: bool,
     port: int,
+    people: str | None,
 ) -> None:
     """Run a simulated session (study3d, landing, identify, ...) and print its metrics."""
-    from pointd.sim.runner import run_cli
+    from pointd.sim.runner import run_cli, run_people_cli
 
+    if people is not None:
+        sys.exit(run_people_cli(scenario, people, json_out, seed))
     live_port = port if live else None
     sys.exit(run_cli(scenario, json_out, realtime, config_path, seed, record, live_port))
 
@@ -225,6 +230,14 @@ def check_config(path: str, no_devices: bool) -> None:
         f"users: {', '.join(config.user_names) or '-'}, "
         f"robots: {', '.join(config.robot_names) or '-'})"
     )
+    for u in config.engine.users:  # the body each user's rays come from (height derives it)
+        b = u.body
+        how = "stored calibration" if u.name in config.calibrated else "config"
+        click.echo(
+            f"  {u.name}: shoulder height {b.shoulder_height:.3f} m, shoulder-to-eye "
+            f"{b.shoulder_to_eye:.3f} m, arm {b.arm_length:.3f} m, shoulder offset "
+            f"{b.shoulder_offset:.3f} m, {b.handedness}-handed ({how})"
+        )
 
 
 def main() -> None:

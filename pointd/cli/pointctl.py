@@ -375,7 +375,26 @@ _simple(
     click.Argument(["surface"]),
     _user(),
 )
-_simple("calibrate", "Calibrate the user's yaw to their current heading.", _user())
+
+
+@cli.command(name="calibrate")
+@click.argument("user", required=False)
+@click.option("--robot", "-r", default=None, help="Robot to point at (default: the nearest).")
+@click.option("--points", default=4, show_default=True, type=click.IntRange(3, 5))
+@click.option("--heading", is_flag=True, help="Only make the current arm heading forward.")
+@click.option("--json", "as_json", is_flag=True, help="JSON reply.")
+@click.pass_obj
+def calibrate_cmd(
+    ctx: Ctx, user: str | None, robot: str | None, points: int, heading: bool, as_json: bool
+) -> None:
+    """Body calibration of USER: point at the hovering robot while it flies to POINTS positions;
+    the fit (before/after mean angle in `pointctl status` and the log) is stored and used at
+    the next start, or refused if it does not improve. --heading: the yaw origin only."""
+    args = {k: v for k, v in (("user", user), ("robot", robot)) if v is not None}
+    if not heading:
+        args |= {"body": True, "points": points}
+    sys.exit(run_command(ctx, "calibrate", args, as_json=as_json))
+
 _simple("estop", "Emergency stop ROBOT (default: every robot): motors off or land now.", _robot())
 _simple(
     "localize",

@@ -14,7 +14,7 @@ imu_jump, reconnected, robot_lost, link_restored, returned, takeoff_failed,
 airborne, selecting, localizing, identified, engaged, jumped, workspace,
 refused, clutch, landing_countdown, landing_tick, landing_cancelled, landing,
 land_above, landed, released, hold, cancelled, emergency_stop, calibrated,
-command, shutdown.
+calibrating, calibration_point_skipped, body_calibrated, command, shutdown.
 """
 
 from __future__ import annotations
@@ -311,6 +311,8 @@ class Engine:
         u = self._arg_user(args)
         if self.core.is_stale(u, t):
             raise CommandError(f"user {u.name} has no fresh IMU data to calibrate with")
+        if args.get("body"):
+            return self._calibrate_body(fx, u, args, t)
         try:
             u.model = u.model.calibrated(u.sample.q)
         except ValueError as exc:
@@ -318,6 +320,31 @@ class Engine:
         u.ray = u.model.ray(u.sample.q)
         fx.event(t, "calibrated", user=u.name, yaw_offset=u.model.yaw_offset)
         return {"user": u.name, "yaw_offset_deg": math.degrees(u.model.yaw_offset)}
+
+    def _calibrate_body(self, fx: Effects, u: UserTrack, args: dict, t: float) -> dict:
+        """Body calibration (pointd.core.interaction.calibrating): the robot flies itself to
+        `points` positions; the result comes as a `body_calibrated` (or `refused`) event and in
+        the snapshot's users[...]["calibration"]."""
+        if u.phase not in (UserPhase.IDLE, UserPhase.READY):
+            raise CommandError(f"user {u.name} is {u.phase}; release first")
+        points = args.get("points", 4)
+        if isinstance(points, bool) or not isinstance(points, int):
+            raise CommandError("argument 'points' must be an integer (3-5)")
+        r = self._arg_robot(args, required=False)
+        if r is None:
+            known = [
+                x for x in self.core.available(u.name) if x.mode in SELECTABLE and u.name in x.frames
+            ]
+            if not known:
+                raise CommandError(
+                    f"no hovering robot with a known frame for {u.name}: take off and localize first"
+                )
+            r = min(known, key=lambda x: float(np.hypot(*x.position_h(u.name)[:2])))
+        try:
+            self.core.start_calibration(fx, u, r, t, points)
+        except ValueError as exc:
+            raise CommandError(str(exc)) from None
+        return {"user": u.name, "robot": r.name, "points": points, "started": True}
 
     def _cmd_estop(self, fx: Effects, args: dict, t: float) -> dict:
         if args.get("robot") is None:
@@ -378,6 +405,7 @@ class Engine:
                 "buttons": sorted(u.buttons),
                 "link": _link(u.link),
                 "battery": _battery(u.battery),
+                "calibration": self.core.calibrated.get(u.name),
             }
             for name, rep in u.loc_report.items():
                 loc[name] = {"user": u.name, **rep}

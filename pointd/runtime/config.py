@@ -8,8 +8,10 @@ into device objects through the driver module of each `kind`, imported lazily so
 optional stack only fails for that kind.
 
 Top-level keys: `node` (default: host name), `tick_hz` (50), `on_stop` ("hover" | "land"),
-`[bus]`, `[safety]`, `[interaction]`, `[recording]`, `[[users]]`, `[[robots]]`; see
-config/pointd.toml for every key with its meaning.
+`calibration_dir` (stored body calibrations, pointd.runtime.calibrations), `[bus]`,
+`[safety]`, `[interaction]`, `[recording]`, `[[users]]`, `[[robots]]`; see
+config/pointd.toml for every key with its meaning. `[users.body] height = 1.80` derives the
+body lengths from stature (BodyModel.from_height); explicit lengths override them.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from typing import Any
 
 from pointd.core.engine import EngineConfig, InteractionConfig, RobotSpec, SafetyConfig, UserSpec
 from pointd.core.pointing import BodyModel, mount_rotation
+from pointd.runtime import calibrations
 from pointd.runtime.devices import ImuSource, Robot
 from pointd.runtime.security import SecurityConfig, parse_security
 
@@ -120,6 +123,8 @@ class Config:
     robots: tuple[DeviceConfig, ...]
     source: str | None = None
     raw: Mapping[str, Any] = field(default_factory=dict, repr=False, compare=False)
+    calibration_dir: str = calibrations.DEFAULT_DIR
+    calibrated: frozenset[str] = frozenset()  # users whose stored calibration was applied
 
     @property
     def user_names(self) -> tuple[str, ...]:
@@ -219,6 +224,8 @@ def _coerce_field(annotation: str, default: object, value: object, path: str) ->
     """
     if value is False and re.search(r"\bNone\b", annotation):
         return None
+    if isinstance(value, str) and re.search(r"\bstr\b", annotation):
+        return value  # e.g. loc_ray_delay_s = "auto" (float | str): the field validates it
     kind = type(default).__name__ if default is not None else ""
     for name in ("bool", "int", "float", "str", "Vec3", "tuple"):
         if re.search(rf"\b{name}\b", annotation):
@@ -366,11 +373,20 @@ def _parse_user(data: object, path: str) -> tuple[UserSpec, DeviceConfig]:
         if "handedness" in body_table and body_table["handedness"] != arm:
             raise _fail(f"{path}.imu.arm", f"{arm!r} contradicts body.handedness")
         body_table["handedness"] = arm
+    if "height" in body_table:  # stature: derived lengths, the explicit ones win
+        height = _number(body_table.pop("height"), f"{path}.body.height", positive=True)
+        try:
+            derived = BodyModel.from_height(height)
+        except ValueError as exc:
+            raise _fail(f"{path}.body.height", str(exc).partition(": ")[2]) from None
+        lengths = {k: getattr(derived, k) for k in BODY_LENGTHS}
+        body_table = {**lengths, **body_table}
     body = _dataclass_from_table(BodyModel, body_table, f"{path}.body")
     model = _string(t.get("model", "eye-finger"), f"{path}.model", POINTING_MODELS)
     return UserSpec(name=name, body=body, mount=mount, model=model), imu
 
 
+BODY_LENGTHS = ("shoulder_height", "shoulder_to_eye", "arm_length", "shoulder_offset")
 ROBOT_KEYS = {"name", "kind", "uri", "takeoff_height", "frame"}
 
 
@@ -435,6 +451,7 @@ TOP_KEYS = {
     "users",
     "robots",
     "live",
+    "calibration_dir",
 }
 
 
@@ -456,6 +473,7 @@ def parse_config(data: dict, *, source: str | None = None) -> Config:
         InteractionConfig, _table(data.get("interaction", {}), "interaction"), "interaction"
     )
     _check_live(data.get("live"))
+    cal_dir = _string(data.get("calibration_dir", calibrations.DEFAULT_DIR), "calibration_dir")
     users, imus = [], []
     for i, entry in enumerate(_array_of_tables(data, "users")):
         spec, imu = _parse_user(entry, f"users[{i}]")
@@ -489,6 +507,7 @@ def parse_config(data: dict, *, source: str | None = None) -> Config:
         robots=tuple(robot_devs),
         source=source,
         raw=_freeze(data),
+        calibration_dir=cal_dir,
     )
 
 
@@ -556,7 +575,17 @@ def load_config(path: str | Path) -> Config:
         raise ConfigError(f"{path}: not UTF-8 at byte {exc.start}: {exc.reason}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML: {exc}") from None
-    return parse_config(data, source=str(path))
+    return with_stored_calibrations(parse_config(data, source=str(path)))
+
+
+def with_stored_calibrations(config: Config, env: Mapping[str, str] | None = None) -> Config:
+    """`config` with each user's stored body calibration applied (pointd.runtime.calibrations)."""
+    folder = calibrations.calibration_dir(config.calibration_dir, env)
+    users, done = calibrations.apply_stored(config.engine.users, folder)
+    if not done:
+        return config
+    engine = dataclasses.replace(config.engine, users=users)
+    return dataclasses.replace(config, engine=engine, calibrated=frozenset(done))
 
 
 def _default_node() -> str:

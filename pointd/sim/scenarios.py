@@ -19,6 +19,8 @@ Scenarios
 * ``identify`` (ch. 5.2): two robots with unknown frames; both fly their own
   pattern, the participant follows the second one, the engine must pick it by
   residual, then the participant steers it to a point in {H}.
+* ``calibrate``: body calibration of a short person the default body does not
+  fit, stored, and used by a restarted engine (pointd.sim.calibrate).
 
 `World` steps a `SimPerson`, `SimRobot`s and the `Engine` at 50 Hz in simulated
 time, plain loop, deterministic for a seed. A `Participant` decides what the
@@ -61,6 +63,7 @@ from pointd.core.geometry import elevation
 from pointd.core.interaction import Frame, to_h, to_r
 from pointd.core.metrics import CLEAR_HOLD_S, HEAD, ZONE_HORIZONTAL, ZONE_VERTICAL
 from pointd.core.pointing import BodyModel
+from pointd.sim.calibrate import CAL_BUTTON, CalibrateParticipant
 from pointd.sim.person import SimPerson
 from pointd.sim.robot import SimRobot
 
@@ -810,15 +813,40 @@ def identify() -> Scenario:
     )
 
 
+def calibrate() -> Scenario:
+    """Body calibration (pointctl calibrate) of a 1.60 m person, then a restart."""
+    return Scenario(
+        name="calibrate",
+        description="body calibration: the robot visits 4 positions, the fit is stored and reused",
+        robots=(
+            RobotSetup(
+                "cf1", (2.4, 0.6, 0.0), (0.4, -0.3, 0.0, math.radians(25.0)), takeoff_height=1.3
+            ),
+        ),
+        targets=(),
+        order=(),
+        interaction=InteractionConfig(land_by_pointing=False, calibrate_button=CAL_BUTTON),
+        safety=SafetyConfig(geofence_min=(-3.5, -3.5, 0.0), geofence_max=(3.5, 3.5, 2.5)),
+        true_body=BodyModel(
+            shoulder_height=1.30, shoulder_to_eye=0.19, arm_length=0.62, shoulder_offset=0.17
+        ),
+        model_body=BodyModel(),  # nobody told pointd this user's height
+        person={**PERSON, "lag_s": 0.1, "wobble_deg": 0.6, "pitch_bias_deg": 3.0},
+        time_limit_s=150.0,
+    )
+
+
 SCENARIOS: dict[str, Callable[[], Scenario]] = {
     "study3d": study3d,
     "landing": landing,
     "identify": identify,
+    "calibrate": calibrate,
 }
 PARTICIPANTS: dict[str, type[Participant]] = {
     "study3d": Study3DParticipant,
     "landing": LandingParticipant,
     "identify": IdentifyParticipant,
+    "calibrate": CalibrateParticipant,  # type: ignore[dict-item]  (duck-typed participant)
 }
 
 

@@ -17,6 +17,7 @@ from pointd.core.actions import (
     Vibrate,
 )
 from pointd.core.gestures import StillnessDetector
+from pointd.core.interaction.calibrating import CalibrationFlow, CalibrationRun
 from pointd.core.interaction.following import FollowingFlow
 from pointd.core.interaction.localizing import LocalizationFlow
 from pointd.core.interaction.robots import RobotFlows
@@ -37,7 +38,7 @@ from pointd.core.types import LinkState, Sample
 
 log = logging.getLogger(__name__)
 
-class Interaction(RobotFlows, LocalizationFlow, FollowingFlow):
+class Interaction(RobotFlows, LocalizationFlow, FollowingFlow, CalibrationFlow):
     """All users and robots of one engine, and the flows between them."""
 
     def __init__(self, config: EngineConfig) -> None:
@@ -53,8 +54,12 @@ class Interaction(RobotFlows, LocalizationFlow, FollowingFlow):
                     track.frames[u.name] = tuple(float(v) for v in spec.frame)
             self.robots[spec.name] = track
         self.users: dict[str, UserTrack] = {}
+        self.calibrations: dict[str, CalibrationRun] = {}  # body calibrations in progress
+        self.calibrated: dict[str, dict] = {}  # the last accepted calibration per user
         for spec in config.users:
-            model = PointingModel(spec.body, spec.mount, spec.model)
+            model = PointingModel(
+                spec.body, spec.mount, spec.model, spec.yaw_offset, spec.pitch_offset
+            )
             self.users[spec.name] = UserTrack(spec, model)
 
     def on_sample(self, user: str, sample: Sample) -> None:
@@ -246,6 +251,17 @@ class Interaction(RobotFlows, LocalizationFlow, FollowingFlow):
 
     def _press(self, fx: Effects, u: UserTrack, button: int, t: float) -> None:
         ic = self.ic
+        if (
+            ic.calibrate_button is not None
+            and button == ic.calibrate_button
+            and u.phase in (UserPhase.IDLE, UserPhase.READY)
+        ):
+            self._calibrate_by_button(fx, u, t)
+            return
+        if u.phase == UserPhase.CALIBRATING and button in (ic.trigger_button, ic.calibrate_button):
+            fx.event(t, "cancelled", user=u.name, phase=str(u.phase))
+            self.end_calibration(fx, u, t)
+            return
         if u.phase in (UserPhase.IDLE, UserPhase.READY) and button == ic.trigger_button:
             landed = [r for r in self.available(u.name) if r.mode == RobotMode.LANDED]
             if not self._any_airborne(u.name) and landed:
@@ -390,9 +406,11 @@ class Interaction(RobotFlows, LocalizationFlow, FollowingFlow):
                 u.held = stale
                 u.detach()
                 self.set_phase(fx, u, UserPhase.READY, t)
-            elif u.phase in (UserPhase.SELECTING, UserPhase.LOCALIZING):
+            elif u.phase in (UserPhase.SELECTING, UserPhase.LOCALIZING, UserPhase.CALIBRATING):
                 if u.phase == UserPhase.LOCALIZING:
                     self.end_localization(fx, u, t)
+                if u.phase == UserPhase.CALIBRATING:
+                    self.end_calibration(fx, u, t)
                 fx.event(t, "cancelled", user=u.name, reason=reason)
                 self.set_phase(fx, u, UserPhase.READY, t)
             return
@@ -400,6 +418,8 @@ class Interaction(RobotFlows, LocalizationFlow, FollowingFlow):
             self._selecting(fx, u, t)
         elif u.phase == UserPhase.LOCALIZING:
             self._localizing(fx, u, t)
+        elif u.phase == UserPhase.CALIBRATING:
+            self._calibrating(fx, u, t)
         elif u.phase in (UserPhase.FOLLOWING, UserPhase.COUNTDOWN):
             self._following(fx, u, t)
         elif u.phase == UserPhase.READY and not self._any_airborne(u.name):

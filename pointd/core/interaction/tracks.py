@@ -31,6 +31,7 @@ class UserPhase(enum.StrEnum):
     READY = "ready"
     SELECTING = "selecting"
     LOCALIZING = "localizing"
+    CALIBRATING = "calibrating"
     FOLLOWING = "following"
     PAUSED = "paused"
     COUNTDOWN = "countdown"
