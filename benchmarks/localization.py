@@ -42,7 +42,12 @@ from benchmarks.lfm_cases import (
     thesis_localize,
     timed,
 )
+from pointd.core.engine import InteractionConfig
 from pointd.core.localization import PointingNoise, localize, localize_lagged, warm_up
+from pointd.core.pointing import BodyModel, PointingModel
+from pointd.sim.population import deciles, draw_person, parse_people
+from pointd.sim.trials import head_error as head_error_frame
+from pointd.sim.trials import run_trial, session_pairs
 
 log = logging.getLogger(__name__)
 
@@ -286,6 +291,190 @@ def verdicts(results: dict) -> list[str]:
     return out
 
 
+# ------------------------------------------------------------------------------------------------
+# The daemon's path: the real Engine, a population of simulated people
+# ------------------------------------------------------------------------------------------------
+
+#: Candidate engine settings the daemon section can compare on the same sessions (--candidates):
+#: how the defaults in config/pointd.toml were chosen (by the worst population decile).
+CANDIDATES: dict[str, dict] = {
+    "default": {},
+    "delay0": {"loc_ray_delay_s": 0.0},
+    "delay0.25": {"loc_ray_delay_s": 0.25},
+    "noise": {"loc_noise_model": True},
+    "min4.5": {"loc_min_duration_s": 4.5},
+    "min5": {"loc_min_duration_s": 5.0},
+    "unc0.2": {"loc_uncertainty_m": 0.2},
+    "window6": {"loc_window_s": 6.0},
+}
+THESIS_WINDOW_S = 5.0
+
+
+def run_daemon_trials(
+    seeds: list[int], sessions: int, candidates: list[str], progress: bool = True
+) -> list[dict]:
+    """Every (person, session): each candidate's engine run to acceptance, and the thesis method
+    (BFGS from zero, rays through the same configured body, odometry at the ray times) on the
+    first THESIS_WINDOW_S seconds of the same session."""
+    out = []
+    t_start = time.monotonic()
+    for i, seed in enumerate(seeds):
+        person = draw_person(seed)
+        model = PointingModel(BodyModel.from_height(person.height, person.handedness))
+        for s in range(sessions):
+            rec = run_trial(person, s, record_s=THESIS_WINDOW_S)
+            _, o, d, pts = session_pairs(rec, model, THESIS_WINDOW_S)
+            est = thesis_localize(o, d, pts)
+            row = {
+                "person": seed,
+                "session": s,
+                "lag_true_s": person.lag_s,
+                "wobble_deg": person.wobble_deg,
+                "height": person.height,
+                "thesis_err": head_error_frame(rec.frame, (*est.translation, est.yaw), rec.height),
+            }
+            for name in candidates:
+                ic = InteractionConfig(**CANDIDATES[name])
+                tr = run_trial(person, s, ic)
+                row[f"{name}_accepted"] = tr.accepted
+                row[f"{name}_time"] = tr.time_to_accept_s
+                row[f"{name}_err"] = tr.head_error_m
+                row[f"{name}_lag"] = tr.lag_s
+            out.append(row)
+        if progress and (i + 1) % max(1, len(seeds) // 20) == 0:
+            done = out[-sessions:]
+            errs = ", ".join(
+                f"{n} {np.nanmedian([_nan(r[f'{n}_err']) for r in done]):.2f}" for n in candidates
+            )
+            print(
+                f"  person {i + 1}/{len(seeds)} (seed {seed}): head err {errs}, thesis "
+                f"{np.median([r['thesis_err'] for r in done]):.2f} m  "
+                f"[{time.monotonic() - t_start:.0f} s]",
+                flush=True,
+            )
+    return out
+
+
+def _nan(x: float | None) -> float:
+    return math.nan if x is None else float(x)
+
+
+def _stats(values: list[float]) -> dict:
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)
+    if not len(v):
+        return {"n": 0, "median": None, "p90": None}
+    return {"n": len(v), "median": float(np.median(v)), "p90": float(np.percentile(v, 90))}
+
+
+def summarize_daemon(rows: list[dict], name: str) -> dict:
+    """One candidate against the thesis method: overall, per person, per population decile.
+
+    People are ranked by how hard they are for both methods alike (their mean head error over
+    sessions, averaged between the candidate and the thesis method, unaccepted sessions
+    counted at the thesis's error), so neither method's noise picks the decile; decile 10 is
+    the hardest tenth. Also the worst person (highest median error of the candidate)."""
+    acc = [bool(r[f"{name}_accepted"]) for r in rows]
+    out: dict = {
+        "sessions": len(rows),
+        "people": len({r["person"] for r in rows}),
+        "acceptance": float(np.mean(acc)),
+        "time_to_accept_s": _stats([_nan(r[f"{name}_time"]) for r in rows]),
+        "head_err_m": _stats([_nan(r[f"{name}_err"]) for r in rows]),
+        "thesis_head_err_m": _stats([r["thesis_err"] for r in rows]),
+    }
+    people: dict[int, list[dict]] = {}
+    for r in rows:
+        people.setdefault(r["person"], []).append(r)
+    keys, per = [], []
+    for pid, rs in people.items():
+        ours = [_nan(r[f"{name}_err"]) for r in rs]
+        th = [r["thesis_err"] for r in rs]
+        both = [(o if math.isfinite(o) else t) + t for o, t in zip(ours, th, strict=True)]
+        keys.append(float(np.mean(both)) / 2)
+        per.append(
+            {
+                "person": pid,
+                "median_m": float(np.nanmedian(ours)) if np.isfinite(ours).any() else None,
+                "thesis_median_m": float(np.median(th)),
+                "accepted": float(np.mean([bool(r[f"{name}_accepted"]) for r in rs])),
+            }
+        )
+    worst = max(per, key=lambda p: -1.0 if p["median_m"] is None else p["median_m"])
+    out["worst_person"] = worst
+    groups = deciles(range(len(per)), keys)
+    dec = []
+    for k, members in enumerate(groups, start=1):
+        ids = {per[int(i)]["person"] for i in members}
+        rs = [r for r in rows if r["person"] in ids]
+        if not rs:
+            continue
+        dec.append(
+            {
+                "decile": k,
+                "people": len(ids),
+                "acceptance": float(np.mean([bool(r[f"{name}_accepted"]) for r in rs])),
+                "time_to_accept_s": _stats([_nan(r[f"{name}_time"]) for r in rs]),
+                "head_err_m": _stats([_nan(r[f"{name}_err"]) for r in rs]),
+                "thesis_head_err_m": _stats([r["thesis_err"] for r in rs]),
+            }
+        )
+    out["deciles"] = dec
+    lags = np.asarray([_nan(r[f"{name}_lag"]) for r in rows])
+    out["lag_used_share"] = float(np.mean(lags[np.isfinite(lags)] > 0)) if len(lags) else None
+    return out
+
+
+def daemon_table(summary: dict) -> str:
+    """Per-decile rows of one candidate next to the thesis method at 5 s."""
+    lines = [
+        "| decile | people | accepted | time to accept med / p90 [s] "
+        "| head err med / p90 [m]: daemon | thesis 5 s | daemon / thesis (median) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+
+    def fmt(st: dict) -> str:
+        if not st["n"]:
+            return "- / -"
+        return f"{st['median']:.2f} / {st['p90']:.2f}"
+
+    rows = [("all", summary), *((str(d["decile"]), d) for d in summary["deciles"])]
+    for label, d in rows:
+        ours, th = d["head_err_m"], d["thesis_head_err_m"]
+        ratio = ours["median"] / th["median"] if ours["n"] and th["median"] else math.nan
+        lines.append(
+            f"| {label} | {d.get('people', '')} | {100 * d['acceptance']:.1f}% "
+            f"| {fmt(d['time_to_accept_s'])} | {fmt(ours)} | {fmt(th)} | {ratio:.2f} |"
+        )
+    return "\n".join(lines)
+
+
+def daemon_verdicts(summary: dict, name: str) -> list[str]:
+    """The issue's targets for one candidate, as sentences."""
+    out = []
+    acc = summary["acceptance"]
+    out.append(
+        f"daemon path [{name}]: accepted in {100 * acc:.1f}% of {summary['sessions']} sessions "
+        f"(target >= 95%) {'ok' if acc >= 0.95 else 'MISSED'}"
+    )
+    tta = summary["time_to_accept_s"]["median"]
+    if tta is not None:
+        out.append(
+            f"daemon path [{name}]: median time to accept {tta:.2f} s (target <= 5 s) "
+            f"{'ok' if tta <= 5.0 else 'MISSED'}"
+        )
+    for label, d in (("all people", summary), ("worst decile", summary["deciles"][-1])):
+        ours, th = d["head_err_m"]["median"], d["thesis_head_err_m"]["median"]
+        if ours is None or not th:
+            continue
+        gain = 1.0 - ours / th
+        out.append(
+            f"daemon path [{name}], {label}: median head error {ours:.3f} m vs thesis 5 s "
+            f"{th:.3f} m, {100 * gain:.0f}% lower (target >= 20%) "
+            f"{'ok' if gain >= 0.2 else 'MISSED'}"
+        )
+    return out
+
+
 def _cell_order(item: tuple[str, dict]) -> tuple[float, float]:
     """Sort key of a "sigma@duration" cell: by sigma, then duration."""
     sigma, dur = item[0].split("@")
@@ -309,7 +498,26 @@ def main(argv: list[str] | None = None) -> int:
         default=list(PATTERN_DURATIONS),
         help="window lengths of the daemon-patterns section, s (none: skip it)",
     )
+    ap.add_argument(
+        "--people",
+        default=None,
+        help="daemon-path section: N people (seeds 0..N-1) or a seed range A-B "
+        "(default: 200, --quick 10; 0 skips it)",
+    )
+    ap.add_argument("--sessions", type=int, default=None, help="sessions per person (default 3)")
+    ap.add_argument(
+        "--candidates",
+        nargs="*",
+        default=["default"],
+        choices=list(CANDIDATES),
+        help="engine settings to compare on the same sessions (daemon-path section)",
+    )
+    ap.add_argument(
+        "--daemon-only", action="store_true", help="only the daemon-path section"
+    )
     args = ap.parse_args(argv)
+    if args.daemon_only:
+        args.durations, args.pattern_durations = [], []
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     replicas = args.replicas or (10 if args.quick else 100)
     rng = np.random.default_rng(args.seed)
@@ -355,6 +563,20 @@ def main(argv: list[str] | None = None) -> int:
                 f"{100 * c['pointd_id4_rate']:.1f}%  [{time.monotonic() - t_start:.0f} s]",
                 flush=True,
             )
+    people_spec = args.people if args.people is not None else ("10" if args.quick else "200")
+    seeds = [] if people_spec == "0" else parse_people(people_spec)
+    sessions = args.sessions or 3
+    daemon: dict[str, dict] = {}
+    if seeds:
+        print(
+            f"daemon path: {len(seeds)} people x {sessions} sessions, engine "
+            f"{', '.join(args.candidates)} vs thesis at {THESIS_WINDOW_S:g} s",
+            flush=True,
+        )
+        rows = run_daemon_trials(seeds, sessions, args.candidates)
+        raw["daemon"] = {"rows": rows}
+        for name in args.candidates:
+            daemon[name] = summarize_daemon(rows, name)
     # Sort rows by sigma then duration for the tables.
     cells = dict(sorted(cells.items(), key=_cell_order))
     patterns = dict(sorted(patterns.items(), key=_cell_order))
@@ -371,11 +593,25 @@ def main(argv: list[str] | None = None) -> int:
         },
         "cells": cells,
         "patterns": patterns,
+        "daemon": daemon,
     }
+    results["config"]["people"] = seeds
+    results["config"]["sessions_per_person"] = sessions
     results["verdicts"] = verdicts(results)
-    table = markdown_table(results)
+    for name, summary in daemon.items():
+        results["verdicts"] += daemon_verdicts(summary, name)
+    table = markdown_table(results) if cells else ""
     print()
     print(table)
+    for name, summary in daemon.items():
+        print()
+        print(f"Daemon path [{name}], by population decile (10 = hardest):")
+        print(daemon_table(summary))
+        w = summary["worst_person"]
+        print(
+            f"worst person: seed {w['person']}, median head error {w['median_m']} m "
+            f"(thesis {w['thesis_median_m']:.3f} m), accepted {100 * w['accepted']:.0f}%"
+        )
     if patterns:
         print()
         print("Identification on the daemon's own patterns (pointd.core.interaction.session_patterns):")

@@ -150,6 +150,12 @@ def format_report(res: dict) -> str:
             f"  final landing error {le['error']:.2f} m "
             f"(radial {le['radial']:+.2f}, tangential {le['tangential']:+.2f})"
         )
+    if "before_deg" in res:  # the calibrate scenario
+        lines.append(
+            f"  mean ray-to-robot angle: {res['before_deg']:.1f} deg before calibration, "
+            f"{res['after_deg']:.1f} after ({res['held_out_deg']:.1f} on held-out positions), "
+            f"{_fmt(res.get('restored_deg'))} deg after the restart"
+        )
     if "identified" in res:
         lines.append(
             f"  followed {res['followed']}, identified {res['identified']} "
@@ -420,3 +426,89 @@ def run_with_config(
     if rec is not None:  # held open past the Supervisor's close for the metrics
         rec.finish(res)
     return res
+
+
+def _headline(res: dict) -> tuple[str, float | None]:
+    """The one number a scenario is judged by per person (smaller is better)."""
+    summ = res.get("summary") or {}
+    for key, label in (
+        ("restored_deg", "mean angle after calibration and restart [deg]"),
+        ("head_error_m", "head position error [m]"),
+    ):
+        if key in res:
+            return label, res[key]
+    for key, label in (
+        ("landing_error_m", "median landing error [m]"),
+        ("time_to_target_s", "median time to target [s]"),
+    ):
+        if key in summ and summ[key].get("n"):
+            return label, summ[key]["median"]
+    return "completed", None
+
+
+def run_people(name: str, seeds: list[int], session_seed: int = 0) -> dict:
+    """Scenario `name` once per simulated person (pointd.sim.population): their body, lag,
+    wobble, tremor, drift and strap slant, the engine told their height (the calibrate
+    scenario keeps the uncalibrated default body). Per-person results and the worst person."""
+    from pointd.core.pointing import BodyModel
+    from pointd.sim.population import draw_person
+
+    rows = []
+    for seed in seeds:
+        p = draw_person(seed)
+        base = scenarios.get(name)
+        traits = {
+            "lag_s": p.lag_s,
+            "tremor_deg": p.tremor_deg,
+            "tremor_hz": p.tremor_hz,
+            "wobble_deg": p.wobble_deg,
+            "wobble_tau_s": p.wobble_tau_s,
+            "drift_deg_per_min": p.drift_deg_per_min,
+            "pitch_bias_deg": p.pitch_bias_deg,
+        }
+        model = base.model_body if name == "calibrate" else BodyModel.from_height(
+            p.height, p.handedness
+        )
+        sc = scenarios.with_overrides(base, true_body=p.body, person=traits, model_body=model)
+        res = run_scenario(name, seed=session_seed, scenario=sc)
+        label, value = _headline(res)
+        rows.append({"person": seed, "height": p.height, "lag_s": p.lag_s, "passed": _passed(res),
+                     "metric": value, **{k: res.get(k) for k in ("failure",)}})
+    values = [r["metric"] for r in rows if r["metric"] is not None]
+    worst = max(rows, key=lambda r: -math.inf if r["metric"] is None else r["metric"])
+    return {
+        "scenario": name,
+        "metric": _headline(res)[0],
+        "people": rows,
+        "passed": sum(r["passed"] for r in rows),
+        "median": float(np.median(values)) if values else None,
+        "p90": float(np.percentile(values, 90)) if values else None,
+        "worst": worst,
+    }
+
+
+def run_people_cli(name: str, people: str, json_out: bool = False, seed: int = 0) -> int:
+    """`pointd sim SCENARIO --people N`: exit 0 if every person passed."""
+    from pointd.sim.population import parse_people
+
+    if name not in scenarios.SCENARIOS:
+        print(f"pointd sim: unknown scenario {name!r} (known: {', '.join(scenarios.SCENARIOS)})",
+              file=sys.stderr)
+        return 2
+    try:
+        seeds = parse_people(people)
+    except ValueError as exc:
+        print(f"pointd sim: --people: {exc}", file=sys.stderr)
+        return 2
+    out = run_people(name, seeds, seed)
+    if json_out:
+        print(json.dumps(out, indent=2, default=str))
+    else:
+        print(f"scenario {name}, {len(seeds)} simulated people: {out['metric']}")
+        for r in out["people"]:
+            print(f"  person {r['person']:>4} ({r['height']:.2f} m, lag {r['lag_s']:.2f} s): "
+                  f"{_fmt(r['metric'])}  {'ok' if r['passed'] else 'FAILED ' + str(r['failure'])}")
+        w = out["worst"]
+        print(f"  median {_fmt(out['median'])}, p90 {_fmt(out['p90'])}, worst person "
+              f"{w['person']}: {_fmt(w['metric'])}; passed {out['passed']}/{len(seeds)}")
+    return 0 if out["passed"] == len(seeds) else 1
