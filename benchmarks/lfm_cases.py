@@ -34,6 +34,7 @@ from pointd.core.interaction import pattern_offset, session_patterns
 from pointd.core.localization import mean_angle
 from pointd.core.pointing import BodyModel, PointingModel
 from pointd.sim.person import true_arm_quaternion
+from pointd.sim.population import Person
 
 RAY_HZ = 50.0
 VO_HZ = 30.0
@@ -141,27 +142,39 @@ def follow(
     rng: np.random.Generator,
     target: Callable[[NDArray[np.float64]], NDArray[np.float64]],
     t: NDArray[np.float64],
+    person: Person | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Rays (origins, directions) of the operator following target(times) -> (N,3) in {H}.
 
     The true arm puts the fingertip on the eye-target line from the offset shoulder, lags the
     target, trembles and wobbles about it, and the IMU heading drifts from the calibration at
-    t[0]; the rays come from the model the system uses (the thesis model, offset 0)."""
+    t[0]; the rays come from the model the system uses (the thesis model, offset 0). With a
+    `person` (pointd.sim.population) their body, lag, wobble, tremor and drift are used and the
+    model is the body their stature gives (`[users.body] height`)."""
     n = len(t)
-    lag = float(rng.uniform(LAG[0], LAG[1]))  # the arm trails the drone
+    if person is None:
+        body, model = TRUE_BODY, MODEL
+        lag = float(rng.uniform(LAG[0], LAG[1]))  # the arm trails the drone
+        tremor, wobble_std, wobble_tau = TREMOR, WOBBLE, 0.5
+        drift_rate = float(rng.uniform(-DRIFT, DRIFT))  # IMU heading drift, rad/s
+    else:
+        body = person.body
+        model = PointingModel(BodyModel.from_height(person.height, person.handedness))
+        lag, wobble_tau = person.lag_s, person.wobble_tau_s
+        tremor, wobble_std = math.radians(person.tremor_deg), math.radians(person.wobble_deg)
+        drift_rate = math.radians(person.drift_deg_per_min) / 60.0
     aim = target(t - lag)
     # Tremor (fast) and pointing wobble (slow) as small rotation vectors about the eyes.
-    wobble = _ar1(rng, n, 1 / RAY_HZ, 0.05, TREMOR) + _ar1(rng, n, 1 / RAY_HZ, 0.5, WOBBLE)
-    drift_rate = float(rng.uniform(-DRIFT, DRIFT))  # IMU heading drift, rad/s
+    wobble = _ar1(rng, n, 1 / RAY_HZ, 0.05, tremor) + _ar1(rng, n, 1 / RAY_HZ, wobble_tau, wobble_std)
     drift0 = float(rng.uniform(-math.pi, math.pi))  # IMU heading vs {H}: unknown to the solver
     qs = np.empty((n, 4))
-    eyes = TRUE_BODY.eyes
+    eyes = body.eyes
     for i in range(n):
         v = aim[i] - eyes
         v = v + np.cross(wobble[i], v)
-        qs[i] = true_arm_quaternion(TRUE_BODY, eyes + v, None, drift0 + drift_rate * (t[i] - t[0]))
+        qs[i] = true_arm_quaternion(body, eyes + v, None, drift0 + drift_rate * (t[i] - t[0]))
     # The system calibrates heading once at the start: undo the initial drift only.
-    return MODEL.with_yaw_offset(-drift0).rays(qs)
+    return model.with_yaw_offset(-drift0).rays(qs)
 
 
 def ray_times(duration: float, start: float = 0.0) -> NDArray[np.float64]:
@@ -169,11 +182,13 @@ def ray_times(duration: float, start: float = 0.0) -> NDArray[np.float64]:
     return start + np.arange(max(int(round(duration * RAY_HZ)), 3)) / RAY_HZ
 
 
-def make_rays(rng: np.random.Generator, session: Session, duration: float) -> Rays:
+def make_rays(
+    rng: np.random.Generator, session: Session, duration: float, person: Person | None = None
+) -> Rays:
     """Operator follows a random segment of the session's trajectory for `duration` seconds."""
     t = ray_times(duration)
     phase0 = float(rng.uniform())
-    origins, dirs = follow(rng, lambda tt: trajectory(session, tt, phase0), t)
+    origins, dirs = follow(rng, lambda tt: trajectory(session, tt, phase0), t, person)
     return Rays(session, t, origins, dirs, phase0)
 
 
@@ -274,7 +289,9 @@ class PatternCase:
         return Robot(points, yaw, trans, t_vo, vo)
 
 
-def make_pattern_case(rng: np.random.Generator, n_robots: int, duration: float) -> PatternCase:
+def make_pattern_case(
+    rng: np.random.Generator, n_robots: int, duration: float, person: Person | None = None
+) -> PatternCase:
     """A session of n_robots flying the daemon's patterns; the operator follows a random one."""
     patterns = session_patterns(n_robots)
     followed = int(rng.integers(n_robots))
@@ -291,7 +308,9 @@ def make_pattern_case(rng: np.random.Generator, n_robots: int, duration: float) 
     t = ray_times(duration, float(rng.uniform(0.0, PATTERN_WINDOW_START)))
     case = PatternCase(t, np.empty((0, 3)), np.empty((0, 3)), followed, frames, starts, patterns)
     yaw, trans = frames[followed]
-    origins, dirs = follow(rng, lambda tt: case.path_r(followed, tt) @ _rz(yaw).T + trans, t)
+    origins, dirs = follow(
+        rng, lambda tt: case.path_r(followed, tt) @ _rz(yaw).T + trans, t, person
+    )
     return dataclasses.replace(case, origins=origins, directions=dirs)
 
 

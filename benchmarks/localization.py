@@ -46,8 +46,8 @@ from pointd.core.engine import InteractionConfig
 from pointd.core.localization import PointingNoise, localize, localize_lagged, warm_up
 from pointd.core.pointing import BodyModel, PointingModel
 from pointd.sim.population import deciles, draw_person, parse_people
+from pointd.sim.trials import calibrate_person, run_trial, session_pairs
 from pointd.sim.trials import head_error as head_error_frame
-from pointd.sim.trials import run_trial, session_pairs
 
 log = logging.getLogger(__name__)
 
@@ -76,8 +76,11 @@ def _id_key(est) -> float:
     return score if math.isfinite(score) else est.residual
 
 
-def run_cell(rng: np.random.Generator, duration: float, replicas: int, sigmas=SIGMAS) -> dict:
-    """All replicas of one window length, for every sigma (rays shared across sigmas)."""
+def run_cell(
+    rng: np.random.Generator, duration: float, replicas: int, sigmas=SIGMAS, people=()
+) -> dict:
+    """All replicas of one window length, for every sigma (rays shared across sigmas); with
+    `people` (population Persons) replica k is followed by people[k % len(people)]."""
     rec = {
         s: {f"{m}_{k}": [] for m in METHODS for k in ("err", "time", "id", "residual")}
         | {"pointd_uncertainty": []}
@@ -85,7 +88,7 @@ def run_cell(rng: np.random.Generator, duration: float, replicas: int, sigmas=SI
     }
     for rep in range(replicas):
         session = SESSIONS[rep % len(SESSIONS)]
-        rays = make_rays(rng, session, duration)
+        rays = make_rays(rng, session, duration, people[rep % len(people)] if people else None)
         decoy_session = other_session(rng, session)
         decoy_phase = float(rng.uniform())
         for sigma in sigmas:
@@ -108,7 +111,7 @@ PATTERN_DURATIONS = (1.0, 2.0, 3.0, 5.0, 10.0)
 
 
 def run_pattern_cell(
-    rng: np.random.Generator, duration: float, replicas: int, sigmas=SIGMAS
+    rng: np.random.Generator, duration: float, replicas: int, sigmas=SIGMAS, people=()
 ) -> dict:
     """Identification on the daemon's own patterns (lfm_cases.PatternCase), every sigma.
 
@@ -117,9 +120,10 @@ def run_pattern_cell(
     rec = {
         s: {f"{m}_id": [] for m in METHODS} | {"pointd_err": [], "pointd_id4": []} for s in sigmas
     }
-    for _ in range(replicas):
-        two = make_pattern_case(rng, 2, duration)
-        four = make_pattern_case(rng, 4, duration)
+    for rep in range(replicas):
+        person = people[rep % len(people)] if people else None
+        two = make_pattern_case(rng, 2, duration, person)
+        four = make_pattern_case(rng, 4, duration, person)
         for sigma in sigmas:
             r = rec[sigma]
             robots = [two.robot(rng, k, sigma) for k in range(2)]
@@ -305,7 +309,12 @@ CANDIDATES: dict[str, dict] = {
     "min4.5": {"loc_min_duration_s": 4.5},
     "min5": {"loc_min_duration_s": 5.0},
     "unc0.2": {"loc_uncertainty_m": 0.2},
+    "unc0.15": {"loc_uncertainty_m": 0.15},
+    "unc0.2+min4.5": {"loc_uncertainty_m": 0.2, "loc_min_duration_s": 4.5},
+    "unc0.2+noise": {"loc_uncertainty_m": 0.2, "loc_noise_model": True},
     "window6": {"loc_window_s": 6.0},
+    # The defaults, for a user who ran `pointctl calibrate` first (pointd.sim.trials).
+    "calibrated": {},
 }
 THESIS_WINDOW_S = 5.0
 
@@ -321,6 +330,7 @@ def run_daemon_trials(
     for i, seed in enumerate(seeds):
         person = draw_person(seed)
         model = PointingModel(BodyModel.from_height(person.height, person.handedness))
+        cal = calibrate_person(person) if "calibrated" in candidates else None
         for s in range(sessions):
             rec = run_trial(person, s, record_s=THESIS_WINDOW_S)
             _, o, d, pts = session_pairs(rec, model, THESIS_WINDOW_S)
@@ -335,11 +345,14 @@ def run_daemon_trials(
             }
             for name in candidates:
                 ic = InteractionConfig(**CANDIDATES[name])
-                tr = run_trial(person, s, ic)
+                tr = run_trial(person, s, ic, calibration=cal if name == "calibrated" else None)
                 row[f"{name}_accepted"] = tr.accepted
                 row[f"{name}_time"] = tr.time_to_accept_s
                 row[f"{name}_err"] = tr.head_error_m
                 row[f"{name}_lag"] = tr.lag_s
+            if cal is not None:
+                row["calibration_before_deg"] = cal["before_deg"]
+                row["calibration_held_out_deg"] = cal["held_out_deg"]
             out.append(row)
         if progress and (i + 1) % max(1, len(seeds) // 20) == 0:
             done = out[-sessions:]
@@ -419,8 +432,41 @@ def summarize_daemon(rows: list[dict], name: str) -> dict:
             }
         )
     out["deciles"] = dec
+    if name == "calibrated" and rows and "calibration_before_deg" in rows[0]:
+        per_person = {r["person"]: r for r in rows}.values()  # one calibration per person
+        out["calibration_before_deg"] = _stats([r["calibration_before_deg"] for r in per_person])
+        out["calibration_held_out_deg"] = _stats(
+            [r["calibration_held_out_deg"] for r in per_person]
+        )
     lags = np.asarray([_nan(r[f"{name}_lag"]) for r in rows])
     out["lag_used_share"] = float(np.mean(lags[np.isfinite(lags)] > 0)) if len(lags) else None
+    return out
+
+
+def lag_comparison(rows: list[dict], auto: str = "default", fixed: str = "delay0") -> list[dict]:
+    """`auto` against `fixed` (lag 0) per decile of the person's true lag: median head errors,
+    and the paired bootstrap 90% interval of their difference (sessions both accepted)."""
+    both = [
+        r for r in rows if r.get(f"{auto}_err") is not None and r.get(f"{fixed}_err") is not None
+    ]
+    out = []
+    for k, members in enumerate(deciles(range(len(both)), [r["lag_true_s"] for r in both]), 1):
+        rs = [both[int(i)] for i in members]
+        if len(rs) < 2:
+            continue
+        a = np.array([r[f"{auto}_err"] for r in rs])
+        b = np.array([r[f"{fixed}_err"] for r in rs])
+        lags = [r["lag_true_s"] for r in rs]
+        out.append(
+            {
+                "decile": k,
+                "lag_s": [float(min(lags)), float(max(lags))],
+                "sessions": len(rs),
+                f"{auto}_median_m": float(np.median(a)),
+                f"{fixed}_median_m": float(np.median(b)),
+                "median_diff_ci_m": paired_ci(a, b, 50),
+            }
+        )
     return out
 
 
@@ -469,7 +515,7 @@ def daemon_verdicts(summary: dict, name: str) -> list[str]:
         gain = 1.0 - ours / th
         out.append(
             f"daemon path [{name}], {label}: median head error {ours:.3f} m vs thesis 5 s "
-            f"{th:.3f} m, {100 * gain:.0f}% lower (target >= 20%) "
+            f"{th:.3f} m, {100 * gain:+.0f}% lower (target >= 20% lower) "
             f"{'ok' if gain >= 0.2 else 'MISSED'}"
         )
     return out
@@ -515,6 +561,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--daemon-only", action="store_true", help="only the daemon-path section"
     )
+    ap.add_argument(
+        "--rows",
+        type=Path,
+        nargs="*",
+        default=None,
+        help="summarize the daemon-path rows of earlier runs' JSON instead of running (merges "
+        "runs split over seed ranges)",
+    )
     args = ap.parse_args(argv)
     if args.daemon_only:
         args.durations, args.pattern_durations = [], []
@@ -524,6 +578,12 @@ def main(argv: list[str] | None = None) -> int:
     warm_up()  # compile the solver's numba kernels before anything is timed
     cells: dict[str, dict] = {}
     raw: dict[str, dict] = {}
+    # With --people, the thesis-session and pattern sections cycle through those people too
+    # (default: the one simulated operator of lfm_cases, comparable with the thesis's figures).
+    section_people = [draw_person(s) for s in parse_people(args.people)] if args.people not in (
+        None,
+        "0",
+    ) else []
     t_start = time.monotonic()
     print(
         f"localization benchmark: {replicas} replicas x {len(args.durations)} windows x "
@@ -531,7 +591,7 @@ def main(argv: list[str] | None = None) -> int:
         flush=True,
     )
     for dur in args.durations:
-        rec = run_cell(rng, dur, replicas)
+        rec = run_cell(rng, dur, replicas, people=section_people)
         for sigma in SIGMAS:
             key = f"{sigma:g}@{dur:g}"
             cells[key] = summarize(rec[sigma])
@@ -552,7 +612,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     patterns: dict[str, dict] = {}
     for dur in args.pattern_durations:
-        rec = run_pattern_cell(rng, dur, replicas)
+        rec = run_pattern_cell(rng, dur, replicas, people=section_people)
         for sigma in SIGMAS:
             key = f"{sigma:g}@{dur:g}"
             patterns[key] = c = summarize_patterns(rec[sigma])
@@ -564,7 +624,7 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
     people_spec = args.people if args.people is not None else ("10" if args.quick else "200")
-    seeds = [] if people_spec == "0" else parse_people(people_spec)
+    seeds = [] if people_spec == "0" or args.rows else parse_people(people_spec)
     sessions = args.sessions or 3
     daemon: dict[str, dict] = {}
     if seeds:
@@ -574,9 +634,15 @@ def main(argv: list[str] | None = None) -> int:
             flush=True,
         )
         rows = run_daemon_trials(seeds, sessions, args.candidates)
+    if args.rows:
+        rows = [r for f in args.rows for r in json.loads(f.read_text())["raw"]["daemon"]["rows"]]
+        seeds = sorted({r["person"] for r in rows})
+    if seeds:
         raw["daemon"] = {"rows": rows}
         for name in args.candidates:
             daemon[name] = summarize_daemon(rows, name)
+        if {"default", "delay0"} <= set(args.candidates):
+            daemon["lag_vs_zero"] = {"by_true_lag_decile": lag_comparison(rows)}
     # Sort rows by sigma then duration for the tables.
     cells = dict(sorted(cells.items(), key=_cell_order))
     patterns = dict(sorted(patterns.items(), key=_cell_order))
@@ -599,11 +665,27 @@ def main(argv: list[str] | None = None) -> int:
     results["config"]["sessions_per_person"] = sessions
     results["verdicts"] = verdicts(results)
     for name, summary in daemon.items():
-        results["verdicts"] += daemon_verdicts(summary, name)
+        if name != "lag_vs_zero":
+            results["verdicts"] += daemon_verdicts(summary, name)
+    for d in daemon.get("lag_vs_zero", {}).get("by_true_lag_decile", []):
+        lo, hi = d["median_diff_ci_m"]
+        if lo > 0:
+            verdict = "worse beyond sampling noise"
+        elif hi < 0:
+            verdict = "better beyond sampling noise"
+        else:
+            verdict = "no difference beyond sampling noise"
+        results["verdicts"].append(
+            f"lag auto vs 0, true lag {d['lag_s'][0]:.2f}-{d['lag_s'][1]:.2f} s: median head error "
+            f"{d['default_median_m']:.3f} vs {d['delay0_median_m']:.3f} m, paired 90% CI of the "
+            f"difference [{lo:+.3f}, {hi:+.3f}] m: {verdict}"
+        )
     table = markdown_table(results) if cells else ""
     print()
     print(table)
     for name, summary in daemon.items():
+        if name == "lag_vs_zero":
+            continue
         print()
         print(f"Daemon path [{name}], by population decile (10 = hardest):")
         print(daemon_table(summary))

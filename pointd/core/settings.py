@@ -140,7 +140,7 @@ class InteractionConfig:
     ground_follow_height: float | None = None
     loc_residual_deg: float = 10.0
     loc_ray_delay_s: float | str = "auto"
-    loc_uncertainty_m: float = 0.3
+    loc_uncertainty_m: float = 0.2
     loc_separation: float = 1.5
     loc_window_s: float = 10.0
     # Not before 4 s: the session patterns tell robots apart from 2 s (benchmarks/localization),

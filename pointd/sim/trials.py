@@ -17,11 +17,13 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from pointd.core.calibration import BodyCalibration
 from pointd.core.engine import Engine, InteractionConfig
 from pointd.core.interaction import to_h, to_r
 from pointd.core.localization import pair_by_time
 from pointd.core.pointing import BodyModel, PointingModel
 from pointd.core.settings import SafetyConfig
+from pointd.runtime import calibrations
 from pointd.sim.population import Person
 from pointd.sim.scenarios import USER, RobotSetup, Scenario, World
 
@@ -75,6 +77,56 @@ def _setup(rng: np.random.Generator) -> tuple[RobotSetup, float]:
     return setup, altitude
 
 
+def _traits(person: Person) -> dict:
+    return {
+        "lag_s": person.lag_s,
+        "tremor_deg": person.tremor_deg,
+        "tremor_hz": person.tremor_hz,
+        "wobble_deg": person.wobble_deg,
+        "wobble_tau_s": person.wobble_tau_s,
+        "drift_deg_per_min": person.drift_deg_per_min,
+        "pitch_bias_deg": person.pitch_bias_deg,
+    }
+
+
+def calibrate_person(person: Person, seed: int = 99) -> dict | None:
+    """Body calibration of `person` through the real engine flow (the user gave their height,
+    then ran `pointctl calibrate`): a robot with a known frame 2.5 m away visits 4 positions.
+    The stored-calibration dict, or None if the engine refused the fit."""
+    rng = np.random.default_rng([0xCA1, person.seed, seed])
+    bearing = float(rng.uniform(-0.6, 0.6))
+    start = (2.5 * math.cos(bearing), 2.5 * math.sin(bearing), 0.0)
+    setup = RobotSetup(ROBOT, start, (0.0, 0.0, 0.0, 0.0), known=True, takeoff_height=1.3)
+    sc = Scenario(
+        name="calibration",
+        description="body calibration",
+        robots=(setup,),
+        targets=(),
+        order=(),
+        interaction=InteractionConfig(land_by_pointing=False),
+        safety=SafetyConfig(geofence_min=(-6.0, -6.0, 0.0), geofence_max=(6.0, 6.0, 3.0)),
+        true_body=person.body,
+        model_body=BodyModel.from_height(person.height, person.handedness),
+        person=_traits(person),
+    )
+    world = World(sc, seed=int(rng.integers(2**31)))
+    world.engine.command("takeoff", {"robot": ROBOT}, world.t)
+    world.watch = ROBOT
+    world.person.follow()
+    started = False
+    while world.t < 90.0:
+        world.step()
+        if not started and world.state(ROBOT) == "autonomous":
+            world.engine.command("calibrate", {"body": True}, world.t)
+            started = True
+        for e in world.new_events:
+            if e.kind == "body_calibrated":
+                return e.data["calibration"]
+            if e.kind == "refused" and started:
+                return None
+    return None
+
+
 def run_trial(
     person: Person,
     session: int,
@@ -83,6 +135,7 @@ def run_trial(
     *,
     follow_lead_s: float = 1.5,
     record_s: float | None = None,
+    calibration: dict | None = None,
 ) -> Trial:
     """One session of `person` (seeded by person and session) through the real Engine.
 
@@ -91,6 +144,7 @@ def run_trial(
     With `record_s`, the engine is kept from accepting and the session is recorded for that
     many seconds of pattern instead: the data the same session gives any other method (the
     simulation is deterministic, so up to the engine's acceptance both runs are identical).
+    `calibration` (calibrate_person's result) configures the user as a stored one would.
     """
     rng = np.random.default_rng([0x7A1, person.seed, session])
     setup, altitude = _setup(rng)
@@ -100,15 +154,7 @@ def run_trial(
     body = model_body if model_body is not None else BodyModel.from_height(
         person.height, person.handedness
     )
-    traits = {
-        "lag_s": person.lag_s,
-        "tremor_deg": person.tremor_deg,
-        "tremor_hz": person.tremor_hz,
-        "wobble_deg": person.wobble_deg,
-        "wobble_tau_s": person.wobble_tau_s,
-        "drift_deg_per_min": person.drift_deg_per_min,
-        "pitch_bias_deg": person.pitch_bias_deg,
-    }
+    traits = _traits(person)
     sc = Scenario(
         name="trial",
         description="localization trial",
@@ -122,7 +168,11 @@ def run_trial(
         person=traits,
         time_limit_s=ic.loc_max_duration_s + 15.0,
     )
-    world = World(sc, seed=int(rng.integers(2**31)), engine=Engine(sc.engine_config()))
+    config = sc.engine_config()
+    if calibration is not None:
+        spec = calibrations.apply(config.users[0], BodyCalibration.from_dict(calibration))
+        config = replace(config, users=(spec,))
+    world = World(sc, seed=int(rng.integers(2**31)), engine=Engine(config))
     eng = world.engine
     eng.command("takeoff", {"robot": ROBOT}, world.t)
     world.watch = ROBOT

@@ -318,17 +318,23 @@ class MultiLocalizer:
         if len(ranking) < len(self._robots):
             return Identification(ranking, None, "waiting for data from every candidate")
         name, best = ranking[0]
-        if not self._robots[name].is_good_enough(best):
+        loc = self._robots[name]
+        lagged, test = best, None
+        if self.auto_lag and loc.duration >= loc.min_duration:
+            try:
+                lagged, test = loc.test_lag(best)
+            except ValueError as exc:
+                log.warning("lag test skipped: %s", exc)
+        # A lagging arm leaves correlated residuals at lag 0, which inflate the uncertainty:
+        # judge the best candidate at the lag the held-out test found.
+        if not loc.is_good_enough(lagged):
             return Identification(ranking, None, "best candidate not good enough yet")
         if len(ranking) > 1:
             runner = ranking[1][1].residual
             if runner < self.separation * best.residual or runner - best.residual < self.min_margin:
                 return Identification(ranking, None, "candidates not clearly separated")
         if self.auto_lag:
-            try:
-                best, self.lag_test = self._robots[name].test_lag(best)
-            except ValueError as exc:
-                log.warning("lag test skipped: %s", exc)
+            best, self.lag_test = lagged, test
             ranking[0] = (name, best)
         if self.noise is not None:
             ranking[0] = (name, self._refine(self._robots[name], best))
