@@ -313,8 +313,10 @@ CANDIDATES: dict[str, dict] = {
     "unc0.2+min4.5": {"loc_uncertainty_m": 0.2, "loc_min_duration_s": 4.5},
     "unc0.2+noise": {"loc_uncertainty_m": 0.2, "loc_noise_model": True},
     "window6": {"loc_window_s": 6.0},
-    # The defaults, for a user who ran `pointctl calibrate` first (pointd.sim.trials).
+    # The defaults, for a user who ran `pointctl calibrate` first (pointd.sim.trials), and for
+    # one who never gave their height (the thesis's default body).
     "calibrated": {},
+    "noheight": {},
 }
 THESIS_WINDOW_S = 5.0
 
@@ -345,7 +347,10 @@ def run_daemon_trials(
             }
             for name in candidates:
                 ic = InteractionConfig(**CANDIDATES[name])
-                tr = run_trial(person, s, ic, calibration=cal if name == "calibrated" else None)
+                body = BodyModel(handedness=person.handedness) if name == "noheight" else None
+                tr = run_trial(
+                    person, s, ic, body, calibration=cal if name == "calibrated" else None
+                )
                 row[f"{name}_accepted"] = tr.accepted
                 row[f"{name}_time"] = tr.time_to_accept_s
                 row[f"{name}_err"] = tr.head_error_m
@@ -432,12 +437,11 @@ def summarize_daemon(rows: list[dict], name: str) -> dict:
             }
         )
     out["deciles"] = dec
-    if name == "calibrated" and rows and "calibration_before_deg" in rows[0]:
+    if name == "calibrated":
         per_person = {r["person"]: r for r in rows}.values()  # one calibration per person
-        out["calibration_before_deg"] = _stats([r["calibration_before_deg"] for r in per_person])
-        out["calibration_held_out_deg"] = _stats(
-            [r["calibration_held_out_deg"] for r in per_person]
-        )
+        out["calibration_refused"] = sum("calibration_before_deg" not in r for r in per_person)
+        for key in ("calibration_before_deg", "calibration_held_out_deg"):
+            out[key] = _stats([_nan(r.get(key)) for r in per_person])
     lags = np.asarray([_nan(r[f"{name}_lag"]) for r in rows])
     out["lag_used_share"] = float(np.mean(lags[np.isfinite(lags)] > 0)) if len(lags) else None
     return out

@@ -86,3 +86,13 @@ def test_pitch_offset_raises_the_ray():
     assert abs(flat[2]) < 1e-12
     with pytest.raises(ValueError, match="pitch_offset"):
         PointingModel(pitch_offset=1.0)
+
+
+def test_sim_scenarios_take_people(capsys):
+    from pointd.sim.runner import run_people_cli
+
+    assert run_people_cli("identify", "2") == 0
+    out = capsys.readouterr().out
+    assert "2 simulated people: head position error [m]" in out
+    assert "person    1 (" in out and "worst person" in out
+    assert run_people_cli("identify", "0") == 2  # refused with a one-line reason

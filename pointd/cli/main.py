@@ -143,9 +143,11 @@ def sim(
     people: str | None,
 ) -> None:
     """Run a simulated session (study3d, landing, identify, ...) and print its metrics."""
-    from pointd.sim.runner import run_cli, run_people_cli
+    from pointd.sim.runner import run_cli
 
     if people is not None:
+        from pointd.sim.runner import run_people_cli
+
         sys.exit(run_people_cli(scenario, people, json_out, seed))
     live_port = port if live else None
     sys.exit(run_cli(scenario, json_out, realtime, config_path, seed, record, live_port))

@@ -88,19 +88,21 @@ class Person:
         """"right" or "left": the pointing arm."""
         return self.body.handedness
 
+    def traits(self) -> dict:
+        """SimPerson keyword arguments (all but the body), e.g. a Scenario's `person`."""
+        return {
+            "lag_s": self.lag_s,
+            "tremor_deg": self.tremor_deg,
+            "tremor_hz": self.tremor_hz,
+            "wobble_deg": self.wobble_deg,
+            "wobble_tau_s": self.wobble_tau_s,
+            "drift_deg_per_min": self.drift_deg_per_min,
+            "pitch_bias_deg": self.pitch_bias_deg,
+        }
+
     def sim(self, rng: np.random.Generator | int | None = None) -> SimPerson:
         """The SimPerson acting out this person (its noise from `rng`, default the seed)."""
-        return SimPerson(
-            self.body,
-            lag_s=self.lag_s,
-            tremor_deg=self.tremor_deg,
-            tremor_hz=self.tremor_hz,
-            wobble_deg=self.wobble_deg,
-            wobble_tau_s=self.wobble_tau_s,
-            drift_deg_per_min=self.drift_deg_per_min,
-            pitch_bias_deg=self.pitch_bias_deg,
-            seed=self.seed if rng is None else rng,
-        )
+        return SimPerson(self.body, **self.traits(), seed=self.seed if rng is None else rng)
 
     def summary(self) -> dict:
         """JSON-able traits (the body as its lengths)."""

@@ -457,23 +457,14 @@ def run_people(name: str, seeds: list[int], session_seed: int = 0) -> dict:
     for seed in seeds:
         p = draw_person(seed)
         base = scenarios.get(name)
-        traits = {
-            "lag_s": p.lag_s,
-            "tremor_deg": p.tremor_deg,
-            "tremor_hz": p.tremor_hz,
-            "wobble_deg": p.wobble_deg,
-            "wobble_tau_s": p.wobble_tau_s,
-            "drift_deg_per_min": p.drift_deg_per_min,
-            "pitch_bias_deg": p.pitch_bias_deg,
-        }
         model = base.model_body if name == "calibrate" else BodyModel.from_height(
             p.height, p.handedness
         )
-        sc = scenarios.with_overrides(base, true_body=p.body, person=traits, model_body=model)
+        sc = scenarios.with_overrides(base, true_body=p.body, person=p.traits(), model_body=model)
         res = run_scenario(name, seed=session_seed, scenario=sc)
         label, value = _headline(res)
         rows.append({"person": seed, "height": p.height, "lag_s": p.lag_s, "passed": _passed(res),
-                     "metric": value, **{k: res.get(k) for k in ("failure",)}})
+                     "metric": value, **{k: res.get(k) for k in ("failure", "before_deg")}})
     values = [r["metric"] for r in rows if r["metric"] is not None]
     worst = max(rows, key=lambda r: -math.inf if r["metric"] is None else r["metric"])
     return {

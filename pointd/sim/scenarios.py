@@ -771,7 +771,17 @@ def landing() -> Scenario:
         ),
         targets=targets,
         order=("1", "2", "4", "3", "1"),
-        interaction=InteractionConfig(follow_mode="ground", loc_max_duration_s=30.0),
+        # This participant's arm lags 0.3 s (PERSON), so it is configured with a fixed delay,
+        # and the smaller pattern keeps the unlocalized robot farther from the user in the
+        # small square. With the population's defaults ("auto" lag, radius 0.75) the first
+        # landing, which rests on the localized frame, was 0.9-1.1 m off (seeds 1-5; 0.4-0.8 m
+        # with these) and the robot came 0.78 m close to the user on seed 1 (0.93 m here).
+        interaction=InteractionConfig(
+            follow_mode="ground",
+            loc_max_duration_s=30.0,
+            loc_ray_delay_s=0.25,
+            pattern_radius=0.6,
+        ),
         safety=SafetyConfig(geofence_min=(-3.0, -3.0, 0.0), geofence_max=(3.0, 3.0, 2.5)),
         true_body=TRUE_BODY,
         model_body=MODEL_BODY,

@@ -77,18 +77,6 @@ def _setup(rng: np.random.Generator) -> tuple[RobotSetup, float]:
     return setup, altitude
 
 
-def _traits(person: Person) -> dict:
-    return {
-        "lag_s": person.lag_s,
-        "tremor_deg": person.tremor_deg,
-        "tremor_hz": person.tremor_hz,
-        "wobble_deg": person.wobble_deg,
-        "wobble_tau_s": person.wobble_tau_s,
-        "drift_deg_per_min": person.drift_deg_per_min,
-        "pitch_bias_deg": person.pitch_bias_deg,
-    }
-
-
 def calibrate_person(person: Person, seed: int = 99) -> dict | None:
     """Body calibration of `person` through the real engine flow (the user gave their height,
     then ran `pointctl calibrate`): a robot with a known frame 2.5 m away visits 4 positions.
@@ -107,7 +95,7 @@ def calibrate_person(person: Person, seed: int = 99) -> dict | None:
         safety=SafetyConfig(geofence_min=(-6.0, -6.0, 0.0), geofence_max=(6.0, 6.0, 3.0)),
         true_body=person.body,
         model_body=BodyModel.from_height(person.height, person.handedness),
-        person=_traits(person),
+        person=person.traits(),
     )
     world = World(sc, seed=int(rng.integers(2**31)))
     world.engine.command("takeoff", {"robot": ROBOT}, world.t)
@@ -154,7 +142,7 @@ def run_trial(
     body = model_body if model_body is not None else BodyModel.from_height(
         person.height, person.handedness
     )
-    traits = _traits(person)
+    traits = person.traits()
     sc = Scenario(
         name="trial",
         description="localization trial",

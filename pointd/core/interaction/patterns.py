@@ -22,10 +22,10 @@ PATTERN_RATES = {"circle": 1.0, "triangle": 0.7, "eight": 1.3, "arc": 0.85}
 #: every bearing, and a yaw turn of the robot frame cannot flip or shift it, so opposite
 #: signatures cannot be confused. Measured by benchmarks/localization.py (patterns section).
 #: The wave also makes the arm's lag observable: on a circle alone a lag is the same as turning
-#: the frame about the circle's centre. At 0.4 x radius (was 0.25) the held-out lag estimate
-#: (pointd.core.localization.held_out_lag) is within 0.07 s of the truth for 90% of the
-#: simulated population (0.12 s at 0.25), and the 5 s head error with it drops from 0.25 to
-#: 0.19 m median (benchmarks/localization.py, daemon path; 20 people x 2 sessions).
+#: the frame about the circle's centre. At 0.4 x radius (was 0.25) and radius 0.75 m (was
+#: 0.6) the held-out lag estimate (pointd.core.localization.held_out_lag) is within 0.07 s of
+#: the truth for 90% of 20 simulated people x 2 sessions (0.12 s before), and the median 5 s
+#: head error with it drops from 0.29 to 0.19 m (lag 0: 0.31 m either way).
 VERTICAL_AMPLITUDE = 0.4
 VERTICAL_RATE = 0.35
 
