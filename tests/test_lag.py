@@ -66,3 +66,16 @@ def test_ray_delay_accepts_auto_or_seconds():
     for bad in ("sometimes", -0.1, 3.0):
         with pytest.raises(ValueError, match="loc_ray_delay_s"):
             InteractionConfig(loc_ray_delay_s=bad)
+
+
+def test_a_slow_follower_is_accepted_at_the_lag_found():
+    """Population person 49 lags 0.35 s: judged at lag 0 the residuals are so correlated that
+    the frame's uncertainty never fell below the bound and localization gave up at 25 s."""
+    from pointd.sim.population import draw_person
+    from pointd.sim.trials import run_trial
+
+    person = draw_person(49)
+    assert person.lag_s > 0.3
+    trial = run_trial(person, 0)
+    assert trial.accepted and trial.time_to_accept_s < 15.0
+    assert trial.lag_s >= 0.2 and trial.head_error_m < 0.4
