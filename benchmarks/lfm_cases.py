@@ -156,16 +156,18 @@ def follow(
         body, model = TRUE_BODY, MODEL
         lag = float(rng.uniform(LAG[0], LAG[1]))  # the arm trails the drone
         tremor, wobble_std, wobble_tau = TREMOR, WOBBLE, 0.5
-        drift_rate = float(rng.uniform(-DRIFT, DRIFT))  # IMU heading drift, rad/s
     else:
         body = person.body
         model = PointingModel(BodyModel.from_height(person.height, person.handedness))
         lag, wobble_tau = person.lag_s, person.wobble_tau_s
         tremor, wobble_std = math.radians(person.tremor_deg), math.radians(person.wobble_deg)
-        drift_rate = math.radians(person.drift_deg_per_min) / 60.0
     aim = target(t - lag)
     # Tremor (fast) and pointing wobble (slow) as small rotation vectors about the eyes.
     wobble = _ar1(rng, n, 1 / RAY_HZ, 0.05, tremor) + _ar1(rng, n, 1 / RAY_HZ, wobble_tau, wobble_std)
+    if person is None:  # drawn here, after the wobble: a fixed seed gives the cases it always did
+        drift_rate = float(rng.uniform(-DRIFT, DRIFT))  # IMU heading drift, rad/s
+    else:
+        drift_rate = math.radians(person.drift_deg_per_min) / 60.0
     drift0 = float(rng.uniform(-math.pi, math.pi))  # IMU heading vs {H}: unknown to the solver
     qs = np.empty((n, 4))
     eyes = body.eyes
