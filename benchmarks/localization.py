@@ -13,6 +13,13 @@ A second section measures identification where pointd chooses the paths: the sam
 odometry models on the localization patterns the daemon flies (pointd.core.interaction), two robots
 with every method and four robots with pointd; windows start anywhere in the first 10 s.
 
+A third section runs the daemon's own path (`--daemon-only`, `--people N`): the real Engine fed
+a simulated person of the population (pointd.sim.population) and a robot (pointd.sim.trials),
+`command("localize")`, scored when it accepts: acceptance, time to accept and head error per
+population decile, next to the thesis method at a fixed 5 s window on the same sessions;
+`--candidates` compares engine settings on the same sessions (how the defaults were chosen).
+
+    python -m benchmarks.localization --daemon-only --people 200 --sessions 3
     python -m benchmarks.localization            # full run (~100 replicas per cell)
     python -m benchmarks.localization --quick    # a few replicas, < 1 minute
 """
@@ -552,7 +559,7 @@ def main(argv: list[str] | None = None) -> int:
         "--people",
         default=None,
         help="daemon-path section: N people (seeds 0..N-1) or a seed range A-B "
-        "(default: 200, --quick 10; 0 skips it)",
+        "(default: 200 with --daemon-only, 3 with --quick, else 0: skipped)",
     )
     ap.add_argument("--sessions", type=int, default=None, help="sessions per person (default 3)")
     ap.add_argument(
@@ -627,7 +634,9 @@ def main(argv: list[str] | None = None) -> int:
                 f"{100 * c['pointd_id4_rate']:.1f}%  [{time.monotonic() - t_start:.0f} s]",
                 flush=True,
             )
-    people_spec = args.people if args.people is not None else ("10" if args.quick else "200")
+    people_spec = args.people
+    if people_spec is None:  # the daemon path is slow: 200 people with --daemon-only, else few
+        people_spec = "200" if args.daemon_only else ("3" if args.quick else "0")
     seeds = [] if people_spec == "0" or args.rows else parse_people(people_spec)
     sessions = args.sessions or 3
     daemon: dict[str, dict] = {}
