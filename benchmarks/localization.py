@@ -13,6 +13,14 @@ A second section measures identification where pointd chooses the paths: the sam
 odometry models on the localization patterns the daemon flies (pointd.core.interaction), two robots
 with every method and four robots with pointd; windows start anywhere in the first 10 s.
 
+A fourth section runs the daemon's own path (`--daemon-only`, `--people N`): the real Engine fed
+a simulated person of the population (pointd.sim.population) and a robot (pointd.sim.trials),
+`command("localize")`, scored when it accepts: acceptance, time to accept and head error per
+population decile, next to the thesis method at a fixed 5 s window on the same sessions;
+`--candidates` compares engine settings on the same sessions (how the defaults were chosen).
+
+    python -m benchmarks.localization --daemon-only --people 200 --sessions 3
+
 A third compares the localization methods a robot can use (benchmarks/frame_methods.py).
 
     python -m benchmarks.localization            # full run (~100 replicas per cell)
@@ -44,7 +52,12 @@ from benchmarks.lfm_cases import (
     thesis_localize,
     timed,
 )
+from pointd.core.engine import InteractionConfig
 from pointd.core.localization import PointingNoise, localize, localize_lagged, warm_up
+from pointd.core.pointing import BodyModel, PointingModel
+from pointd.sim.population import deciles, draw_person, parse_people
+from pointd.sim.trials import calibrate_person, run_trial, session_pairs
+from pointd.sim.trials import head_error as head_error_frame
 
 log = logging.getLogger(__name__)
 
@@ -73,8 +86,11 @@ def _id_key(est) -> float:
     return score if math.isfinite(score) else est.residual
 
 
-def run_cell(rng: np.random.Generator, duration: float, replicas: int, sigmas=SIGMAS) -> dict:
-    """All replicas of one window length, for every sigma (rays shared across sigmas)."""
+def run_cell(
+    rng: np.random.Generator, duration: float, replicas: int, sigmas=SIGMAS, people=()
+) -> dict:
+    """All replicas of one window length, for every sigma (rays shared across sigmas); with
+    `people` (population Persons) replica k is followed by people[k % len(people)]."""
     rec = {
         s: {f"{m}_{k}": [] for m in METHODS for k in ("err", "time", "id", "residual")}
         | {"pointd_uncertainty": []}
@@ -82,7 +98,7 @@ def run_cell(rng: np.random.Generator, duration: float, replicas: int, sigmas=SI
     }
     for rep in range(replicas):
         session = SESSIONS[rep % len(SESSIONS)]
-        rays = make_rays(rng, session, duration)
+        rays = make_rays(rng, session, duration, people[rep % len(people)] if people else None)
         decoy_session = other_session(rng, session)
         decoy_phase = float(rng.uniform())
         for sigma in sigmas:
@@ -105,7 +121,7 @@ PATTERN_DURATIONS = (1.0, 2.0, 3.0, 5.0, 10.0)
 
 
 def run_pattern_cell(
-    rng: np.random.Generator, duration: float, replicas: int, sigmas=SIGMAS
+    rng: np.random.Generator, duration: float, replicas: int, sigmas=SIGMAS, people=()
 ) -> dict:
     """Identification on the daemon's own patterns (lfm_cases.PatternCase), every sigma.
 
@@ -114,9 +130,10 @@ def run_pattern_cell(
     rec = {
         s: {f"{m}_id": [] for m in METHODS} | {"pointd_err": [], "pointd_id4": []} for s in sigmas
     }
-    for _ in range(replicas):
-        two = make_pattern_case(rng, 2, duration)
-        four = make_pattern_case(rng, 4, duration)
+    for rep in range(replicas):
+        person = people[rep % len(people)] if people else None
+        two = make_pattern_case(rng, 2, duration, person)
+        four = make_pattern_case(rng, 4, duration, person)
         for sigma in sigmas:
             r = rec[sigma]
             robots = [two.robot(rng, k, sigma) for k in range(2)]
@@ -288,6 +305,236 @@ def verdicts(results: dict) -> list[str]:
     return out
 
 
+# ------------------------------------------------------------------------------------------------
+# The daemon's path: the real Engine, a population of simulated people
+# ------------------------------------------------------------------------------------------------
+
+#: Candidate engine settings the daemon section can compare on the same sessions (--candidates):
+#: how the defaults in config/pointd.toml were chosen (by the worst population decile).
+CANDIDATES: dict[str, dict] = {
+    "default": {},
+    "delay0": {"loc_ray_delay_s": 0.0},
+    "delay0.25": {"loc_ray_delay_s": 0.25},
+    "noise": {"loc_noise_model": True},
+    "min4.5": {"loc_min_duration_s": 4.5},
+    "min5": {"loc_min_duration_s": 5.0},
+    "unc0.2": {"loc_uncertainty_m": 0.2},
+    "unc0.15": {"loc_uncertainty_m": 0.15},
+    "unc0.2+min4.5": {"loc_uncertainty_m": 0.2, "loc_min_duration_s": 4.5},
+    "unc0.2+noise": {"loc_uncertainty_m": 0.2, "loc_noise_model": True},
+    "window6": {"loc_window_s": 6.0},
+    # The defaults, for a user who ran `pointctl calibrate` first (pointd.sim.trials), and for
+    # one who never gave their height (the thesis's default body).
+    "calibrated": {},
+    "noheight": {},
+}
+THESIS_WINDOW_S = 5.0
+
+
+def run_daemon_trials(
+    seeds: list[int], sessions: int, candidates: list[str], progress: bool = True
+) -> list[dict]:
+    """Every (person, session): each candidate's engine run to acceptance, and the thesis method
+    (BFGS from zero, rays through the same configured body, odometry at the ray times) on the
+    first THESIS_WINDOW_S seconds of the same session."""
+    out = []
+    t_start = time.monotonic()
+    for i, seed in enumerate(seeds):
+        person = draw_person(seed)
+        model = PointingModel(BodyModel.from_height(person.height, person.handedness))
+        cal = calibrate_person(person) if "calibrated" in candidates else None
+        for s in range(sessions):
+            rec = run_trial(person, s, record_s=THESIS_WINDOW_S)
+            _, o, d, pts = session_pairs(rec, model, THESIS_WINDOW_S)
+            est = thesis_localize(o, d, pts)
+            row = {
+                "person": seed,
+                "session": s,
+                "lag_true_s": person.lag_s,
+                "wobble_deg": person.wobble_deg,
+                "height": person.height,
+                "thesis_err": head_error_frame(rec.frame, (*est.translation, est.yaw), rec.height),
+            }
+            for name in candidates:
+                ic = InteractionConfig(**CANDIDATES[name])
+                body = BodyModel(handedness=person.handedness) if name == "noheight" else None
+                tr = run_trial(
+                    person, s, ic, body, calibration=cal if name == "calibrated" else None
+                )
+                row[f"{name}_accepted"] = tr.accepted
+                row[f"{name}_time"] = tr.time_to_accept_s
+                row[f"{name}_err"] = tr.head_error_m
+                row[f"{name}_lag"] = tr.lag_s
+            if cal is not None:
+                row["calibration_before_deg"] = cal["before_deg"]
+                row["calibration_held_out_deg"] = cal["held_out_deg"]
+            out.append(row)
+        if progress and (i + 1) % max(1, len(seeds) // 20) == 0:
+            done = out[-sessions:]
+            errs = ", ".join(
+                f"{n} {np.nanmedian([_nan(r[f'{n}_err']) for r in done]):.2f}" for n in candidates
+            )
+            print(
+                f"  person {i + 1}/{len(seeds)} (seed {seed}): head err {errs}, thesis "
+                f"{np.median([r['thesis_err'] for r in done]):.2f} m  "
+                f"[{time.monotonic() - t_start:.0f} s]",
+                flush=True,
+            )
+    return out
+
+
+def _nan(x: float | None) -> float:
+    return math.nan if x is None else float(x)
+
+
+def _stats(values: list[float]) -> dict:
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)
+    if not len(v):
+        return {"n": 0, "median": None, "p90": None}
+    return {"n": len(v), "median": float(np.median(v)), "p90": float(np.percentile(v, 90))}
+
+
+def summarize_daemon(rows: list[dict], name: str) -> dict:
+    """One candidate against the thesis method: overall, per person, per population decile.
+
+    People are ranked by how hard they are for both methods alike (their mean head error over
+    sessions, averaged between the candidate and the thesis method, unaccepted sessions
+    counted at the thesis's error), so neither method's noise picks the decile; decile 10 is
+    the hardest tenth. Also the worst person (highest median error of the candidate)."""
+    acc = [bool(r[f"{name}_accepted"]) for r in rows]
+    out: dict = {
+        "sessions": len(rows),
+        "people": len({r["person"] for r in rows}),
+        "acceptance": float(np.mean(acc)),
+        "time_to_accept_s": _stats([_nan(r[f"{name}_time"]) for r in rows]),
+        "head_err_m": _stats([_nan(r[f"{name}_err"]) for r in rows]),
+        "thesis_head_err_m": _stats([r["thesis_err"] for r in rows]),
+    }
+    people: dict[int, list[dict]] = {}
+    for r in rows:
+        people.setdefault(r["person"], []).append(r)
+    keys, per = [], []
+    for pid, rs in people.items():
+        ours = [_nan(r[f"{name}_err"]) for r in rs]
+        th = [r["thesis_err"] for r in rs]
+        both = [(o if math.isfinite(o) else t) + t for o, t in zip(ours, th, strict=True)]
+        keys.append(float(np.mean(both)) / 2)
+        per.append(
+            {
+                "person": pid,
+                "median_m": float(np.nanmedian(ours)) if np.isfinite(ours).any() else None,
+                "thesis_median_m": float(np.median(th)),
+                "accepted": float(np.mean([bool(r[f"{name}_accepted"]) for r in rs])),
+            }
+        )
+    worst = max(per, key=lambda p: -1.0 if p["median_m"] is None else p["median_m"])
+    out["worst_person"] = worst
+    groups = deciles(range(len(per)), keys)
+    dec = []
+    for k, members in enumerate(groups, start=1):
+        ids = {per[int(i)]["person"] for i in members}
+        rs = [r for r in rows if r["person"] in ids]
+        if not rs:
+            continue
+        dec.append(
+            {
+                "decile": k,
+                "people": len(ids),
+                "acceptance": float(np.mean([bool(r[f"{name}_accepted"]) for r in rs])),
+                "time_to_accept_s": _stats([_nan(r[f"{name}_time"]) for r in rs]),
+                "head_err_m": _stats([_nan(r[f"{name}_err"]) for r in rs]),
+                "thesis_head_err_m": _stats([r["thesis_err"] for r in rs]),
+            }
+        )
+    out["deciles"] = dec
+    if name == "calibrated":
+        per_person = {r["person"]: r for r in rows}.values()  # one calibration per person
+        out["calibration_refused"] = sum("calibration_before_deg" not in r for r in per_person)
+        for key in ("calibration_before_deg", "calibration_held_out_deg"):
+            out[key] = _stats([_nan(r.get(key)) for r in per_person])
+    lags = np.asarray([_nan(r[f"{name}_lag"]) for r in rows])
+    out["lag_used_share"] = float(np.mean(lags[np.isfinite(lags)] > 0)) if len(lags) else None
+    return out
+
+
+def lag_comparison(rows: list[dict], auto: str = "default", fixed: str = "delay0") -> list[dict]:
+    """`auto` against `fixed` (lag 0) per decile of the person's true lag: median head errors,
+    and the paired bootstrap 90% interval of their difference (sessions both accepted)."""
+    both = [
+        r for r in rows if r.get(f"{auto}_err") is not None and r.get(f"{fixed}_err") is not None
+    ]
+    out = []
+    for k, members in enumerate(deciles(range(len(both)), [r["lag_true_s"] for r in both]), 1):
+        rs = [both[int(i)] for i in members]
+        if len(rs) < 2:
+            continue
+        a = np.array([r[f"{auto}_err"] for r in rs])
+        b = np.array([r[f"{fixed}_err"] for r in rs])
+        lags = [r["lag_true_s"] for r in rs]
+        out.append(
+            {
+                "decile": k,
+                "lag_s": [float(min(lags)), float(max(lags))],
+                "sessions": len(rs),
+                f"{auto}_median_m": float(np.median(a)),
+                f"{fixed}_median_m": float(np.median(b)),
+                "median_diff_ci_m": paired_ci(a, b, 50),
+            }
+        )
+    return out
+
+
+def daemon_table(summary: dict) -> str:
+    """Per-decile rows of one candidate next to the thesis method at 5 s."""
+    lines = [
+        "| decile | people | accepted | time to accept med / p90 [s] "
+        "| head err med / p90 [m]: daemon | thesis 5 s | daemon / thesis (median) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+
+    def fmt(st: dict) -> str:
+        if not st["n"]:
+            return "- / -"
+        return f"{st['median']:.2f} / {st['p90']:.2f}"
+
+    rows = [("all", summary), *((str(d["decile"]), d) for d in summary["deciles"])]
+    for label, d in rows:
+        ours, th = d["head_err_m"], d["thesis_head_err_m"]
+        ratio = ours["median"] / th["median"] if ours["n"] and th["median"] else math.nan
+        lines.append(
+            f"| {label} | {d.get('people', '')} | {100 * d['acceptance']:.1f}% "
+            f"| {fmt(d['time_to_accept_s'])} | {fmt(ours)} | {fmt(th)} | {ratio:.2f} |"
+        )
+    return "\n".join(lines)
+
+
+def daemon_verdicts(summary: dict, name: str) -> list[str]:
+    """The issue's targets for one candidate, as sentences."""
+    out = []
+    acc = summary["acceptance"]
+    out.append(
+        f"daemon path [{name}]: accepted in {100 * acc:.1f}% of {summary['sessions']} sessions "
+        f"(target >= 95%) {'ok' if acc >= 0.95 else 'MISSED'}"
+    )
+    tta = summary["time_to_accept_s"]["median"]
+    if tta is not None:
+        out.append(
+            f"daemon path [{name}]: median time to accept {tta:.2f} s (target <= 5 s) "
+            f"{'ok' if tta <= 5.0 else 'MISSED'}"
+        )
+    for label, d in (("all people", summary), ("worst decile", summary["deciles"][-1])):
+        ours, th = d["head_err_m"]["median"], d["thesis_head_err_m"]["median"]
+        if ours is None or not th:
+            continue
+        gain = 1.0 - ours / th
+        out.append(
+            f"daemon path [{name}], {label}: median head error {ours:.3f} m vs thesis 5 s "
+            f"{th:.3f} m, {100 * gain:+.0f}% lower (target >= 20% lower) "
+            f"{'ok' if gain >= 0.2 else 'MISSED'}"
+        )
+    return out
+
+
 def _cell_order(item: tuple[str, dict]) -> tuple[float, float]:
     """Sort key of a "sigma@duration" cell: by sigma, then duration."""
     sigma, dur = item[0].split("@")
@@ -321,13 +568,46 @@ def main(argv: list[str] | None = None) -> int:
         default=list(PATTERN_DURATIONS),
         help="window lengths of the daemon-patterns section, s (none: skip it)",
     )
+    ap.add_argument(
+        "--people",
+        default=None,
+        help="daemon-path section: N people (seeds 0..N-1) or a seed range A-B "
+        "(default: 200 with --daemon-only, 3 with --quick, else 0: skipped)",
+    )
+    ap.add_argument("--sessions", type=int, default=None, help="sessions per person (default 3)")
+    ap.add_argument(
+        "--candidates",
+        nargs="*",
+        default=["default"],
+        choices=list(CANDIDATES),
+        help="engine settings to compare on the same sessions (daemon-path section)",
+    )
+    ap.add_argument(
+        "--daemon-only", action="store_true", help="only the daemon-path section"
+    )
+    ap.add_argument(
+        "--rows",
+        type=Path,
+        nargs="*",
+        default=None,
+        help="summarize the daemon-path rows of earlier runs' JSON instead of running (merges "
+        "runs split over seed ranges)",
+    )
     args = ap.parse_args(argv)
+    if args.daemon_only:
+        args.durations, args.pattern_durations = [], []
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     replicas = args.replicas or (10 if args.quick else 100)
     rng = np.random.default_rng(args.seed)
     warm_up()  # compile the solver's numba kernels before anything is timed
     cells: dict[str, dict] = {}
     raw: dict[str, dict] = {}
+    # With --people, the thesis-session and pattern sections cycle through those people too
+    # (default: the one simulated operator of lfm_cases, comparable with the thesis's figures).
+    section_people = [draw_person(s) for s in parse_people(args.people)] if args.people not in (
+        None,
+        "0",
+    ) else []
     t_start = time.monotonic()
     print(
         f"localization benchmark: {replicas} replicas x {len(args.durations)} windows x "
@@ -335,7 +615,7 @@ def main(argv: list[str] | None = None) -> int:
         flush=True,
     )
     for dur in args.durations:
-        rec = run_cell(rng, dur, replicas)
+        rec = run_cell(rng, dur, replicas, people=section_people)
         for sigma in SIGMAS:
             key = f"{sigma:g}@{dur:g}"
             cells[key] = summarize(rec[sigma])
@@ -356,7 +636,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     patterns: dict[str, dict] = {}
     for dur in args.pattern_durations:
-        rec = run_pattern_cell(rng, dur, replicas)
+        rec = run_pattern_cell(rng, dur, replicas, people=section_people)
         for sigma in SIGMAS:
             key = f"{sigma:g}@{dur:g}"
             patterns[key] = c = summarize_patterns(rec[sigma])
@@ -368,6 +648,28 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
     methods = methods_section(rng, replicas)
+    people_spec = args.people
+    if people_spec is None:  # the daemon path is slow: 200 people with --daemon-only, else few
+        people_spec = "200" if args.daemon_only else ("3" if args.quick else "0")
+    seeds = [] if people_spec == "0" or args.rows else parse_people(people_spec)
+    sessions = args.sessions or 3
+    daemon: dict[str, dict] = {}
+    if seeds:
+        print(
+            f"daemon path: {len(seeds)} people x {sessions} sessions, engine "
+            f"{', '.join(args.candidates)} vs thesis at {THESIS_WINDOW_S:g} s",
+            flush=True,
+        )
+        rows = run_daemon_trials(seeds, sessions, args.candidates)
+    if args.rows:
+        rows = [r for f in args.rows for r in json.loads(f.read_text())["raw"]["daemon"]["rows"]]
+        seeds = sorted({r["person"] for r in rows})
+    if seeds:
+        raw["daemon"] = {"rows": rows}
+        for name in args.candidates:
+            daemon[name] = summarize_daemon(rows, name)
+        if {"default", "delay0"} <= set(args.candidates):
+            daemon["lag_vs_zero"] = {"by_true_lag_decile": lag_comparison(rows)}
     # Sort rows by sigma then duration for the tables.
     cells = dict(sorted(cells.items(), key=_cell_order))
     patterns = dict(sorted(patterns.items(), key=_cell_order))
@@ -385,11 +687,41 @@ def main(argv: list[str] | None = None) -> int:
         "cells": cells,
         "patterns": patterns,
         "methods": methods,
+        "daemon": daemon,
     }
+    results["config"]["people"] = seeds
+    results["config"]["sessions_per_person"] = sessions
     results["verdicts"] = verdicts(results)
-    table = markdown_table(results)
+    for name, summary in daemon.items():
+        if name != "lag_vs_zero":
+            results["verdicts"] += daemon_verdicts(summary, name)
+    for d in daemon.get("lag_vs_zero", {}).get("by_true_lag_decile", []):
+        lo, hi = d["median_diff_ci_m"]
+        if lo > 0:
+            verdict = "worse beyond sampling noise"
+        elif hi < 0:
+            verdict = "better beyond sampling noise"
+        else:
+            verdict = "no difference beyond sampling noise"
+        results["verdicts"].append(
+            f"lag auto vs 0, true lag {d['lag_s'][0]:.2f}-{d['lag_s'][1]:.2f} s: median head error "
+            f"{d['default_median_m']:.3f} vs {d['delay0_median_m']:.3f} m, paired 90% CI of the "
+            f"difference [{lo:+.3f}, {hi:+.3f}] m: {verdict}"
+        )
+    table = markdown_table(results) if cells else ""
     print()
     print(table)
+    for name, summary in daemon.items():
+        if name == "lag_vs_zero":
+            continue
+        print()
+        print(f"Daemon path [{name}], by population decile (10 = hardest):")
+        print(daemon_table(summary))
+        w = summary["worst_person"]
+        print(
+            f"worst person: seed {w['person']}, median head error {w['median_m']} m "
+            f"(thesis {w['thesis_median_m']:.3f} m), accepted {100 * w['accepted']:.0f}%"
+        )
     if patterns:
         print()
         print("Identification on the daemon's own patterns (pointd.core.interaction.session_patterns):")

@@ -110,9 +110,10 @@ def _recorder(config: Config) -> Any | None:
 async def run_daemon(config: Config, imus: dict, robots: dict, *, live: bool = False) -> int:
     """Assemble the Supervisor with the bus (and recorder) and run it until stopped."""
     from pointd.runtime.bus import Bus
+    from pointd.runtime.calibrations import CalibrationStore, calibration_dir
     from pointd.runtime.daemon import Supervisor
 
-    observers: list[Any] = []
+    observers: list[Any] = [CalibrationStore(calibration_dir(config.calibration_dir))]
     if config.bus.enabled:
         observers.append(Bus.from_config(config))
     recorder = _recorder(config)
@@ -231,6 +232,7 @@ def run(config_path: str | None, live: bool) -> None:
     help="With --config: where a robot without a frame truly stands in the user's frame "
     "(hidden from the engine, which localizes it; default: the scenario's start position).",
 )
+@click.option("--people", default=None, help="Run it for N simulated people (or seeds A-B).")
 def sim(
     scenario: str,
     json_out: bool,
@@ -241,6 +243,7 @@ def sim(
     live: bool,
     port: int,
     placement: str | None,
+    people: str | None,
 ) -> None:
     """Run a simulated session, print its metrics.
 
@@ -251,6 +254,10 @@ def sim(
         sys.exit(run_fleet_cli(json_out))
     from pointd.sim.runner import run_cli
 
+    if people is not None:
+        from pointd.sim.runner import run_people_cli
+
+        sys.exit(run_people_cli(scenario, people, json_out, seed))
     frame = None
     if placement is not None:
         try:
@@ -440,6 +447,14 @@ def check_config(path: str | None, no_devices: bool) -> None:
         f"users: {', '.join(config.user_names) or '-'}, "
         f"robots: {', '.join(config.robot_names) or '-'})"
     )
+    for u in config.engine.users:  # the body each user's rays come from (height derives it)
+        b = u.body
+        how = "stored calibration" if u.name in config.calibrated else "config"
+        click.echo(
+            f"  {u.name}: shoulder height {b.shoulder_height:.3f} m, shoulder-to-eye "
+            f"{b.shoulder_to_eye:.3f} m, arm {b.arm_length:.3f} m, shoulder offset "
+            f"{b.shoulder_offset:.3f} m, {b.handedness}-handed ({how})"
+        )
 
 
 # -- pointd init ------------------------------------------------------------------------------

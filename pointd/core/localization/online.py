@@ -14,7 +14,14 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from pointd.core.localization.lagged import MIN_LAG_WINDOW, localize_lagged, pair_by_time
+from pointd.core.localization.lagged import (
+    DEFAULT_LAGS,
+    MIN_LAG_WINDOW,
+    LagTest,
+    held_out_lag,
+    localize_lagged,
+    pair_by_time,
+)
 from pointd.core.localization.noise import PointingNoise, refine_correlated
 from pointd.core.localization.solver import (
     _DEFAULT_THRESHOLD,
@@ -161,6 +168,22 @@ class OnlineLocalizer:
         self._last = est
         return est
 
+    def test_lag(
+        self, est: Estimate | None = None, lags: Iterable[float] = DEFAULT_LAGS
+    ) -> tuple[Estimate, LagTest]:
+        """Re-estimate with the arm's lag where the buffered window constrains it (held_out_lag,
+        warm-started from `est`); the lag found becomes `lag`. For a buffer fed at lag 0."""
+        if len(self._rays) < 3 or len(self._poses) < 2:
+            raise ValueError("test_lag: not enough buffered data")
+        tr = np.fromiter((r[0] for r in self._rays), float, len(self._rays))
+        o = np.array([r[1] for r in self._rays])
+        d = np.array([r[2] for r in self._rays])
+        tp = np.fromiter((q[0] for q in self._poses), float, len(self._poses))
+        pp = np.array([q[1] for q in self._poses])
+        lag, out, test = held_out_lag(tr, o, d, tp, pp, lags, self.max_pose_gap, est)
+        self._lag = lag
+        return out, test
+
     def _warm(self) -> NDArray[np.float64] | None:
         return None if self._last is None else self._last.params
 
@@ -224,6 +247,10 @@ class MultiLocalizer:
     the default because in the simulated landing scenario the lagged frames brought the
     diagonal passes ~0.1 m closer to the user.
 
+    With `auto_lag`, the chosen robot's estimate is re-fitted once, when it is chosen, with the
+    arm's lag where its window constrains it (OnlineLocalizer.test_lag, a held-out test; the
+    result is in `lag_test`); the buffers must then be fed at lag 0.
+
     With `noise` (a PointingNoise), the chosen robot's estimate is refined once, when it is
     chosen, by refine_correlated on its buffered pairs (one fit, milliseconds, so it can run in
     the 50 Hz loop; ranking every candidate that way at every check would not). Off by default
@@ -238,8 +265,11 @@ class MultiLocalizer:
         separation: float = 1.5,
         min_margin: float = math.radians(0.5),
         noise: PointingNoise | None = None,
+        auto_lag: bool = False,
         **online_kwargs: object,
     ) -> None:
+        self.auto_lag = bool(auto_lag)
+        self.lag_test: LagTest | None = None
         self.separation = float(separation)
         self.min_margin = float(min_margin)
         self.noise = noise
@@ -288,12 +318,24 @@ class MultiLocalizer:
         if len(ranking) < len(self._robots):
             return Identification(ranking, None, "waiting for data from every candidate")
         name, best = ranking[0]
-        if not self._robots[name].is_good_enough(best):
+        loc = self._robots[name]
+        lagged, test = best, None
+        if self.auto_lag and loc.duration >= loc.min_duration:
+            try:
+                lagged, test = loc.test_lag(best)
+            except ValueError as exc:
+                log.warning("lag test skipped: %s", exc)
+        # A lagging arm leaves correlated residuals at lag 0, which inflate the uncertainty:
+        # judge the best candidate at the lag the held-out test found.
+        if not loc.is_good_enough(lagged):
             return Identification(ranking, None, "best candidate not good enough yet")
         if len(ranking) > 1:
             runner = ranking[1][1].residual
             if runner < self.separation * best.residual or runner - best.residual < self.min_margin:
                 return Identification(ranking, None, "candidates not clearly separated")
+        if self.auto_lag:
+            best, self.lag_test = lagged, test
+            ranking[0] = (name, best)
         if self.noise is not None:
             ranking[0] = (name, self._refine(self._robots[name], best))
         return Identification(ranking, name, "ok")
