@@ -216,7 +216,7 @@ async def test_bus_lays_its_settings_over_a_zenoh_config_file(tmp_path):
     try:
         sess = await asyncio.to_thread(client, endpoint)
         [reply] = await asyncio.to_thread(query, sess, key("zfile", "cmd", "status"))
-        assert reply == {"ok": True, "result": {"name": "status"}, "_err": False}
+        assert reply == {"schema": 1, "ok": True, "result": {"name": "status"}, "_err": False}
         await asyncio.to_thread(sess.close)
     finally:
         bus.close()

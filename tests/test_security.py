@@ -39,6 +39,7 @@ from pointd.runtime import security
 from pointd.runtime.bus import Bus, key, zenoh_config
 from pointd.runtime.config import ConfigError, load_config, parse_config
 from pointd.runtime.security import SecurityConfig, client_config, parse_security
+from pointd.runtime.wire import SCHEMA_VERSION
 
 NODE = "sec"
 
@@ -208,7 +209,9 @@ def command(s: zenoh.Session, name: str = "land", timeout: float = 0.5) -> list[
     out = []
     for reply in s.get(key(NODE, "cmd", name), payload="{}", timeout=timeout):
         sample = reply.ok if reply.ok is not None else reply.err
-        out.append(json.loads(sample.payload.to_bytes()))
+        body = json.loads(sample.payload.to_bytes())
+        assert body.pop("schema") == SCHEMA_VERSION  # every reply carries it (docs/bus.md)
+        out.append(body)
     return out
 
 

@@ -8,7 +8,8 @@ Key expressions (all relative to `pointd/<node>/`):
                localize); the payload is a JSON object of arguments. Commands live in their own
                subtree so access control can guard `pointd/*/cmd/**` with one rule.
 
-Replies are JSON: {"ok": true, "result": {...}} or, through `reply_err`, {"ok": false,
+Every message carries `"schema": wire.SCHEMA_VERSION` (docs/bus.md). Replies are JSON:
+{"ok": true, "result": {...}} or, through `reply_err`, {"ok": false,
 "error": "why"}; a bad command never raises into the daemon. Zenoh has no asyncio API: its
 callbacks run on Zenoh threads, so a query is handed to the event loop with
 `asyncio.run_coroutine_threadsafe`, answered from the Zenoh thread, and always dropped.
@@ -28,7 +29,7 @@ import zenoh
 
 from pointd.core.engine import COMMANDS, CommandError, Event
 from pointd.runtime.security import SecurityConfig, open_daemon_session
-from pointd.runtime.wire import dumps, key, parse_args, zenoh_config
+from pointd.runtime.wire import dumps, key, parse_args, versioned, zenoh_config
 
 log = logging.getLogger(__name__)
 
@@ -140,7 +141,7 @@ class Bus:
         state = dict(snapshot())
         if self._status is not None:
             state["daemon"] = self._status()
-        self._state_pub.put(dumps(state))
+        self._state_pub.put(dumps(versioned(state)))
         self.published += 1
 
     def on_events(self, events: Sequence[Event]) -> None:
@@ -148,7 +149,7 @@ class Bus:
         if self._session is None:
             return
         for ev in events:
-            self._events_pub.put(dumps({"t": ev.t, "kind": ev.kind, "data": ev.data}))
+            self._events_pub.put(dumps(versioned({"t": ev.t, "kind": ev.kind, "data": ev.data})))
 
     # -- commands (Zenoh thread) ----------------------------------------------------------
 
@@ -156,9 +157,9 @@ class Bus:
         try:
             ok, body = self._answer(str(query.key_expr), query.payload)
             if ok:
-                query.reply(query.key_expr, dumps({"ok": True, "result": body}))
+                query.reply(query.key_expr, dumps(versioned({"ok": True, "result": body})))
             else:
-                query.reply_err(dumps({"ok": False, "error": body}))
+                query.reply_err(dumps(versioned({"ok": False, "error": body})))
         except Exception:
             log.exception("failed to answer query on %s", query.key_expr)
         finally:

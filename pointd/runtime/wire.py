@@ -15,6 +15,14 @@ import zenoh
 
 from pointd.core.engine import CommandError
 
+SCHEMA_VERSION = 1
+"""Major version of the bus messages (docs/bus.md, schemas/); bumped on an incompatible change."""
+
+
+def versioned(message: dict) -> dict:
+    """`message` with the schema version first: every state, event and reply carries it."""
+    return {"schema": SCHEMA_VERSION, **message}
+
 
 def key(node: str, *parts: str) -> str:
     """The key expression `pointd/<node>/<parts...>`."""
