@@ -1,6 +1,7 @@
 """The layout is the architecture: imports point down the layers, no module cycle, a pure core.
 
-Layers, lowest first (../README.md, Layout): pointd.core < pointd.runtime < drivers <
+Layers, lowest first (../README.md, Layout): pointd.core < pointd.runtime < pointd.client <
+pointd.dashboard < drivers <
 pointd.record < pointd.sim < pointd.cli. A module may import its own layer and the ones below;
 every import counts, also those inside functions (a lazy import is still a dependency). The
 core may not import anything that does I/O, reads a clock or runs an event loop.
@@ -14,7 +15,10 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-LAYERS = ("pointd.core", "pointd.runtime", "drivers", "pointd.record", "pointd.sim", "pointd.cli")
+LAYERS = (
+    "pointd.core", "pointd.runtime", "pointd.client", "pointd.dashboard", "drivers", "pointd.record",
+    "pointd.sim", "pointd.cli",
+)  # fmt: skip
 #: Modules that do I/O, read a clock or schedule work: never in the pure core.
 IMPURE = {
     "asyncio", "socket", "selectors", "subprocess", "threading", "multiprocessing", "time",

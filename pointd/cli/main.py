@@ -137,6 +137,7 @@ def run(config_path: str, live: bool) -> None:
     help="With --config: where a robot without a frame truly stands in the user's frame "
     "(hidden from the engine, which localizes it; default: the scenario's start position).",
 )
+@click.option("--bus", is_flag=True, help="With --config: publish on Zenoh as `pointd run` does.")
 def sim(
     scenario: str,
     json_out: bool,
@@ -147,6 +148,7 @@ def sim(
     live: bool,
     port: int,
     placement: str | None,
+    bus: bool,
 ) -> None:
     """Run a simulated session (study3d, landing, identify, ...) and print its metrics."""
     from pointd.sim.runner import run_cli
@@ -159,7 +161,7 @@ def sim(
             raise click.BadParameter("give four numbers: X,Y,Z,YAW_DEG", param_hint="--placement") from None
         frame = (x, y, z, math.radians(yaw_deg))
     live_port = port if live else None
-    sys.exit(run_cli(scenario, json_out, realtime, config_path, seed, record, live_port, placement=frame))
+    sys.exit(run_cli(scenario, json_out, realtime, config_path, seed, record, live_port, placement=frame, bus=bus))
 
 
 @cli.command()

@@ -188,6 +188,7 @@ def run_cli(
     live_port: int | None = None,
     *,
     placement: tuple[float, float, float, float] | None = None,
+    bus: bool = False,
 ) -> int:
     """Entry point of `pointd sim`; returns the exit code (0 = scenario passed).
 
@@ -220,10 +221,14 @@ def run_cli(
                 record=record,
                 live_port=live_port,
                 placement=placement,
+                bus=bus,
             )
         except (ValueError, OSError) as exc:
             print(f"pointd sim: {exc}", file=sys.stderr)
             return 2
+    elif bus:
+        print("pointd sim: --bus needs --config (its [bus] table says where to publish)", file=sys.stderr)
+        return 2
     else:
         res = run_scenario(
             scenario,
@@ -379,6 +384,7 @@ def run_with_config(
     record: str | None = None,
     live_port: int | None = None,
     placement: tuple[float, float, float, float] | None = None,
+    bus: bool = False,
 ) -> dict:
     """Run the scenario's participant against the configured robots, under the Supervisor.
 
@@ -388,7 +394,8 @@ def run_with_config(
     with the scenario's interaction settings. Always wall-clock paced;
     `time_limit_s` overrides the scenario's limit. A robot without a configured `frame`
     stands at a hidden placement (`placement`, T_hr as x, y, z, yaw in radians, else the
-    scenario's start position; see LiveWorld) and is localized from motion first.
+    scenario's start position; see LiveWorld) and is localized from motion first. `bus`
+    publishes the session on Zenoh as `pointd run` would (the config's [bus]), for dashboards.
     """
     from pointd.runtime.config import load_config
     from pointd.runtime.daemon import Supervisor
@@ -429,6 +436,10 @@ def run_with_config(
         from pointd.record.live import LiveView
 
         observers.append(LiveView(telemetry=rec, engine_config=engine.config, port=live_port))
+    if bus:
+        from pointd.runtime.bus import Bus
+
+        observers.append(Bus.from_config(config))
     sup = Supervisor(config, imus={user: imu}, engine=engine, observers=observers)
     unframed = [r.name for r in ec.robots if r.frame is None]
     placements = {unframed[0]: placement} if placement is not None and unframed else None
