@@ -7,7 +7,6 @@ and over plain TCP (which may not) gets NoAnswer, not a fake success.
 
 from __future__ import annotations
 
-import asyncio
 import os
 import subprocess
 import sys
