@@ -232,6 +232,32 @@ def analyze(recordings: tuple[str, ...], out: str, group: str | None, subject: s
     sys.exit(analyze_cli(recordings, out, group, subject))
 
 
+@cli.command()
+@click.option("--config", "config_path", required=True, type=click.Path(dir_okay=False))
+@click.option("--host", default="127.0.0.1", show_default=True, help="Address to serve (a tablet: the laptop's).")
+@click.option("--port", default=8080, show_default=True, type=int)
+@click.option("--user", envvar="POINTD_USER", help="Bus login to read with, if the daemon needs one.")
+@click.option("--password", envvar="POINTD_PASSWORD", help="Its password (env POINTD_PASSWORD).")
+def dashboard(config_path: str, host: str, port: int, user: str | None, password: str | None) -> None:
+    """Serve the web dashboard of the daemon that runs FILE (a bus client; docs/bus.md)."""
+    from pointd.client import ClientError
+    from pointd.dashboard.server import Dashboard
+
+    config, _ = _load(config_path, devices=False)
+    try:
+        dash = Dashboard(config, config_path, host=host, port=port, user=user, password=password)
+    except (ClientError, ValueError, OSError) as exc:
+        click.echo(f"pointd dashboard: {exc}", err=True)
+        sys.exit(EXIT_CONFIG if isinstance(exc, ValueError) else 1)
+    click.echo(f"pointd dashboard: {dash.url} (Ctrl-C stops)", err=True)
+    try:
+        dash.serve()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        dash.close()
+
+
 @cli.command(name="check-config")
 @click.argument("path", type=click.Path(dir_okay=False))
 @click.option("--no-devices", is_flag=True, help="Do not construct the devices.")
