@@ -33,6 +33,8 @@ FLAGS = (
 
 webdriver = pytest.importorskip("selenium.webdriver", reason="selenium is in the test extra")
 if not (os.access(CHROMIUM, os.X_OK) and os.access(DRIVER, os.X_OK)):
+    if os.environ.get("CI"):  # CI installs them: missing there is a failure, not a skip
+        pytest.fail(f"CI must have {CHROMIUM} and {DRIVER} (.ci/run installs them)", pytrace=False)
     pytest.skip(
         f"Chromium or chromedriver missing ({CHROMIUM}, {DRIVER}): apt-get install chromium "
         "chromium-driver (.ci/run does)",
