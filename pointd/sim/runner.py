@@ -21,6 +21,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from pointd.core.engine import Engine, EngineConfig, Event
 from pointd.core.interaction import to_h
@@ -226,6 +227,10 @@ def run_cli(
         except (ValueError, OSError) as exc:
             print(f"pointd sim: {exc}", file=sys.stderr)
             return 2
+        except zenoh.ZError as exc:  # --bus: the endpoint or socket is taken
+            why = str(exc).split(" at ")[0]
+            print(f"pointd sim: the bus did not open: {why} (is a daemon already running?)", file=sys.stderr)
+            return 1
     elif bus:
         print("pointd sim: --bus needs --config (its [bus] table says where to publish)", file=sys.stderr)
         return 2
