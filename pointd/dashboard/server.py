@@ -31,7 +31,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from pointd.client import Client, ClientError
+from pointd.client import Client, ClientError, RobotState
 from pointd.runtime.config import Config
 
 log = logging.getLogger(__name__)
@@ -40,6 +40,8 @@ COOKIE = "pointd_session"
 STATE_PERIOD_S = 0.1
 """Browsers get at most 10 states a second: a map needs no more, a tablet's radio thanks us."""
 EVENT_BACKLOG = 200
+TRAIL_POINTS = 400
+"""Positions kept per robot for a page that opens late (0.1 m apart at most every 0.1 s)."""
 STATIC = {
     "app.js": "text/javascript",
     "style.css": "text/css",
@@ -91,13 +93,26 @@ class Hub:
         self.state: dict | None = None
         self.state_seq = 0
         self.events: deque[dict] = deque(maxlen=backlog)
+        self.trails: dict[str, deque[list[float]]] = {}
         self._listeners: set[queue.Queue] = set()
 
     def on_state(self, node: str, msg: dict) -> None:
-        """Reader callback (Zenoh thread): keep the newest state."""
+        """Reader callback (Zenoh thread): keep the newest state and each robot's trail."""
         with self._lock:
             self.state = {"node": node, **msg}
             self.state_seq += 1
+            for name, r in (msg.get("robots") or {}).items():
+                p = RobotState.from_json(name, r).position_h if isinstance(r, dict) else None
+                trail = self.trails.setdefault(name, deque(maxlen=TRAIL_POINTS))
+                if p is not None and (
+                    not trail or abs(trail[-1][0] - p[0]) + abs(trail[-1][1] - p[1]) > 0.01
+                ):
+                    trail.append([round(p[0], 3), round(p[1], 3)])
+
+    def trail_snapshot(self) -> dict[str, list[list[float]]]:
+        """Every robot's trail in {H} (x, y), oldest first."""
+        with self._lock:
+            return {name: list(t) for name, t in self.trails.items()}
 
     def on_event(self, node: str, msg: dict) -> None:
         """Reader callback (Zenoh thread): keep the event and hand it to every browser."""
@@ -360,6 +375,7 @@ def _handler(dash: Dashboard) -> type[http.server.BaseHTTPRequestHandler]:
             seq = -1
             last = 0.0
             try:
+                self._sse("trails", dash.hub.trail_snapshot())
                 for ev in backlog:
                     self._sse("event", ev)
                 while not dash.stopping.is_set():

@@ -9,6 +9,7 @@ const COLORS = ["#1f77b4", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf"
 const trails = {};            // name -> [[x, y], ...] in {H}
 const color = {};
 let hello = null;
+let lastState = 0;            // performance.now() of the newest state
 
 if (document.getElementById("login")) {
   document.getElementById("failed").hidden = !location.search.includes("failed");
@@ -55,10 +56,24 @@ async function start() {
   estop.addEventListener("click", onEstop);
   drawStatic();
   const es = new EventSource("/api/stream");
-  es.addEventListener("open", () => { $("conn").textContent = "live"; $("conn").className = "ok"; });
-  es.addEventListener("error", () => { $("conn").textContent = "reconnecting"; $("conn").className = "bad"; });
-  es.addEventListener("state", (m) => drawState(JSON.parse(m.data)));
+  es.addEventListener("error", () => { $("conn").textContent = "dashboard unreachable, retrying"; $("conn").className = "bad"; });
+  es.addEventListener("state", (m) => { lastState = performance.now(); drawState(JSON.parse(m.data)); });
+  setInterval(liveness, 500);
+  liveness();
   es.addEventListener("event", (m) => addEvent(JSON.parse(m.data)));
+  // each (re)connection starts with the trails, then the event backlog: start the log afresh
+  es.addEventListener("trails", (m) => { $("events").replaceChildren(); for (const [n, t] of Object.entries(JSON.parse(m.data))) trails[n] = t; });
+}
+
+// "live" only while states arrive: a stopped daemon must not look like a quiet one.
+function liveness() {
+  const age = (performance.now() - lastState) / 1000;
+  const conn = $("conn");
+  if (lastState && age < 2) { conn.textContent = "live"; conn.className = "ok"; }
+  else if (!conn.textContent.startsWith("dashboard")) {
+    conn.textContent = lastState ? `no state for ${age.toFixed(0)} s: is pointd running?` : "waiting for pointd";
+    conn.className = "bad";
+  }
 }
 
 function drawStatic() {
