@@ -10,7 +10,9 @@ package, no CDN.
 Who may do what follows `[bus.security]`: with a `credentials` file, people log in with the
 same user:password accounts Zenoh checks, and those in `operators` may stop robots; everyone
 else who logs in only watches. Without credentials the page is view-only and serves loopback
-only (a browser on this machine; nothing to log in with).
+only (a browser on this machine; nothing to log in with). Beyond this machine (a tablet) it
+needs logins and TLS: it serves HTTPS with the daemon's `tls_cert` and `tls_key`, as the bus
+carries no command over plain TCP either.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import json
 import logging
 import queue
 import secrets
+import ssl
 import threading
 import time
 import urllib.parse
@@ -156,10 +159,13 @@ class Dashboard:
         self.config = config
         self.config_path = config_path
         self.accounts = Accounts.from_config(config)
-        if not self.accounts.required and not _loopback(host):
+        sec = config.bus.security
+        self.tls = sec is not None and sec.enabled and sec.tls
+        if not _loopback(host) and not (self.accounts.required and self.tls):
             raise ValueError(
-                f"serving {host} needs logins: set [bus.security] credentials (and operators)"
-                " in the daemon's config, or serve 127.0.0.1"
+                f"serving {host} beyond this machine needs logins and TLS: set [bus.security]"
+                " credentials, operators, tls_cert and tls_key in the daemon's config,"
+                " or serve 127.0.0.1"
             )
         self.hub = Hub()
         self.reader = reader or Client.from_config(config_path, user=user, password=password)
@@ -173,13 +179,19 @@ class Dashboard:
         self._lock = threading.Lock()
         self.httpd = http.server.ThreadingHTTPServer((host, port), _handler(self))
         self.httpd.daemon_threads = True
+        if self.tls:  # the handshake runs in the request's thread, not the accept loop
+            ctx = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
+            ctx.load_cert_chain(sec.tls_cert, sec.tls_key)
+            self.httpd.socket = ctx.wrap_socket(
+                self.httpd.socket, server_side=True, do_handshake_on_connect=False
+            )
         self.stopping = threading.Event()
 
     @property
     def url(self) -> str:
         """Where the page is served."""
         host, port = self.httpd.server_address[:2]
-        return f"http://{host}:{port}/"
+        return f"{'https' if self.tls else 'http'}://{host}:{port}/"
 
     def serve(self) -> None:
         """Serve until `close()` (blocking)."""
@@ -343,6 +355,8 @@ def _handler(dash: Dashboard) -> type[http.server.BaseHTTPRequestHandler]:
                 if token is None:
                     return self._redirect("/login?failed=1")
                 cookie = f"{COOKIE}={token}; HttpOnly; SameSite=Strict; Path=/"
+                if dash.tls:
+                    cookie += "; Secure"
                 return self._redirect("/", {"Set-Cookie": cookie})
             admitted, user = dash.who(self._token())
             if not admitted:
