@@ -1,10 +1,15 @@
 """Parrot Bebop 2 robot driver over ARSDK3 (asyncio, no Parrot SDK).
 
-The Bebop has no position setpoint, so the driver closes the position loop itself: a pure PD
-controller (`position_control`) turns the target position in {R} into PCMD roll/pitch/yaw/gaz
-percentages in the drone's body frame, streamed at 20 Hz. Its feedback is the drone's own
-odometry (`Odometry`: integration of SpeedChanged, altitude from AltitudeChanged, heading from
-AttitudeChanged) or an external pose source.
+The Bebop has no position setpoint, so the driver closes the position loop itself:
+`PositionController` turns the target position in {R} into PCMD roll/pitch/yaw/gaz percentages
+in the drone's body frame, streamed at 20 Hz. Its feedback is the drone's own odometry
+(`Odometry`: integration of SpeedChanged, altitude from AltitudeChanged, heading and tilt from
+AttitudeChanged) or an external pose source. Real airframes differ (drag, tilt lag, odometry
+age, wind, battery), so the loop learns the tilt lag, odometry age and tilt authority from the
+attitude the drone reports (`LagIdentifier`) and the wind and drag error from its speed, and
+predicts the late odometry to now; benchmarks/robots_bebop_family.py checks it across the
+family (drag 0.3-0.8 /s, tilt lag 0.08-0.3 s, 5-10 Hz odometry 0-0.2 s late, 0-2 m/s wind,
+a sagging battery). PCMD percentages are of the settings the drone echoes as applied.
 
 Frames: the drone reports NED (x north, y east, z down, yaw clockwise from north). {R} is ENU:
 x east, y north, z up, yaw counter-clockwise from east; `ned_to_enu` is the one conversion.
@@ -18,12 +23,21 @@ x east, y north, z up, yaw counter-clockwise from east; `ned_to_enu` is the one 
   no_fly_over_max_distance  bool sent at connect (true)
   return_home_delay         s before return-home on link loss, sent at connect (60)
   max_tilt_deg, max_vertical_speed, max_rotation_speed_deg   PCMD scaling, sent at connect
-                            (15 deg, 1.0 m/s, 100 deg/s)
+                            (25 deg, 1.0 m/s, 100 deg/s); PCMD is scaled by what the drone
+                            echoes back as applied (*Changed current), not by the request
   max_speed, max_climb      controller limits in m/s (1.0, 0.8)
-  kp, kd, kp_z, kp_yaw      controller gains (1.0 1/s, 1.6 1/s, 1.5 1/s, 1.5 1/s)
+  kp, kd, kp_z, kp_yaw      controller gains (1.5 1/s, 4.0 1/s, 1.5 1/s, 1.5 1/s)
+  brake                     m/s^2 braking of the sqrt position law (1.0)
+  model_drag                1/s drag fed forward before the fit corrects it (0.55)
+  model_tilt_tau_s, model_latency_s   tilt lag and odometry age assumed until the attitude
+                            reports have taught them (0.3 s, 0.3 s: the slow end of the family)
+  adapt_memory_s            s memory of that fit (10; 0 = keep the assumed values)
+  lead_tau_s                s tilt lag left after the command leads the learnt one (0.1; 0 = off)
+  wind_tau_s                s memory of the wind and drag fit (5; 0 = off)
   pcmd_rate_hz              PCMD stream rate (20)
   link_stale_s, link_lost_s no traffic for this long: STALE (stop streaming) / reconnect (0.5, 3)
-  ack_timeout_s, ack_retries   acknowledged command retry policy (0.15, 5)
+  ack_timeout_s, ack_retries   acknowledged command retry policy (0.15, 5); Emergency is
+                            repeated every 0.1 s until acknowledged or the link is lost
   command_timeout_s         how long takeoff/land may take (10)
   jump_height               m of the feedback hop (0.06)
   reconnect_max_s           cap of the reconnect backoff (5)
@@ -86,6 +100,7 @@ class Odometry:
         self.velocity: Vec3 = (0.0, 0.0, 0.0)
         self.yaw = 0.0
         self.t: float | None = None
+        self.tilt: tuple[float, float] | None = None
 
     def on_speed(self, t: float, speed_ned: Vec3) -> None:
         """Integrate a SpeedChanged event received at time t."""
@@ -101,9 +116,14 @@ class Odometry:
         """Take z from AltitudeChanged (metres above take-off)."""
         self.position[2] = altitude
 
-    def on_attitude(self, yaw_ned: float) -> None:
-        """Take the heading from AttitudeChanged."""
+    def on_attitude(
+        self, yaw_ned: float, roll: float | None = None, pitch: float | None = None
+    ) -> None:
+        """Take the heading from AttitudeChanged, and the tilt the drone reports (roll right
+        wing down, pitch nose up, rad) as `tilt` = (roll, forward pitch)."""
         self.yaw = ned_yaw_to_enu(yaw_ned)
+        if roll is not None and pitch is not None:
+            self.tilt = (roll, -pitch)
 
     def predict(self, t: float) -> Vec3:
         """Position extrapolated to time t with the last velocity (at most 0.5 s ahead)."""
@@ -147,6 +167,17 @@ class ControlParams:
     max_tilt: float = math.radians(15.0)  # rad at 100 % roll/pitch (MaxTilt)
     max_vertical_speed: float = 1.0  # m/s at 100 % gaz (MaxVerticalSpeed)
     max_rotation_speed: float = math.radians(100.0)  # rad/s at 100 % yaw (MaxRotationSpeed)
+    # PositionController only (see there; position_control keeps the PD law above). The
+    # assumed lag and age are the slow end of the family: until the attitude reports teach
+    # the real ones, over-predicting the lag is safer than under-predicting it.
+    a_dec: float = 1.0  # m/s^2 braking of the sqrt position law; 0 = linear kp law
+    drag: float = 0.55  # 1/s linear drag fed forward
+    tilt_tau: float = 0.3  # s commanded -> actual tilt
+    latency: float = 0.3  # s age of an odometry event when it arrives
+    t_dob: float = 5.0  # s time constant of the disturbance (wind) estimate; 0 = off
+    dob_limit: float = 2.0  # m/s^2 largest disturbance it compensates (2 m/s wind at 1 /s)
+    lag_memory: float = 10.0  # s memory of the tilt lag / age / authority fit; 0 = off
+    lead_tau: float = 0.1  # s tilt lag left after the lead; 0 = no lead
 
 
 def _pct(value: float) -> int:
@@ -190,6 +221,351 @@ def position_control(
         rate = params.kp_yaw * wrap_angle(target_yaw - yaw)
         yaw_pct = -rate / params.max_rotation_speed * 100.0
     return Pcmd(1, _pct(roll), _pct(pitch), _pct(yaw_pct), _pct(gaz))
+
+
+def sqrt_speed(error: float, kp: float, a_dec: float) -> float:
+    """Speed towards a target `error` m away: kp * error near it, and beyond a / kp^2 the speed
+    from which braking at a_dec stops on it (ArduPilot AC_PosControl's sqrt_controller)."""
+    if a_dec <= 0.0:
+        return kp * error
+    linear = a_dec / (kp * kp)
+    if error <= linear:
+        return kp * error
+    return math.sqrt(2.0 * a_dec * (error - linear / 2.0))
+
+
+TAU_CANDIDATES = (0.08, 0.12, 0.18, 0.26, 0.38)  # s, commanded -> reported tilt
+LATENCY_CANDIDATES = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3)  # s, age of a report on arrival
+Accel = tuple[float, float]
+
+
+TAKEOVER_SPEED = 0.2  # m/s: slower than this the drone's own lean is taken as the wind
+TAKEOVER_WEIGHT = 10  # that lean counts as this many speed-change measurements
+DRAG_PRIOR = 10.0  # (m/s)^2: speed variation the drag fit needs before it moves off the model
+
+
+def _solve3(m: list[list[float]], b: list[float]) -> tuple[float, float, float]:
+    """Solve a 3x3 linear system (Cramer's rule; the caller keeps it well conditioned)."""
+
+    def det(a: list[list[float]]) -> float:
+        return (
+            a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
+            - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+            + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0])
+        )
+
+    d = det(m)
+    if abs(d) < 1e-12:
+        return (0.0, 0.0, 0.0)
+    out = []
+    for k in range(3):
+        mk = [[b[i] if j == k else m[i][j] for j in range(3)] for i in range(3)]
+        out.append(det(mk) / d)
+    return (out[0], out[1], out[2])
+
+
+class LagIdentifier:
+    """Which tilt lag and report age explain the tilt the drone reports (pure).
+
+    A bank of first-order models of the commanded tilt (one per `TAU_CANDIDATES`), each read
+    `LATENCY_CANDIDATES` earlier, is compared with the tilt in AttitudeChanged (as the
+    acceleration it gives, in {R}) by least squares with forgetting: the changes between
+    reports pick the lag and age (`tau`, `latency`), the levels give the `authority` (tilt
+    reached / commanded: < 1 with a sagging battery). Until the commands have varied enough
+    (a still hover, a steady lean into the wind do not), it keeps the prior values.
+    """
+
+    EXCITATION = 2.0  # (m/s^2)^2 of summed changes before the lag fit is trusted
+    LEVEL = 0.05  # (m/s^2)^2 prior weight pulling the authority towards 1
+
+    def __init__(self, memory: float, tau: float, latency: float) -> None:
+        self.memory = memory
+        self.tau, self.latency, self.authority = tau, latency, 1.0
+        self.index = min(range(len(TAU_CANDIDATES)), key=lambda j: abs(TAU_CANDIDATES[j] - tau))
+        self._lat_index = min(
+            range(len(LATENCY_CANDIDATES)), key=lambda i: abs(LATENCY_CANDIDATES[i] - latency)
+        )
+        n = len(TAU_CANDIDATES) * len(LATENCY_CANDIDATES)
+        self._smp, self._spp = [0.0] * n, [0.0] * n  # levels
+        self._dmp, self._dpp = [0.0] * n, [0.0] * n  # changes
+        self._dmm = 0.0
+        self._t_obs: float | None = None
+        self._prev: tuple[Accel, list[Accel]] | None = None
+        self.restart()
+
+    def restart(self) -> None:
+        """Commands stopped (the drone held itself): forget the command history."""
+        self.filtered: list[Accel] = [(0.0, 0.0)] * len(TAU_CANDIDATES)
+        self.history: list[tuple[float, list[Accel]]] = []
+        self._sent: Accel = (0.0, 0.0)
+        self._prev = None
+
+    def advance(self, t: float, dt: float) -> None:
+        """Run the model bank over dt with the command held since the last tick."""
+        sx, sy = self._sent
+        out = []
+        for tau, (fx, fy) in zip(TAU_CANDIDATES, self.filtered, strict=True):
+            k = 1.0 - math.exp(-dt / tau)
+            out.append((fx + (sx - fx) * k, fy + (sy - fy) * k))
+        self.filtered = out
+        self.history.append((t, out))
+        while self.history and self.history[0][0] < t - 1.5:
+            self.history.pop(0)
+
+    def sent(self, accel: Accel) -> None:
+        """The acceleration just commanded (held until the next tick)."""
+        self._sent = accel
+
+    def seed(self, accel: Accel) -> None:
+        """Start the model bank from a tilt already held (the drone's own hover)."""
+        self.filtered = [accel] * len(TAU_CANDIDATES)
+        self._sent = accel
+
+    def model(self) -> Accel:
+        """The modelled actual acceleration now (authority included)."""
+        fx, fy = self.filtered[self.index]
+        return (self.authority * fx, self.authority * fy)
+
+    def observe(self, t_rx: float, reported: Accel) -> None:
+        """Fold in one reported tilt received at t_rx."""
+        if self.memory <= 0.0 or not self.history:
+            return
+        if t_rx - LATENCY_CANDIDATES[-1] < self.history[0][0]:
+            return  # not enough command history to compare with
+        forget = 1.0
+        if self._t_obs is not None:
+            forget = math.exp(-max(0.0, t_rx - self._t_obs) / self.memory)
+        self._t_obs = t_rx
+        nt = len(TAU_CANDIDATES)
+        now = [p for lat in LATENCY_CANDIDATES for p in self._at(t_rx - lat)]
+        mx, my = reported
+        prev = self._prev
+        self._prev = (reported, now)
+        for n, (px, py) in enumerate(now):
+            self._smp[n] = forget * self._smp[n] + mx * px + my * py
+            self._spp[n] = forget * self._spp[n] + px * px + py * py
+        if prev is not None:
+            (qx, qy), before = prev
+            dx, dy = mx - qx, my - qy
+            self._dmm = forget * self._dmm + dx * dx + dy * dy
+            for n, ((px, py), (bx, by)) in enumerate(zip(now, before, strict=True)):
+                ex, ey = px - bx, py - by
+                self._dmp[n] = forget * self._dmp[n] + dx * ex + dy * ey
+                self._dpp[n] = forget * self._dpp[n] + ex * ex + ey * ey
+        best, best_res = self._lat_index * nt + self.index, math.inf
+        for n in range(len(now)):
+            if self._dpp[n] < self.EXCITATION:
+                continue
+            k = self._gain(n)
+            res = self._dmm - 2.0 * k * self._dmp[n] + k * k * self._dpp[n]
+            if res < best_res:
+                best, best_res = n, res
+        self._lat_index, self.index = divmod(best, nt)
+        self.latency, self.tau = LATENCY_CANDIDATES[self._lat_index], TAU_CANDIDATES[self.index]
+        self.authority = self._gain(best)
+
+    def _gain(self, n: int) -> float:
+        k = (self._smp[n] + self.LEVEL) / (self._spp[n] + self.LEVEL)
+        return max(0.5, min(1.5, k))
+
+    def _at(self, t: float) -> list[Accel]:
+        for ti, filt in reversed(self.history):
+            if ti <= t:
+                return filt
+        return self.history[0][1]
+
+
+class PositionController:
+    """The driver's horizontal position loop, with memory (pure: times are arguments).
+
+    Odometry from a Bebop arrives late (5-10 Hz events plus transport and processing), the
+    tilt follows the command with a lag, and both differ between airframes, batteries and
+    firmware; a PD loop tuned on one overshoots or crawls on another. So:
+    * `LagIdentifier` learns the tilt lag, the report age and the tilt authority from the
+      attitude the drone reports against what was commanded;
+    * the state is predicted to now from the last odometry event with the commands sent since
+      (a Smith-style predictor with that model, `drag` and the disturbance estimate);
+    * position error -> wanted speed with the sqrt law (`sqrt_speed`), clipped to max_speed;
+      speed error * kd + drag feed-forward - disturbance -> the acceleration wanted;
+    * the tilt lag is cancelled down to `lead_tau` (the command leads by tau / lead_tau) and
+      divided by the authority, so every airframe answers like the same one;
+    * the disturbance (steady wind, drag mismatch) is the low-passed difference between the
+      measured and the modelled speed change between events (`t_dob`).
+    Vertical and yaw are as in `position_control`.
+    """
+
+    def __init__(self, params: ControlParams) -> None:
+        self.params = params
+        self.lag = LagIdentifier(params.lag_memory, params.tilt_tau, params.latency)
+        self.disturbance: Accel = (0.0, 0.0)
+        self.drag = params.drag
+        # least squares of the speed-change residual = wind_x, wind_y - (drag error) * speed
+        self._normal = [[0.0] * 3 for _ in range(3)]
+        self._rhs = [0.0] * 3
+        self.reset()
+
+    @property
+    def authority(self) -> float:
+        """Tilt reached / tilt commanded, as learnt."""
+        return self.lag.authority
+
+    def reset(self) -> None:
+        """Commands stop (PCMD flag 0: the drone holds itself); what was learnt stays."""
+        self._t: float | None = None
+        self._last_meas: tuple[float, float, float] | None = None
+        self._obs_t: float | None = None
+        self._t_start: float | None = None
+        self.lag.restart()
+
+    def _take_over(self, t: float, odo: Odometry) -> None:
+        """Taking over from the drone's own hover, which leans into the wind: start the model
+        from that lean and take it as a first measurement of the wind."""
+        self._t_start = t
+        if odo.tilt is None or math.hypot(odo.velocity[0], odo.velocity[1]) > TAKEOVER_SPEED:
+            return
+        roll, pitch = odo.tilt
+        c, s = math.cos(odo.yaw), math.sin(odo.yaw)
+        fwd, right = GRAVITY * math.tan(pitch), GRAVITY * math.tan(roll)
+        ax, ay = c * fwd + s * right, s * fwd - c * right
+        k = self.lag.authority
+        self.lag.seed((ax / k, ay / k))
+        lean = (((1.0, 0.0, 0.0), -ax), ((0.0, 1.0, 0.0), -ay))
+        for _ in range(TAKEOVER_WEIGHT):
+            self._fit_disturbance(lean, 1.0)
+
+    def _window(self, t0: float, t1: float) -> list[tuple[float, Accel]]:
+        """(dt, modelled actual acceleration) of the ticks in (t0, t1]."""
+        j, k = self.lag.index, self.lag.authority
+        out = []
+        prev = None
+        for ti, filt in self.lag.history:  # each value holds over (previous tick, ti]
+            if prev is not None and ti > t0 and prev < t1:
+                fx, fy = filt[j]
+                out.append((min(ti, t1) - max(prev, t0), (k * fx, k * fy)))
+            prev = ti
+        return out
+
+    def _observe(self, odo: Odometry) -> None:
+        p = self.params
+        if odo.t is None or odo.t == self._obs_t:
+            return
+        self._obs_t = odo.t
+        if odo.tilt is not None:
+            roll, pitch = odo.tilt
+            c, s = math.cos(odo.yaw), math.sin(odo.yaw)
+            fwd, right = GRAVITY * math.tan(pitch), GRAVITY * math.tan(roll)
+            before = self.lag.latency
+            self.lag.observe(odo.t, (c * fwd + s * right, s * fwd - c * right))
+            if self.lag.latency != before:
+                self._last_meas = None  # the events' times moved: do not pair across
+        if p.t_dob <= 0.0:
+            return
+        tm = odo.t - self.lag.latency
+        last, v = self._last_meas, odo.velocity
+        self._last_meas = (tm, v[0], v[1])
+        if last is None or not 0.0 < tm - last[0] < 0.6:
+            return
+        t0, v0x, v0y = last
+        win = tm - t0
+        mx = my = 0.0
+        for dti, (ax, ay) in self._window(t0, tm):
+            mx += (ax - p.drag * v0x) * dti
+            my += (ay - p.drag * v0y) * dti
+        samples = (  # (regressors wind_x, wind_y, -speed; residual) per axis
+            ((1.0, 0.0, -0.5 * (v0x + v[0])), (v[0] - v0x - mx) / win),
+            ((0.0, 1.0, -0.5 * (v0y + v[1])), (v[1] - v0y - my) / win),
+        )
+        if max(abs(samples[0][1]), abs(samples[1][1])) > 2.0 * p.dob_limit:
+            return  # a glitch (a lost event, a jump in the model), not wind
+        self._fit_disturbance(samples, math.exp(-win / p.t_dob))
+
+    def _fit_disturbance(
+        self, samples: tuple[tuple[tuple[float, float, float], float], ...], forget: float
+    ) -> None:
+        """Wind and drag error by least squares with forgetting; the drag error is pulled to 0
+        unless the speed varied enough to tell it from the wind."""
+        p = self.params
+        a, b = self._normal, self._rhs
+        for i in range(3):
+            b[i] *= forget
+            for j in range(3):
+                a[i][j] *= forget
+        for phi, y in samples:
+            for i in range(3):
+                b[i] += phi[i] * y
+                for j in range(3):
+                    a[i][j] += phi[i] * phi[j]
+        prior = (1e-3, 1e-3, DRAG_PRIOR)  # wind free; the drag error stays near 0 unless seen
+        m = [[a[i][j] + (prior[i] if i == j else 0.0) for j in range(3)] for i in range(3)]
+        wx, wy, dd = _solve3(m, b)
+        lim = p.dob_limit
+        self.disturbance = (max(-lim, min(lim, wx)), max(-lim, min(lim, wy)))
+        self.drag = max(0.5 * p.drag, min(2.0 * p.drag, p.drag + dd))
+
+    def _predict(self, t: float, odo: Odometry) -> tuple[float, float, float, float]:
+        x, y = odo.position[0], odo.position[1]
+        vx, vy = odo.velocity[0], odo.velocity[1]
+        if odo.t is None:
+            return x, y, vx, vy
+        dx, dy = self.disturbance
+        for dti, (ax, ay) in self._window(odo.t - self.lag.latency, t):
+            vx += (ax - self.drag * vx + dx) * dti
+            vy += (ay - self.drag * vy + dy) * dti
+            x += vx * dti
+            y += vy * dti
+        return x, y, vx, vy
+
+    def update(
+        self,
+        t: float,
+        odo: Odometry,
+        target: Vec3,
+        target_yaw: float | None = None,
+        target_velocity: Vec3 | None = None,
+        pose: Pose | None = None,
+    ) -> Pcmd:
+        """The PCMD for time t; `pose` (an external source) replaces the predicted position."""
+        p = self.params
+        dt = 1.0 / 20.0 if self._t is None else max(1e-3, min(0.2, t - self._t))
+        self._t = t
+        if self._t_start is None:
+            self._take_over(t, odo)
+        self.lag.advance(t, dt)
+        self._observe(odo)
+        x, y, vx, vy = self._predict(t, odo)
+        if pose is not None:
+            x, y = pose.position[0], pose.position[1]
+        ff = target_velocity or (0.0, 0.0, 0.0)
+        ex, ey = target[0] - x, target[1] - y
+        dist = math.hypot(ex, ey)
+        speed = sqrt_speed(dist, p.kp, p.a_dec)
+        wx = ex / dist * speed + ff[0] if dist > 1e-9 else ff[0]
+        wy = ey / dist * speed + ff[1] if dist > 1e-9 else ff[1]
+        norm = math.hypot(wx, wy)
+        if norm > p.max_speed:
+            wx, wy = wx * p.max_speed / norm, wy * p.max_speed / norm
+        dx, dy = self.disturbance
+        ux = p.kd * (wx - vx) + self.drag * vx - dx  # the actual acceleration wanted
+        uy = p.kd * (wy - vy) + self.drag * vy - dy
+        lead = max(1.0, self.lag.tau / p.lead_tau) if p.lead_tau > 0 else 1.0
+        kk = self.lag.authority
+        mx, my = self.lag.model()
+        ax = (mx + lead * (ux - mx)) / kk
+        ay = (my + lead * (uy - my)) / kk
+        a_max = GRAVITY * math.tan(p.max_tilt)
+        norm = math.hypot(ax, ay)
+        if norm > a_max:
+            ax, ay = ax * a_max / norm, ay * a_max / norm
+        self.lag.sent((ax, ay))
+        yaw = odo.yaw if pose is None else pose.yaw
+        c, s = math.cos(yaw), math.sin(yaw)
+        pitch = math.atan2(c * ax + s * ay, GRAVITY) / p.max_tilt * 100.0
+        roll = math.atan2(s * ax - c * ay, GRAVITY) / p.max_tilt * 100.0
+        z = odo.predict(t)[2] if pose is None else pose.position[2]
+        vertical = position_control(
+            (x, y, z), (vx, vy, odo.velocity[2]), yaw, target, p, target_yaw, target_velocity
+        )
+        return Pcmd(1, _pct(roll), _pct(pitch), vertical.yaw, vertical.gaz)
 
 
 class TargetVelocity:
@@ -265,15 +641,22 @@ class BebopConfig:
     max_distance: float = 10.0
     no_fly_over_max_distance: bool = True
     return_home_delay: int = 60
-    max_tilt_deg: float = 15.0
+    max_tilt_deg: float = 25.0
     max_vertical_speed: float = 1.0
     max_rotation_speed_deg: float = 100.0
     max_speed: float = 1.0
     max_climb: float = 0.8
-    kp: float = 1.0
-    kd: float = 1.6
+    kp: float = 1.5
+    kd: float = 4.0
     kp_z: float = 1.5
     kp_yaw: float = 1.5
+    brake: float = 1.0
+    model_drag: float = 0.55
+    model_tilt_tau_s: float = 0.3
+    model_latency_s: float = 0.3
+    adapt_memory_s: float = 10.0
+    lead_tau_s: float = 0.1
+    wind_tau_s: float = 5.0
     pcmd_rate_hz: float = 20.0
     link_stale_s: float = 0.5
     link_lost_s: float = 3.0
@@ -314,7 +697,15 @@ class BebopConfig:
                 raise ValueError(f"robots.uri: bad port in {uri!r}")
             values.setdefault("discovery_port", int(port))
         conf = cls(**values)
-        for key in ("pcmd_rate_hz", "link_stale_s", "link_lost_s", "ack_timeout_s", "max_speed"):
+        for key in (
+            "pcmd_rate_hz",
+            "link_stale_s",
+            "link_lost_s",
+            "ack_timeout_s",
+            "max_speed",
+            "kd",
+            "model_tilt_tau_s",
+        ):
             if getattr(conf, key) <= 0:
                 raise ValueError(f"robots.{key}: must be > 0")
         if conf.link_lost_s <= conf.link_stale_s:
@@ -333,12 +724,20 @@ class BebopConfig:
             max_tilt=math.radians(self.max_tilt_deg),
             max_vertical_speed=self.max_vertical_speed,
             max_rotation_speed=math.radians(self.max_rotation_speed_deg),
+            a_dec=self.brake,
+            drag=self.model_drag,
+            tilt_tau=self.model_tilt_tau_s,
+            latency=self.model_latency_s,
+            t_dob=self.wind_tau_s,
+            lag_memory=self.adapt_memory_s,
+            lead_tau=self.lead_tau_s,
         )
 
 
 # --- the driver --------------------------------------------------------------------------------
 PoseSource = Callable[[float], Pose | None]
 CONNECT_WAIT_S = 3.0  # a command issued while connecting waits this long for the link
+EMERGENCY_ACK_TIMEOUT_S = 0.1  # libARDiscovery's Bebop emergency buffer: 100 ms, retried forever
 
 
 class BebopDriver:
@@ -356,6 +755,7 @@ class BebopDriver:
         self._pose_source = pose_source
         self._clock = clock
         self._params = config.control_params()
+        self._controller = PositionController(self._params)
         self.odometry = Odometry()
         self._link: arsdk.ArsdkLink | None = None
         self._link_state = LinkState.DISCONNECTED
@@ -377,6 +777,7 @@ class BebopDriver:
         self._counters = {"pcmd_sent": 0, "connects": 0, "pose_updates": 0, "nonfinite": 0}
         self._settings: dict[str, Any] = {}
         self._led_warned = False
+        self._emergency: asyncio.Future[None] | None = None
 
     # status ------------------------------------------------------------------------------------
     @property
@@ -459,9 +860,12 @@ class BebopDriver:
         link = await self._await_link()
         if height <= 0:
             height = self.config.takeoff_height
-        if height > self.config.max_altitude:
-            raise DeviceError(
-                f"takeoff to {height} m exceeds max_altitude {self.config.max_altitude} m"
+        ceiling = min(self.config.max_altitude, self._settings.get("MaxAltitude") or math.inf)
+        if height > ceiling:
+            raise DeviceError(f"takeoff to {height} m exceeds max_altitude {ceiling:g} m")
+        if self._flying == "unknown":  # the state of AllStates may still be on its way
+            await self._await_state(
+                tuple(arsdk.FLYING_STATES), self.config.command_timeout_s, what="takeoff"
             )
         if self._flying == "emergency":
             raise DeviceError("takeoff refused: drone in emergency state")
@@ -470,7 +874,7 @@ class BebopDriver:
             await link.send_ack(arsdk.BUF_C2D_ACK, arsdk.encode_command("Piloting.TakeOff"))
             await self._await_state(
                 ("takingoff", "hovering", "flying", "motor_ramping", "usertakeoff"),
-                timeout=2.0,
+                timeout=self.config.command_timeout_s,
                 refusal=lambda: self._alert != alert_before and self._alert != "none",
                 what="takeoff",
             )
@@ -520,8 +924,8 @@ class BebopDriver:
             raise DeviceError(f"jump refused: not flying ({self._flying})")
         self._require_link()
         up_s, down_s = 0.15, 0.5
-        up = self.config.jump_height / up_s / self.config.max_vertical_speed * 100.0
-        down = self.config.jump_height / down_s / self.config.max_vertical_speed * 100.0
+        up = self.config.jump_height / up_s / self._params.max_vertical_speed * 100.0
+        down = self.config.jump_height / down_s / self._params.max_vertical_speed * 100.0
         now = self._clock()
         self._jump_phase = (now + up_s, now + up_s + down_s, _pct(up), -_pct(down))
         await asyncio.sleep(up_s + down_s)
@@ -534,10 +938,49 @@ class BebopDriver:
             self._led_warned = True
 
     async def emergency_stop(self) -> None:
-        """Cut the motors now (Piloting.Emergency on the high-priority buffer)."""
+        """Cut the motors now (Piloting.Emergency on the high-priority buffer).
+
+        Repeated every 100 ms until the drone acknowledges it, however long that takes, as
+        Parrot's emergency buffer does (libARDiscovery: infinite retries); each repeat is
+        logged. Returns once acknowledged; DeviceError only if the link is declared lost first.
+        A second call while one is in flight waits for the same one.
+        """
         link = await self._await_link()
         self._following = False
-        await link.send_ack(arsdk.BUF_C2D_EMERGENCY, arsdk.encode_command("Piloting.Emergency"))
+        if self._emergency is None or self._emergency.done():
+            self._emergency = asyncio.ensure_future(self._send_emergency(link))
+            self._emergency.add_done_callback(lambda f: f.cancelled() or f.exception())
+        await asyncio.shield(self._emergency)  # a cancelled caller does not stop the repeats
+
+    async def _send_emergency(self, link: arsdk.ArsdkLink) -> None:
+        tries = 1
+
+        def repeated(attempt: int) -> None:
+            nonlocal tries
+            tries = attempt + 1
+            log.warning(
+                "%s: emergency stop not acknowledged yet, sending again (try %d)", self.name, tries
+            )
+
+        try:
+            await link.send_ack(
+                arsdk.BUF_C2D_EMERGENCY,
+                arsdk.encode_command("Piloting.Emergency"),
+                ack_timeout=EMERGENCY_ACK_TIMEOUT_S,
+                retries=-1,
+                on_retry=repeated,
+            )
+        except DeviceError as exc:
+            raise DeviceError(
+                f"emergency stop: link lost before the drone acknowledged it ({tries} tries); "
+                f"it may still be flying and returns home after {self.config.return_home_delay} s"
+            ) from exc
+        if tries > 1:
+            log.warning("%s: emergency stop acknowledged after %d tries", self.name, tries)
+
+    async def reset_emergency(self) -> None:
+        """Nothing to send: after Piloting.Emergency the drone reports its own flying state
+        (ardrone3 PilotingState.FlyingStateChanged) and takes off again when asked."""
 
     async def move_by(self, dx: float, dy: float, dz: float, dyaw: float = 0.0) -> None:
         """Relative move in the body frame (x forward, y right, z down, as moveBy defines)."""
@@ -687,20 +1130,17 @@ class BebopDriver:
 
     def _pcmd_now(self, now: float) -> Pcmd:
         if self._flying not in ("hovering", "flying"):
+            self._controller.reset()
             return HOVER
         cmd = HOVER
         if self._following and self._target is not None:
-            pose = self.current_pose()
+            external = self._pose_source(now) if self._pose_source is not None else None
             tgt = self._target
-            cmd = position_control(
-                pose.position,
-                self.odometry.velocity,
-                pose.yaw,
-                tgt.position,
-                self._params,
-                tgt.yaw,
-                self._target_velocity,
+            cmd = self._controller.update(
+                now, self.odometry, tgt.position, tgt.yaw, self._target_velocity, external
             )
+        else:
+            self._controller.reset()  # flag 0: the drone holds itself
         if self._jump_phase is not None:
             up_until, down_until, up, down = self._jump_phase
             if now < up_until:
@@ -754,7 +1194,7 @@ class BebopDriver:
         elif name == "PilotingState.AltitudeChanged":
             self.odometry.on_altitude(a["altitude"])
         elif name == "PilotingState.AttitudeChanged":
-            self.odometry.on_attitude(a["yaw"])
+            self.odometry.on_attitude(a["yaw"], a["roll"], a["pitch"])
         elif name == "PilotingState.FlyingStateChanged":
             idx = a["state"]
             self._flying = (
@@ -781,9 +1221,35 @@ class BebopDriver:
             if sink is not None:
                 sink.on_battery(Battery(a["percent"] / 100.0))
         elif name.endswith("Changed") and name.split(".")[0].endswith("SettingsState"):
-            self._settings[name.split(".")[1].removesuffix("Changed")] = a.get(
-                "current", next(iter(a.values()), None)
-            )
+            setting = name.split(".")[1].removesuffix("Changed")
+            self._settings[setting] = a.get("current", next(iter(a.values()), None))
+            if "current" in a:
+                self._apply_echo(setting, a["current"], a["min"], a["max"])
+
+    def _apply_echo(self, setting: str, current: float, lo: float, hi: float) -> None:
+        """Scale PCMD by what the drone says it applied (arsdk-xml: PCMD percentages are of the
+        drone's max tilt / vertical speed / rotation speed), and say when it differs."""
+        cfg = self.config
+        asked = {
+            "MaxTilt": cfg.max_tilt_deg,
+            "MaxVerticalSpeed": cfg.max_vertical_speed,
+            "MaxRotationSpeed": cfg.max_rotation_speed_deg,
+            "MaxAltitude": cfg.max_altitude,
+        }.get(setting)
+        if asked is None or current <= 0.0:
+            return
+        if abs(current - asked) > 1e-3 * max(1.0, abs(asked)):
+            log.warning(
+                "%s: drone applied %s = %g (asked %g, its range %g-%g); using %g",
+                self.name, setting, current, asked, lo, hi, current,
+            )  # fmt: skip
+        if setting == "MaxTilt":
+            self._params = replace(self._params, max_tilt=math.radians(current))
+        elif setting == "MaxVerticalSpeed":
+            self._params = replace(self._params, max_vertical_speed=current)
+        elif setting == "MaxRotationSpeed":
+            self._params = replace(self._params, max_rotation_speed=math.radians(current))
+        self._controller.params = self._params
 
 
 def create_robot(cfg: dict[str, Any], *, pose_source: PoseSource | None = None) -> BebopDriver:

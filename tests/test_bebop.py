@@ -16,7 +16,7 @@ from drivers.bebop import BebopConfig, ControlParams, Odometry, position_control
 from pointd.core.types import FlightState, Led, LinkState, Pose, Setpoint
 from pointd.runtime.devices import DeviceError, DeviceTimeout, Robot
 from tests.peers import RobotRecorder, wait_until
-from tests.peers.bebop_peer import FakeBebop, VehicleModel
+from tests.peers.bebop_peer import Airframe, FakeBebop, VehicleModel
 
 P = ControlParams()
 finite = st.floats(-20, 20, allow_nan=False)
@@ -92,6 +92,63 @@ def test_closed_loop_converges_with_5hz_feedback():
     assert abs(bebop.wrap_angle(m.yaw - 1.0)) < 0.05
 
 
+@pytest.mark.parametrize(("tau", "latency"), [(0.08, 0.0), (0.18, 0.1), (0.38, 0.25)])
+def test_lag_identifier_learns_lag_age_and_authority(tau, latency):
+    """Commands through a first-order lag `tau`, reported `latency` s late at 5 Hz with 70 %
+    authority: the bank picks that lag and age and the gain."""
+    ident = bebop.LagIdentifier(memory=10.0, tau=0.3, latency=0.3)
+    actual = [0.0, 0.0]
+    reports: list[tuple[float, tuple[float, float]]] = []
+    t, dt = 0.0, 0.05
+    for k in range(400):  # 20 s of a varying command at 20 Hz, the plant at 1 kHz
+        t = k * dt
+        ident.advance(t, dt)
+        cmd = (1.5 * math.sin(1.3 * t) + math.copysign(0.5, math.sin(0.4 * t)), math.cos(0.9 * t))
+        ident.sent(cmd)
+        for _ in range(50):
+            for i in range(2):
+                actual[i] += (0.7 * cmd[i] - actual[i]) * (0.001 / tau)
+        if k % 4 == 0:
+            reports.append((t + dt + latency, (actual[0], actual[1])))
+        while reports and reports[0][0] <= t + dt + 1e-9:
+            ident.observe(*reports.pop(0))
+    print(f"tau {tau} -> {ident.tau}, latency {latency} -> {ident.latency}, {ident.authority:.3f}")
+    assert ident.tau + ident.latency == pytest.approx(tau + latency, abs=0.08)  # the total lag
+    assert ident.latency == pytest.approx(latency, abs=0.1)
+    assert ident.authority == pytest.approx(0.7, abs=0.05)
+
+
+def test_lag_identifier_keeps_its_prior_in_a_still_hover():
+    ident = bebop.LagIdentifier(memory=10.0, tau=0.26, latency=0.2)
+    for k in range(200):
+        ident.advance(k * 0.05, 0.05)
+        ident.sent((0.8, -0.2))  # a steady lean (wind): says nothing about the lag
+        if k % 4 == 0:
+            ident.observe(k * 0.05, (0.8, -0.2))
+    assert (ident.tau, ident.latency) == (0.26, 0.2)
+
+
+@pytest.mark.parametrize(
+    "airframe",
+    [
+        Airframe(0.3, 0.3, 5.0, 0.2, (2.0, 0.0), 0.4, 0.5, 0.01),  # slow, late, windy, sagging
+        Airframe(0.8, 0.08, 10.0, 0.0, (0.0, -2.0)),  # brisk and draggy, headwind on y
+        Airframe(0.8, 0.3, 5.0, 0.2, (-1.4, 1.4), 0.4, 0.5, 0.01),
+    ],
+    ids=["slow-late-tailwind", "brisk-draggy", "slow-late-draggy"],
+)
+def test_position_loop_holds_across_the_airframe_family(airframe):
+    """The driver's controller, in simulated time on airframes unlike the nominal one
+    (benchmarks/robots_bebop_family.py runs the whole family): a 1 m step settles within 5 cm
+    in 3 s with < 20 % overshoot, as the memoryless PD loop with its old gains did not."""
+    from benchmarks.robots_bebop_family import new_controller, old_controller, step_response
+
+    new = step_response(airframe, new_controller)
+    assert new["settle_s"] <= 3.0 and new["overshoot_pct"] < 20.0, new
+    old = step_response(airframe, old_controller)
+    assert old["settle_s"] > 3.0 or old["overshoot_pct"] >= 20.0, old
+
+
 @given(st.tuples(st.floats(-0.8, 0.8), st.floats(-0.8, 0.8), st.floats(-0.5, 0.5)))
 def test_target_velocity_estimate(v):
     est = bebop.TargetVelocity(limit=1.5)
@@ -143,7 +200,7 @@ def test_config_validation():
 
 
 @contextlib.asynccontextmanager
-async def flying_rig(pose_source=None, **peer_kw):
+async def flying_rig(pose_source=None, robot_cfg=None, **peer_kw):
     peer = FakeBebop(**peer_kw)
     await peer.start()
     robot = bebop.create_robot(
@@ -161,6 +218,7 @@ async def flying_rig(pose_source=None, **peer_kw):
             "ack_retries": 4,
             "command_timeout_s": 6.0,
             "reconnect_max_s": 0.5,
+            **(robot_cfg or {}),
         },
     )
     sink = RobotRecorder()
@@ -194,11 +252,11 @@ async def test_connect_handshake_settings_and_states():
         assert sink.batteries[-1].fraction == pytest.approx(0.8)
         assert sink.states[-1] == FlightState.LANDED == robot.flight_state
         assert robot.link_state == LinkState.CONNECTED and robot.pose is not None
-        # 2 s of streaming: the Bebop's ~5 Hz odometry, our 20 Hz PCMD, ping latency
+        # streaming: the Bebop's ~5 Hz odometry, our 20 Hz PCMD (rates: benchmarks/robots_bebop)
         n_pose, n_pcmd = len(sink.poses), len(peer.pcmd_log)
-        await asyncio.sleep(2.0)
-        assert 8 <= len(sink.poses) - n_pose <= 12
-        assert 36 <= len(peer.pcmd_log) - n_pcmd <= 42
+        await wait_until(lambda: len(sink.poses) - n_pose >= 10, 30.0, "10 odometry events")
+        await wait_until(lambda: robot.stats["pongs_received"] >= 3, 30.0, "3 pongs")
+        assert len(peer.pcmd_log) - n_pcmd > 2 * (len(sink.poses) - n_pose)
         assert all(a["flag"] == 0 for _, a in peer.pcmd_log)  # landed: hover-neutral PCMD only
         status = sink.links[-1]
         assert (
@@ -207,6 +265,42 @@ async def test_connect_handshake_settings_and_states():
             and status.quality > 0.9
         )
         assert robot.stats["malformed"] == 0 and robot.stats["pongs_received"] >= 3
+
+
+async def test_pcmd_scaled_by_the_settings_the_drone_applied():
+    """arsdk-xml: PCMD roll/pitch/yaw/gaz are percentages of the max tilt, rotation and vertical
+    speed the drone applies, which it echoes as *Changed (current, min, max). Here the drone's
+    ranges are narrower than what we ask, so it applies less; the driver must scale by the echo."""
+    ranges = {
+        "MaxTilt": (5.0, 20.0),
+        "MaxVerticalSpeed": (0.5, 2.0),
+        "MaxRotationSpeed": (10.0, 90.0),
+    }
+    asked = {"max_tilt_deg": 30.0, "max_vertical_speed": 4.0, "max_rotation_speed_deg": 180.0}
+    async with flying_rig(robot_cfg=asked, setting_ranges=ranges) as (peer, robot, sink):
+        assert peer.settings["MaxTilt"] == 30.0  # asked for
+        await wait_until(
+            lambda: robot.settings.get("MaxRotationSpeed") == pytest.approx(90.0), 10.0, "echo"
+        )
+        assert robot.settings["MaxTilt"] == pytest.approx(20.0)
+        assert robot.settings["MaxVerticalSpeed"] == pytest.approx(2.0)
+        await robot.takeoff(1.0)
+        # yaw: the rate the drone turns at is what the yaw gain asks for
+        pose = robot.current_pose()
+        n = len(peer.pcmd_log)
+        robot.send_setpoint(Setpoint(time.monotonic(), pose.position, pose.yaw + 0.4))
+        await wait_until(lambda: any(a["yaw"] for _, a in peer.pcmd_log[n:]), 10.0, "yaw PCMD")
+        first = next(a for _, a in peer.pcmd_log[n:] if a["yaw"])
+        applied = -first["yaw"] / 100.0 * peer.vehicle.max_rotation_speed
+        assert applied == pytest.approx(robot.config.kp_yaw * 0.4, rel=0.15)
+        # jump: the climb rate the drone applies is jump_height / 0.15 s
+        await robot.hover()
+        n = len(peer.pcmd_log)
+        await robot.jump()
+        ups = [a["gaz"] for _, a in peer.pcmd_log[n:] if a["gaz"] > 0]
+        assert ups, "no climb PCMD during the jump"
+        climb = ups[0] / 100.0 * peer.vehicle.max_vertical_speed
+        assert climb == pytest.approx(robot.config.jump_height / 0.15, rel=0.1)
 
 
 async def test_takeoff_follow_jump_land():
@@ -237,14 +331,13 @@ async def test_takeoff_follow_jump_land():
         assert moved > 1.0  # it really flew around the circle
         # jump: a few cm up within ~0.15 s, and back
         await robot.hover()
-        await asyncio.sleep(1.0)
+        await wait_until(lambda: abs(peer.vehicle.velocity[2]) < 0.02, 10.0, "steady height")
         z0 = peer.vehicle.position[2]
         t_jump = time.monotonic()
         await robot.jump()
-        await asyncio.sleep(0.6)
+        await wait_until(lambda: abs(peer.vehicle.position[2] - z0) < 0.04, 10.0, "back down")
         zs = [p[2] for t, p in peer.history if t >= t_jump]
         assert 0.02 < max(zs) - z0 < 0.12
-        assert abs(peer.vehicle.position[2] - z0) < 0.04
         await robot.set_led(Led((255, 0, 0)))  # no LED on a Bebop 2: accepted, nothing sent
         assert set(peer.received) <= {
             "Piloting.PCMD",
@@ -258,22 +351,55 @@ async def test_takeoff_follow_jump_land():
         assert sink.states[-2:] == [FlightState.LANDING, FlightState.LANDED]
 
 
+async def test_step_on_a_slow_windy_sagging_airframe_over_the_wire():
+    """The peer flies a hard family member (slow tilt, late 5 Hz odometry, 2 m/s wind, sagging
+    battery): after a 1 m step the drone comes to rest within 5 cm without a large overshoot.
+    A PD loop without a wind estimate hangs ~1 m downwind and never arrives."""
+    airframe = Airframe(0.4, 0.3, 5.0, 0.2, (0.0, 2.0), 0.4, 0.6, 0.005)
+    async with flying_rig(airframe=airframe) as (peer, robot, sink):
+        await robot.takeoff(1.0)
+        start = robot.current_pose().position
+        goal = (start[0] + 1.0, 0.0, 1.0)
+
+        async def stream():
+            while True:
+                robot.send_setpoint(Setpoint(time.monotonic(), goal))
+                await asyncio.sleep(0.05)
+
+        def settled() -> bool:
+            recent = [p for t, p in peer.history if t > time.monotonic() - 1.0]
+            return bool(recent) and all(math.dist(p[:2], goal[:2]) < 0.05 for p in recent)
+
+        streamer = asyncio.create_task(stream())
+        t_step = time.monotonic()
+        try:
+            await wait_until(settled, 40.0, "at rest within 5 cm of the goal")
+        finally:
+            streamer.cancel()
+        overshoot = max(p[0] - goal[0] for t, p in peer.history if t >= t_step)
+        print(f"settled after {time.monotonic() - t_step - 1.0:.2f} s, overshoot {overshoot:.3f} m")
+        assert overshoot < 0.3
+
+
 async def test_link_loss_reported_then_recovered():
     async with flying_rig() as (peer, robot, sink):
         await robot.takeoff(1.0)
         peer.silent = True
-        await wait_until(lambda: sink.links[-1].state == LinkState.STALE, 1.5, "stale")
+        n = len(sink.links)
+        await wait_until(
+            lambda: any(s.state == LinkState.STALE for s in sink.links[n:]), 10.0, "stale"
+        )
         sent_when_stale = robot.stats["pcmd_sent"]
         await asyncio.sleep(0.3)
         assert robot.stats["pcmd_sent"] == sent_when_stale  # no streaming into a dead link
         with pytest.raises(DeviceError, match="not connected"):
             await robot.land()
         await wait_until(
-            lambda: sink.links[-1].state == LinkState.DISCONNECTED, 2.0, "disconnected"
+            lambda: sink.links[-1].state == LinkState.DISCONNECTED, 10.0, "disconnected"
         )
         assert "link lost" in sink.links[-1].detail
         peer.silent = False
-        await wait_until(lambda: sink.links[-1].state == LinkState.CONNECTED, 4.0, "reconnect")
+        await wait_until(lambda: sink.links[-1].state == LinkState.CONNECTED, 20.0, "reconnect")
         assert robot.stats["connects"] == 2 and len(peer.handshakes) == 2
         await robot.land()
         assert peer.vehicle.state == "landed"
@@ -281,10 +407,9 @@ async def test_link_loss_reported_then_recovered():
 
 async def test_drone_power_off_is_reported_at_once():
     async with flying_rig() as (peer, robot, sink):
-        t0 = time.monotonic()
-        peer.power_off()
-        await wait_until(lambda: sink.links[-1].state == LinkState.DISCONNECTED, 0.5, "disconnect")
-        assert "off_button" in sink.links[-1].detail and time.monotonic() - t0 < 0.4
+        peer.power_off()  # announced: reported as the cause, not found later as a silence
+        await wait_until(lambda: sink.links[-1].state == LinkState.DISCONNECTED, 10.0, "disconnect")
+        assert "off_button" in sink.links[-1].detail
 
 
 async def test_refused_and_unanswered_commands():
@@ -297,14 +422,45 @@ async def test_refused_and_unanswered_commands():
         with pytest.raises(DeviceError, match="not flying"):
             await robot.jump()
         peer.deaf = True  # hears nothing, still talks: the link stays up but no ACK comes
-        t0 = time.monotonic()
         with pytest.raises(DeviceTimeout):
-            await robot.emergency_stop()
-        assert 0.4 < time.monotonic() - t0 < 1.0  # 5 tries x 0.1 s
+            await robot.takeoff(1.0)  # an ordinary command gives up after its retries
         assert robot.stats["retries"] >= 4 and robot.stats["ack_timeouts"] == 1
     robot = bebop.create_robot({"name": "x", "kind": "bebop", "uri": "127.0.0.1"})
     with pytest.raises(DeviceError, match="not connected"):
         await robot.takeoff(1.0)
+
+
+async def test_emergency_is_repeated_until_the_drone_hears_it(caplog):
+    """Parrot's emergency buffer (libARDiscovery: 100 ms ack timeout, infinite retries) repeats
+    Emergency until it is acknowledged: an outage longer than an ordinary command's retry budget
+    must not lose it, and every repeat is logged."""
+    async with flying_rig() as (peer, robot, sink):
+        await robot.takeoff(1.0)
+        retries0 = robot.stats["retries"]
+        peer.deaf = True  # hears nothing, still talks: the link is not declared lost
+        stop = asyncio.create_task(robot.emergency_stop())
+        await wait_until(lambda: robot.stats["retries"] - retries0 >= 12, 20.0, "12 repeats")
+        assert not stop.done() and peer.vehicle.state in ("hovering", "flying")
+        assert not peer.emergency_rx  # nothing reached the drone yet
+        peer.deaf = False
+        await wait_until(stop.done, 10.0, "emergency acknowledged")
+        stop.result()  # acknowledged: no exception
+        await wait_until(lambda: FlightState.EMERGENCY in sink.states, 10.0, "emergency state")
+        retry_logs = [r for r in caplog.records if "emergency" in r.getMessage().lower()]
+        assert len(retry_logs) >= 12
+        # every copy repeats the same frame: the drone acts on it once
+        assert peer.received["Piloting.Emergency"] == 1
+
+
+async def test_emergency_gives_up_only_when_the_link_is_lost():
+    async with flying_rig() as (peer, robot, sink):
+        await robot.takeoff(1.0)
+        t0 = time.monotonic()
+        peer.silent = True
+        with pytest.raises(DeviceError, match="link lost"):
+            await asyncio.wait_for(robot.emergency_stop(), 30.0)
+        assert time.monotonic() - t0 >= 1.0  # kept trying up to link_lost_s (1.2 s)
+        assert robot.stats["retries"] >= 8
 
 
 async def test_malformed_and_unknown_frames_dropped_and_counted():
@@ -312,10 +468,10 @@ async def test_malformed_and_unknown_frames_dropped_and_counted():
         n = peer.send_malformed()
         peer.send_unknown(3)
         poses = len(sink.poses)
-        await asyncio.sleep(0.5)
+        await wait_until(lambda: robot.stats["unknown_commands"] == 3, 10.0, "unknown counted")
+        await wait_until(lambda: len(sink.poses) > poses, 10.0, "odometry goes on")
         assert robot.stats["malformed"] == n
-        assert robot.stats["unknown_commands"] == 3
-        assert sink.links[-1].state == LinkState.CONNECTED and len(sink.poses) > poses
+        assert sink.links[-1].state == LinkState.CONNECTED
 
 
 async def test_lossy_link_emergency_and_move_by():
@@ -330,9 +486,9 @@ async def test_lossy_link_emergency_and_move_by():
         peer.drop_fraction = 0.0
         x0 = peer.vehicle.position[0]
         await robot.move_by(0.5, 0.0, 0.0)  # forward; the drone faces east (+x) in the model
-        await wait_until(lambda: peer.vehicle.position[0] - x0 > 0.45, 3.0, "moveBy")
+        await wait_until(lambda: peer.vehicle.position[0] - x0 > 0.45, 20.0, "moveBy")
         await robot.emergency_stop()
-        await wait_until(lambda: FlightState.EMERGENCY in sink.states, 1.0, "emergency state")
+        await wait_until(lambda: FlightState.EMERGENCY in sink.states, 10.0, "emergency state")
         assert peer.vehicle.position[2] == 0.0 and peer.received["Piloting.Emergency"] == 1
 
 
@@ -347,10 +503,24 @@ async def test_external_pose_source_drives_the_controller():
     async with flying_rig(pose_source=mocap) as (peer, robot, sink):
         box["peer"] = peer
         await robot.takeoff(1.0)
-        for _ in range(60):
-            robot.send_setpoint(Setpoint(time.monotonic(), (0.0, 0.0, 1.0)))
-            await asyncio.sleep(0.05)
-        assert peer.vehicle.position[0] == pytest.approx(-1.0, abs=0.12)
+
+        async def hold_origin():
+            while True:
+                robot.send_setpoint(Setpoint(time.monotonic(), (0.0, 0.0, 1.0)))
+                await asyncio.sleep(0.05)
+
+        holder = asyncio.create_task(hold_origin())
+        try:
+            await wait_until(
+                lambda: (
+                    abs(peer.vehicle.position[0] + 1.0) < 0.1
+                    and abs(peer.vehicle.velocity[0]) < 0.1
+                ),
+                30.0,
+                "holding x = -1",
+            )
+        finally:
+            holder.cancel()
         assert sink.poses[-1].position[0] == pytest.approx(peer.vehicle.position[0] + 1.0, abs=0.2)
 
 

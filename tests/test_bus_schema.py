@@ -23,7 +23,7 @@ from referencing import Registry, Resource
 
 from pointd.client import Client
 from pointd.core.engine import COMMANDS
-from pointd.runtime.wire import SCHEMA_VERSION
+from pointd.runtime.wire import DAEMON_COMMANDS, SCHEMA_VERSION
 from pointd.sim.runner import run_with_config
 
 REPO = Path(__file__).resolve().parents[1]
@@ -165,21 +165,37 @@ def test_a_message_that_changes_shape_fails(session):
 
 
 def published_keys() -> set[str]:
-    """Every key the code builds with wire.key(node, ...) or spells as 'pointd/*/...'."""
+    """Every key the code builds with wire.key(node, ...) or spells as 'pointd/*/...'.
+
+    A variable part becomes `<its name>` (key(node, "user", user, "pose") is
+    pointd/<node>/user/<user>/pose); wildcard patterns and keys whose first part is a variable
+    are uses of keys found elsewhere; commands come from the command tables.
+    """
     keys = set()
-    for path in (REPO / "pointd").rglob("*.py"):
-        for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "key":
-                parts = [
-                    a.value if isinstance(a, ast.Constant) and isinstance(a.value, str) else None
-                    for a in node.args[1:]
-                ]
-                if parts and all(p is not None for p in parts) and parts[0] != "cmd":
-                    keys.add("pointd/<node>/" + "/".join(parts))
-            elif isinstance(node, ast.Constant) and isinstance(node.value, str):
-                if re.fullmatch(r"pointd/\*/[a-z_/*]+", node.value):
-                    keys.add(node.value.replace("pointd/*/", "pointd/<node>/"))
-    keys |= {f"pointd/<node>/cmd/{name}" for name in COMMANDS}
+    for top in ("pointd", "drivers"):
+        for path in (REPO / top).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "key":
+                    parts = []
+                    for a in node.args[1:]:
+                        if isinstance(a, ast.Constant) and isinstance(a.value, str):
+                            parts.append(a.value)
+                        elif isinstance(a, ast.Name):
+                            parts.append(f"<{a.id}>")
+                        else:
+                            parts.append(None)
+                    if (
+                        parts
+                        and None not in parts
+                        and not parts[0].startswith("<")
+                        and parts[0] != "cmd"
+                        and not {"*", "**"} & set(parts)
+                    ):
+                        keys.add("pointd/<node>/" + "/".join(parts))
+                elif isinstance(node, ast.Constant) and isinstance(node.value, str):
+                    if re.fullmatch(r"pointd/\*/[a-z_/*]+", node.value):
+                        keys.add(node.value.replace("pointd/*/", "pointd/<node>/"))
+    keys |= {f"pointd/<node>/cmd/{name}" for name in (*COMMANDS, *DAEMON_COMMANDS)}
     return keys
 
 

@@ -19,7 +19,16 @@ import zenoh
 
 from pointd.client.types import Event, Reply, SchemaMismatch, State
 from pointd.runtime.security import client_config, default_endpoint, local_endpoint, socket_path
-from pointd.runtime.wire import dumps, key
+from pointd.runtime.wire import (
+    MAX_STATE_BYTES,
+    MAX_STATE_DEPTH,
+    CommandMeta,
+    PayloadError,
+    Verifier,
+    dumps,
+    key,
+    loads_object,
+)
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +83,11 @@ class Client:
     a client certificate (`cert`, `key`, checked against `ca`) as `[bus.security]` requires;
     `zenoh_config` is a Zenoh JSON5 file laid under these settings. `node` picks a daemon; by
     default the only one alive.
+
+    The daemon signs its state and events (wire.Signer) and gives its key in the status reply.
+    `verify=True` drops every sample not signed by that key (and fails if the key cannot be
+    had: a reader that may not command); `None` (default) checks when the key can be had and
+    otherwise reads unchecked, with one warning; `False` never checks.
     """
 
     def __init__(
@@ -88,9 +102,13 @@ class Client:
         key: str | None = None,
         zenoh_config: str | None = None,
         timeout_s: float = 1.0,
+        verify: bool | None = None,
     ) -> None:
         self.endpoint = connect or default_endpoint(LOCAL_FALLBACK)
         self.timeout_s = timeout_s
+        self.verify = verify
+        self._keys: dict[str, str | None] = {}  # node -> its signing key (None: not given)
+        self.dropped: dict[str, int] = {}  # why -> samples dropped (unsigned, replayed, ...)
         self._node = node
         try:
             zcfg = client_config(
@@ -216,6 +234,46 @@ class Client:
 
     # -- subscriptions --------------------------------------------------------------------
 
+    def signing_key(self, node: str) -> str | None:
+        """`node`'s public key from its status reply (cached; None if it gives none)."""
+        if node not in self._keys:
+            try:
+                reply = self.command("status", node=node, deadline_s=max(self.timeout_s, 2.0))
+            except NoAnswer:
+                reply = None
+            daemon = (reply.result or {}).get("daemon") if reply is not None and reply.ok else None
+            bus = daemon.get("bus") if isinstance(daemon, dict) else None
+            pub = bus.get("public_key") if isinstance(bus, dict) else None
+            self._keys[node] = pub if isinstance(pub, str) else None
+        return self._keys[node]
+
+    def _verifier(self, node: str | None) -> Callable[[str, bytes, bytes | None], bool]:
+        """A check for one subscription's samples (its own replay counters)."""
+        if self.verify is False:
+            return lambda k, data, att: True
+        verifiers: dict[str, Verifier | None] = {}
+
+        def check(key_expr: str, data: bytes, att: bytes | None) -> bool:
+            n = _node_of(key_expr)
+            if n not in verifiers:  # keys are fetched before subscribing, never in a callback
+                pub = self._keys.get(n)
+                if pub is None and self.verify:
+                    raise ClientError(
+                        f"pointd {n} gave no signing key (may this login send status?):"
+                        " cannot check its samples"
+                    )
+                if pub is None:
+                    log.warning("pointd %s: no signing key to check samples with; unchecked", n)
+                verifiers[n] = None if pub is None else Verifier(pub)
+            v = verifiers[n]
+            if v is None or v.verify(key_expr, data, att):
+                return True
+            for why, count in v.dropped.items():
+                self.dropped[why] = max(self.dropped.get(why, 0), count)
+            return False
+
+        return check
+
     def _subscribe(
         self,
         topic: str,
@@ -223,12 +281,29 @@ class Client:
         callback: Callable[[Any], None],
         node: str | None,
     ) -> Subscription:
+        check = self._verifier(node)
+        if self.verify is not False:  # fetch the keys before samples arrive
+            for n in [node] if node is not None else self.nodes():
+                if self.signing_key(n) is None and self.verify:
+                    raise ClientError(
+                        f"pointd {n} gave no signing key (may this login send status?):"
+                        " cannot check its samples"
+                    )
+
         def on_sample(sample: zenoh.Sample) -> None:
             key_expr = str(sample.key_expr)
+            if len(sample.payload) > MAX_STATE_BYTES:
+                self.dropped["too large"] = self.dropped.get("too large", 0) + 1
+                return
+            data = sample.payload.to_bytes()
+            att = sample.attachment
             try:
-                msg = decode(_node_of(key_expr), json.loads(sample.payload.to_bytes()))
-            except (ValueError, SchemaMismatch) as exc:  # one bad sample never stops the stream
-                log.warning("%s: undecodable sample dropped: %s", key_expr, exc)
+                if not check(key_expr, data, None if att is None else att.to_bytes()):
+                    return
+                obj = loads_object(data, max_bytes=MAX_STATE_BYTES, max_depth=MAX_STATE_DEPTH)
+                msg = decode(_node_of(key_expr), obj)
+            except (PayloadError, ValueError, SchemaMismatch, ClientError) as exc:
+                log.warning("%s: sample dropped: %s", key_expr, exc)  # the stream goes on
                 return
             callback(msg)
 
@@ -273,12 +348,22 @@ class Client:
     # -- commands -------------------------------------------------------------------------
 
     def command(
-        self, name: str, args: dict | None = None, *, deadline_s: float = DEFAULT_DEADLINE_S
+        self,
+        name: str,
+        args: dict | None = None,
+        *,
+        deadline_s: float = DEFAULT_DEADLINE_S,
+        node: str | None = None,
     ) -> Reply:
-        """Send command `name` with `args`; the daemon's reply, NoAnswer if none by the deadline."""
-        node = self.node()
+        """Send command `name` with `args`; the daemon's reply, NoAnswer if none by the deadline.
+
+        The deadline travels with the command (wire.CommandMeta): the daemon drops a command
+        it could not start in time (an estop excepted: it is queued) and says so.
+        """
+        node = node or self.node()
+        meta = CommandMeta.here(deadline_s).encode()
         for reply in self.session.get(
-            key(node, "cmd", name), payload=dumps(args or {}), timeout=deadline_s
+            key(node, "cmd", name), payload=dumps(args or {}), attachment=meta, timeout=deadline_s
         ):
             sample = reply.ok if reply.ok is not None else reply.err
             try:

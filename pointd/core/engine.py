@@ -11,6 +11,7 @@ LED and haptic mapping in `pointd.core.feedback`.
 
 Event kinds (data is JSON-able): user_state, robot_state, imu_stale, imu_fresh,
 imu_jump, reconnected, robot_lost, link_restored, returned, takeoff_failed,
+takeoff_refused, battery_low, battery_critical, emergency_reset,
 airborne, selecting, localizing, identified, engaged, jumped, workspace,
 refused, clutch, landing_countdown, landing_tick, landing_cancelled, landing,
 land_above, landed, released, hold, cancelled, emergency_stop, calibrated,
@@ -37,8 +38,10 @@ from pointd.core.interaction import (
     UserPhase,
     UserTrack,
 )
+from pointd.core.modalities import Modalities
 from pointd.core.settings import (  # noqa: F401  (re-exported: the engine's config types)
     LINK_LOSS_POLICIES,
+    BatteryLimits,
     EngineConfig,
     InteractionConfig,
     RobotSpec,
@@ -101,6 +104,7 @@ class Engine:
             raise ValueError("user and robot names must be unique")
         self.config = config
         self.core = Interaction(config)
+        self.extras = Modalities(config)  # speech, things, laser (pointd.core.modalities)
         self._pending: list[Action] = []
         self._events: list[Event] = []
         self._last_t = 0.0
@@ -126,7 +130,9 @@ class Engine:
 
     def on_button(self, user: str, event: ButtonEvent) -> None:
         """A button press or release on `user`'s wearable."""
-        if self._user(user) is not None:
+        if self._user(user) is not None and not self.extras.on_button(
+            self.core, user, event.pressed, event.button, event.t
+        ):
             self.core.on_button(user, event.pressed, event.button, event.t)
 
     def on_imu_link(self, user: str, status: LinkStatus) -> None:
@@ -175,6 +181,20 @@ class Engine:
         if r is not None:
             r.battery = battery
 
+    def on_user_pose(self, user: str, pose: tuple[float, float, float, float], t: float) -> None:
+        """`user`'s pose T_wh (x, y, z, yaw) in the world frame: global-frame robots (4.1)."""
+        if self._user(user) is not None:
+            self.extras.on_user_pose(user, pose, t)
+
+    def on_marker(self, user: str, marker_id: int, r_cm: object, t_cm: object, t: float) -> None:
+        """`user`'s wrist camera saw ArUco `marker_id` at rotation r_cm (3x3), translation t_cm."""
+        if self._user(user) is not None:
+            self.extras.on_marker(user, marker_id, r_cm, t_cm, t)
+
+    def on_thing_state(self, thing: str, on: bool, brightness: float | None, t: float) -> None:
+        """What a thing's device (a smart light) says it is: on/off, brightness in [0, 1]."""
+        self.extras.on_thing_state(thing, on, brightness, t)
+
     # ------------------------------------------------------------------ tick
 
     def _absorb(self, fx: Effects) -> list[Action]:
@@ -186,7 +206,9 @@ class Engine:
     def tick(self, t: float) -> list[Action]:
         """Run one step at time `t`; return what devices must do now."""
         self._last_t = t
-        return self._absorb(self.core.step(t))
+        fx = self.core.step(t)
+        self.extras.step(self.core, fx, t)
+        return self._absorb(fx)
 
     def step_user(self, user: str, t: float) -> list[Action]:
         """Turn `user`'s newest sample into its robot's setpoint at once (the fast path).
@@ -248,6 +270,15 @@ class Engine:
         self._events.append(Event(t, "command", {"name": name, "args": _jsonable(args)}))
         return {"ok": True, **reply}
 
+    def take_actions(self) -> list[Action]:
+        """The actions queued by commands, now instead of at the next tick.
+
+        The daemon calls this right after `command()` so it can carry them out at once and
+        tell the operator what the device layer said (a reply that is true of the device).
+        """
+        out, self._pending = self._pending, []
+        return out
+
     def _cmd_status(self, fx: Effects, args: dict, t: float) -> dict:
         return {"snapshot": self.snapshot(t)}
 
@@ -257,6 +288,9 @@ class Engine:
             raise CommandError(f"robot {r.name} is {r.mode}, not landed")
         if not r.link_ok():
             raise CommandError(f"robot {r.name} link is down")
+        why = self.core.takeoff_refusal(r)
+        if why is not None:
+            raise CommandError(f"robot {r.name}: {why}")
         self.core.takeoff(fx, r, t)
         return {"robot": r.name, "height": r.spec.takeoff_height}
 
@@ -328,6 +362,23 @@ class Engine:
             self.core.estop(fx, r, t)
         return {"robots": [r.name for r in targets]}
 
+    def _cmd_reset(self, fx: Effects, args: dict, t: float) -> dict:
+        """Clear one robot's emergency stop; only on the ground (flight state and pose agree)."""
+        r = self._arg_robot(args)
+        if r.mode != RobotMode.EMERGENCY:
+            raise CommandError(f"robot {r.name} is {r.mode}; reset clears an emergency stop")
+        if r.pose is None:
+            raise CommandError(f"robot {r.name} has no pose: cannot tell that it is on the ground")
+        z = float(r.pose.position[2])
+        up = (FlightState.FLYING, FlightState.TAKING_OFF, FlightState.LANDING)
+        if r.flight in up or z > RESET_MAX_HEIGHT_M:
+            raise CommandError(
+                f"robot {r.name} may still be in the air ({r.flight}, z {z:.2f} m); "
+                "reset only once it is on the ground"
+            )
+        self.core.reset_emergency(fx, r, t)
+        return {"robot": r.name, "state": str(RobotMode.LANDED)}
+
     def _cmd_localize(self, fx: Effects, args: dict, t: float) -> dict:
         u = self._arg_user(args)
         if self.core.is_stale(u, t):
@@ -342,6 +393,13 @@ class Engine:
             raise CommandError("no available robot is hovering")
         self.core.start_localization(fx, u, robots, t)
         return {"user": u.name, "robots": [r.name for r in robots]}
+
+    def _cmd_say(self, fx: Effects, args: dict, t: float) -> dict:
+        u = self._arg_user(args)
+        try:
+            return {"user": u.name, **self.extras.say(self.core, fx, u.name, args.get("text"), t)}
+        except ValueError as exc:  # not understood, or refused: the message says which
+            raise CommandError(str(exc)) from None
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -403,13 +461,16 @@ class Engine:
                 name,
                 {"residual_deg": None, "estimate": None, "uncertainty": None, "good_enough": False},
             )
-        return {"t": t, "users": users, "robots": robots, "localization": loc}
+        return {"t": t, "users": users, "robots": robots, "localization": loc, **self.extras.snapshot()}
 
     def drain_events(self) -> list[Event]:
         """Events since the last call."""
         out, self._events = self._events, []
         return out
 
+
+#: A robot higher than this (m, in its own frame) counts as airborne for `reset`.
+RESET_MAX_HEIGHT_M = 0.2
 
 COMMANDS = (
     "status",
@@ -421,6 +482,8 @@ COMMANDS = (
     "calibrate",
     "estop",
     "localize",
+    "reset",
+    "say",
 )
 
 

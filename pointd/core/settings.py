@@ -9,7 +9,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
+from pointd.core.frames import LOCALIZATION_METHODS
+from pointd.core.laser import TurretSpec
+from pointd.core.markers import MarkerSpec
 from pointd.core.surfaces import WORKSPACE_KINDS
+from pointd.core.things import ThingsConfig, ThingSpec
 from pointd.core.types import Vec3
 
 if TYPE_CHECKING:
@@ -24,16 +28,54 @@ class UserSpec:
     body: BodyModel
     mount: object = None
     model: str = "eye-finger"
+    world_pose: tuple[float, float, float, float] | None = None  # T_wh (4.1), if fixed
+
+
+@dataclass(frozen=True)
+class BatteryLimits:
+    """Battery fractions (0..1) at which a robot warns, may no longer take off, and lands.
+
+    Ours, not the thesis's: a LiPo's charge fraction falls fast under load, so the take-off
+    floor leaves a flight's worth above the landing level. `warn` also applies to wearables.
+    """
+
+    warn: float = 0.3
+    min_takeoff: float = 0.25
+    land: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("warn", "min_takeoff", "land"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name}: must be a fraction in 0..1, got {getattr(self, name)!r}")
+        if not self.land <= self.min_takeoff <= self.warn:
+            raise ValueError(
+                f"min_takeoff: must lie between land ({self.land}) and warn ({self.warn}), "
+                f"got {self.min_takeoff!r}"
+            )
 
 
 @dataclass(frozen=True)
 class RobotSpec:
-    """A robot; `frame` is a known T_hr (x, y, z, yaw_rad) or None (localize first)."""
+    """A robot; `frame` is a known T_hr (x, y, z, yaw_rad) or None (localize first).
+
+    `localization` says how an unknown frame is found: "motion" (4.4, following its
+    pattern), "heading" (4.3, one pointing gesture at a robot that faces away from the
+    user) or "global" (4.1, its poses are in the world frame the user's pose is known in).
+    """
 
     name: str
     kind: str = "sim"
     takeoff_height: float = 1.0
     frame: tuple[float, float, float, float] | None = None
+    battery: BatteryLimits = field(default_factory=BatteryLimits)
+    localization: str = "motion"
+
+    def __post_init__(self) -> None:
+        if self.localization not in LOCALIZATION_METHODS:
+            raise ValueError(
+                f"localization: must be one of {', '.join(LOCALIZATION_METHODS)}, "
+                f"got {self.localization!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -184,3 +226,7 @@ class EngineConfig:
     interaction: InteractionConfig = field(default_factory=InteractionConfig)
     tick_hz: float = 50.0
     on_stop: str = "hover"
+    things: tuple[ThingSpec, ...] = ()  # pointing at things (pointd.core.things)
+    things_config: ThingsConfig = field(default_factory=ThingsConfig)
+    turrets: tuple[TurretSpec, ...] = ()  # laser-dot feedback (pointd.core.laser)
+    markers: tuple[MarkerSpec, ...] = ()  # fiducial markers on robots (pointd.core.markers)

@@ -168,10 +168,12 @@ class Dashboard:
                 " or serve 127.0.0.1"
             )
         self.hub = Hub()
-        self.reader = reader or Client.from_config(config_path, user=user, password=password)
+        self.reader = reader or Client.from_config(
+            config_path, user=user, password=password, verify=True, node=config.node
+        )
         self._subs = [
-            self.reader.on_raw("state", self.hub.on_state, node=None),
-            self.reader.on_raw("events", self.hub.on_event, node=None),
+            self.reader.on_raw("state", self.hub.on_state, node=config.node),
+            self.reader.on_raw("events", self.hub.on_event, node=config.node),
         ]
         self._sessions: dict[str, str] = {}  # token -> user
         self._logins: dict[str, str] = {}  # operator -> password, for their command sessions

@@ -15,7 +15,10 @@ config/pointd.toml for every key with its meaning.
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import functools
 import importlib
+import importlib.util
 import logging
 import math
 import os
@@ -28,9 +31,24 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-from pointd.core.engine import EngineConfig, InteractionConfig, RobotSpec, SafetyConfig, UserSpec
+from pointd.core.engine import (
+    BatteryLimits,
+    EngineConfig,
+    InteractionConfig,
+    RobotSpec,
+    SafetyConfig,
+    UserSpec,
+)
+from pointd.core.frames import LOCALIZATION_METHODS
 from pointd.core.pointing import BodyModel, mount_rotation
 from pointd.runtime.devices import ImuSource, Robot
+from pointd.runtime.modalities_config import (
+    parse_camera,
+    parse_speech,
+    parse_things,
+    parse_tracking,
+    parse_turrets,
+)
 from pointd.runtime.poses import PoseSourceConfig, PoseSourceError, wrap_robot
 from pointd.runtime.security import SecurityConfig, parse_security
 
@@ -40,7 +58,11 @@ DEFAULT_PORT = 7448
 DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 """Where a daemon listens and pointctl connects unless told otherwise."""
 
-IMU_KINDS = {"metawear": "drivers.ble.metawear", "myo": "drivers.ble.myo", "sim": "pointd.sim.devices"}
+IMU_KINDS = {
+    "metawear": "drivers.ble.metawear",
+    "myo": "drivers.ble.myo",
+    "sim": "pointd.sim.devices",
+}
 ROBOT_KINDS = {
     "crazyflie": "drivers.crazyflie",
     "mavlink": "drivers.mavlink",
@@ -149,7 +171,16 @@ def _table(value: object, path: str) -> dict[str, Any]:
 def _check_keys(table: Mapping[str, Any], allowed: set[str], path: str) -> None:
     for key in table:
         if key not in allowed:
-            raise _fail(_join(path, key), f"unknown key (known: {', '.join(sorted(allowed))})")
+            raise _fail(
+                _join(path, key),
+                f"unknown key{_did_you_mean(key, allowed)} (known: {', '.join(sorted(allowed))})",
+            )
+
+
+def _did_you_mean(word: str, candidates: object) -> str:
+    """ "; did you mean X?" for the closest candidate, or "" if none is close."""
+    close = difflib.get_close_matches(word, sorted(candidates), n=1, cutoff=0.75)  # type: ignore[arg-type]
+    return f"; did you mean {close[0]}?" if close else ""
 
 
 def _join(path: str, key: str) -> str:
@@ -355,7 +386,7 @@ def _parse_imu(data: object, path: str, user: str) -> tuple[DeviceConfig, str | 
 
 def _parse_user(data: object, path: str) -> tuple[UserSpec, DeviceConfig]:
     t = _table(data, path)
-    _check_keys(t, {"name", "body", "model", "imu"}, path)
+    _check_keys(t, {"name", "body", "model", "imu", "world_pose"}, path)
     if "name" not in t:
         raise _fail(f"{path}.name", "missing")
     name = _name(t["name"], f"{path}.name")
@@ -369,10 +400,14 @@ def _parse_user(data: object, path: str) -> tuple[UserSpec, DeviceConfig]:
         body_table["handedness"] = arm
     body = _dataclass_from_table(BodyModel, body_table, f"{path}.body")
     model = _string(t.get("model", "eye-finger"), f"{path}.model", POINTING_MODELS)
-    return UserSpec(name=name, body=body, mount=mount, model=model), imu
+    world = _parse_frame(t["world_pose"], f"{path}.world_pose") if "world_pose" in t else None
+    return UserSpec(name=name, body=body, mount=mount, model=model, world_pose=world), imu
 
 
-ROBOT_KEYS = {"name", "kind", "uri", "takeoff_height", "frame", "pose"}
+ROBOT_KEYS = {"name", "kind", "uri", "takeoff_height", "frame", "battery", "pose", "localization"}
+#: Keys only the runtime reads: not handed to the driver (which refuses keys it does not know).
+#: (`pose` stays in the table: building the robot takes it out, see _construct.)
+RUNTIME_ONLY_KEYS = {"battery", "localization"}
 
 
 def _parse_frame(data: object, path: str) -> tuple[float, float, float, float]:
@@ -395,6 +430,12 @@ def _parse_robot(data: object, path: str) -> tuple[RobotSpec, DeviceConfig]:
         _string(t["uri"], f"{path}.uri")
     elif kind != "sim":
         raise _fail(f"{path}.uri", "missing")
+    driver_words = _driver_words(ROBOT_KINDS[kind])
+    for key in t:  # a typo of a generic key is ours to name, not the driver's
+        if key not in ROBOT_KEYS and key not in driver_words:
+            hint = _did_you_mean(key, ROBOT_KEYS)
+            if hint:
+                raise _fail(f"{path}.{key}", f"unknown key{hint}")
     height = _number(t.get("takeoff_height", 1.0), f"{path}.takeoff_height", positive=True)
     frame = _parse_frame(t["frame"], f"{path}.frame") if "frame" in t else None
     if "pose" in t:  # an external pose source (pointd.runtime.poses)
@@ -403,8 +444,81 @@ def _parse_robot(data: object, path: str) -> tuple[RobotSpec, DeviceConfig]:
         except ValueError as exc:
             key, _, reason = str(exc).partition(": ")
             raise _fail(f"{path}.pose.{key}", reason) from None
-    spec = RobotSpec(name=name, kind=kind, takeoff_height=height, frame=frame)
-    return spec, DeviceConfig(name=name, kind=kind, table=_freeze(dict(t)))
+    battery = _dataclass_from_table(
+        BatteryLimits, _table(t.get("battery", {}), f"{path}.battery"), f"{path}.battery"
+    )
+    loc = _string(t.get("localization", "motion"), f"{path}.localization", LOCALIZATION_METHODS)
+    spec = RobotSpec(
+        name=name, kind=kind, takeoff_height=height, frame=frame, battery=battery, localization=loc
+    )
+    table = {k: v for k, v in t.items() if k not in RUNTIME_ONLY_KEYS}
+    return spec, DeviceConfig(name=name, kind=kind, table=_freeze(table))
+
+
+#: Each kind's own ceiling key in its [[robots]] table and that driver's default for it
+#: (drivers/crazyflie.py `max_height`, drivers/bebop.py `max_altitude`, sent to the drone).
+VEHICLE_CEILINGS = {"crazyflie": ("max_height", 2.5), "bebop": ("max_altitude", 3.0)}
+#: Speed keys a driver table may carry (m/s): positive numbers, checked with their key path.
+SPEED_KEYS = ("max_speed", "takeoff_speed", "max_climb", "max_vertical_speed")
+
+
+def _check_limits(
+    safety: SafetyConfig,
+    ic: InteractionConfig,
+    robots: list[RobotSpec],
+    devices: list[DeviceConfig],
+) -> None:
+    """Every height, speed and position of the file against the geofence and the vehicle.
+
+    A take-off point is the robot's frame origin in {H} (its `frame`; without one the robot
+    is assumed to start on the user's floor), so its hover height there is frame.z +
+    takeoff_height; it must lie inside the geofence, outside the keep-out zone and under the
+    vehicle's own ceiling; its speed limits must be positive numbers. The engine checks the
+    hover height again before each take-off.
+    """
+    lo, hi = safety.geofence_min, safety.geofence_max
+    fence = f"safety.geofence_min/max z {lo[2]:g}..{hi[2]:g} m"
+    if ic.ground_follow_height is not None and not lo[2] <= ic.ground_follow_height <= hi[2]:
+        raise _fail(
+            "interaction.ground_follow_height",
+            f"{ic.ground_follow_height:g} m is outside the geofence ({fence})",
+        )
+    for i, (spec, dev) in enumerate(zip(robots, devices, strict=True)):
+        path = f"robots[{i}]"
+        x, y, z0 = (spec.frame[0], spec.frame[1], spec.frame[2]) if spec.frame else (0.0, 0.0, 0.0)
+        z = z0 + spec.takeoff_height
+        where = f" (frame.z {z0:g} + takeoff_height)" if spec.frame else ""
+        if not lo[2] <= z <= hi[2]:
+            raise _fail(
+                f"{path}.takeoff_height",
+                f"{spec.takeoff_height:g} m hovers at {z:g} m{where}, outside the geofence "
+                f"({fence}); lower takeoff_height or change the fence",
+            )
+        if spec.frame is not None:
+            if not (lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1]):
+                raise _fail(
+                    f"{path}.frame",
+                    f"the robot takes off at ({x:g}, {y:g}), outside the geofence "
+                    f"x {lo[0]:g}..{hi[0]:g}, y {lo[1]:g}..{hi[1]:g} m",
+                )
+            if math.hypot(x, y) < safety.keep_out_radius:
+                raise _fail(
+                    f"{path}.frame",
+                    f"the robot takes off {math.hypot(x, y):.2f} m from the user, inside "
+                    f"safety.keep_out_radius ({safety.keep_out_radius:g} m)",
+                )
+        if spec.kind in VEHICLE_CEILINGS:
+            key, default = VEHICLE_CEILINGS[spec.kind]
+            ceiling = _number(dev.table.get(key, default), f"{path}.{key}", positive=True)
+            if spec.takeoff_height > ceiling:
+                raise _fail(
+                    f"{path}.takeoff_height",
+                    f"{spec.takeoff_height:g} m is above the vehicle's own ceiling "
+                    f"{key} = {ceiling:g} m",
+                )
+        for key in SPEED_KEYS:  # the vehicle may be faster than safety.max_speed lets it fly
+            if key in dev.table:
+                _number(dev.table[key], f"{path}.{key}", positive=True)
 
 
 def _unique(names: list[str], section: str) -> None:
@@ -442,6 +556,13 @@ TOP_KEYS = {
     "users",
     "robots",
     "live",
+    "things",  # pointing at things (pointd.runtime.modalities_config)
+    "pointing_things",
+    "mqtt",
+    "turrets",
+    "speech",
+    "tracking",
+    "camera",
 }
 
 
@@ -463,6 +584,14 @@ def parse_config(data: dict, *, source: str | None = None) -> Config:
         InteractionConfig, _table(data.get("interaction", {}), "interaction"), "interaction"
     )
     _check_live(data.get("live"))
+    try:
+        things, things_config = parse_things(data)
+        turrets = parse_turrets(data)
+        parse_speech(data)  # these observers read the raw tables (drivers.modalities)
+        parse_tracking(data)
+        markers = parse_camera(data)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     users, imus = [], []
     for i, entry in enumerate(_array_of_tables(data, "users")):
         spec, imu = _parse_user(entry, f"users[{i}]")
@@ -476,6 +605,7 @@ def parse_config(data: dict, *, source: str | None = None) -> Config:
     _unique([u.name for u in users], "users")
     _unique([r.name for r in robots], "robots")
     _disjoint(users, robots)
+    _check_limits(safety, interaction, robots, robot_devs)
     engine = EngineConfig(
         users=tuple(users),
         robots=tuple(robots),
@@ -483,6 +613,10 @@ def parse_config(data: dict, *, source: str | None = None) -> Config:
         interaction=interaction,
         tick_hz=tick_hz,
         on_stop=on_stop,
+        things=things,
+        things_config=things_config,
+        turrets=turrets,
+        markers=markers,
     )
     return Config(
         node=node,
@@ -601,6 +735,42 @@ def _factory(modules: Mapping[str, str], kind: str, attr: str, path: str) -> Any
     return factory
 
 
+_WORD_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+
+
+@functools.cache
+def _driver_words(module: str) -> frozenset[str]:
+    """Every identifier in a driver module's source (read, not imported: no optional stack
+    is loaded), so a key the driver knows is never taken for a typo of a generic one."""
+    try:
+        spec = importlib.util.find_spec(module)
+    except (ImportError, ValueError):
+        return frozenset()
+    if spec is None or spec.origin is None or not spec.origin.endswith(".py"):
+        return frozenset()
+    try:
+        source = Path(spec.origin).read_text()
+    except OSError:
+        return frozenset()
+    return frozenset(_WORD_RE.findall(source))
+
+
+def _named_key(message: str, table: Mapping[str, Any]) -> str | None:
+    """The table key a driver's error message is about: named in it, else whose string
+    value it quotes ("could not convert string to float: 'fast'")."""
+    head = re.split(r"\[|\(known|\bknown:", message)[0]  # not the driver's list of known keys
+    named = [
+        (m.start(), k)
+        for k in table
+        if k not in ("name", "kind")
+        and (m := re.search(rf"(?<![\w.]){re.escape(k)}(?![\w])", head))
+    ]
+    if named:
+        return min(named)[1]
+    quoted = [k for k, v in table.items() if isinstance(v, str) and repr(v) in message]
+    return quoted[0] if len(quoted) == 1 else None
+
+
 def _construct(factory: Any, dev: DeviceConfig, path: str) -> Any:
     table = dev.driver_table()
     pose = table.pop("pose", None)
@@ -611,7 +781,15 @@ def _construct(factory: Any, dev: DeviceConfig, path: str) -> Any:
     except PoseSourceError as exc:
         raise _fail(f"{path}.pose", str(exc)) from None
     except (ValueError, TypeError, KeyError) as exc:
-        raise _fail(path, f"{dev.kind} driver refused the table: {exc}") from None
+        message = str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc)
+        key = _named_key(message, dev.table)
+        if key is None:
+            raise _fail(path, f"{dev.kind} driver refused the table: {message}") from None
+        reason = re.sub(rf"^{re.escape(key)}:\s*", "", message)
+        if "unknown" in reason:
+            words = _driver_words(getattr(factory, "__module__", "") or "") | ROBOT_KEYS
+            reason += _did_you_mean(key, words - {key})
+        raise _fail(f"{path}.{key}", f"{reason} ({dev.kind} driver)") from None
 
 
 def _build(

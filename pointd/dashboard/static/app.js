@@ -35,9 +35,10 @@ function colorOf(name) {
   return color[name];
 }
 
-function toH(robot) {
-  if (!robot.pose || !robot.frame) return null;
-  const [x, y, z, yaw] = robot.frame.T_hr;
+function toH(robot, estimate) {
+  const T = robot.frame ? robot.frame.T_hr : estimate;
+  if (!robot.pose || !T || T.length !== 4) return null;
+  const [x, y, z, yaw] = T;
   const [px, py, pz] = robot.pose.position;
   const c = Math.cos(yaw), s = Math.sin(yaw);
   return [c * px - s * py + x, s * px + c * py + y, pz + z];
@@ -111,7 +112,15 @@ function drawState(s) {
     }
   }
   for (const [name, r] of Object.entries(s.robots || {})) {
-    const p = toH(r);
+    let p = toH(r);
+    const loc = (s.localization || {})[name];
+    if (!p && loc && loc.estimate) {  // localizing: where the newest estimate puts it
+      const q = toH(r, loc.estimate);
+      if (q) {
+        el("circle", { class: "robot estimate", cx: sx(q), cy: sy(q), r: 0.18, "data-estimate": name }, marks);
+        el("text", { class: "label", x: sx(q) + 0.22, y: sy(q) - 0.15 }, marks).textContent = `${name}? ${fmt(loc.residual_deg, 1)}°`;
+      }
+    }
     if (!p) continue;
     const t = trail(name, p);
     el("polyline", { class: "trail", stroke: colorOf(name), points: t.map((q) => `${sx(q)},${sy(q)}`).join(" ") }, trailsG);
