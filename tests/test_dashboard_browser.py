@@ -188,7 +188,7 @@ def test_viewer_sees_robots_move_and_events_but_cannot_stop_them(site, browser):
             (p := robot_xy(browser, "sim1"))
             and abs(p[0] - start_xy[0]) + abs(p[1] - start_xy[1]) > 0.3
         ),
-        60,
+        90,  # generous: on a loaded machine the simulated IMU can go stale and the robot hold
         "sim1 to move on the map",
     )
     assert count(browser, "#trails polyline") >= 1

@@ -415,7 +415,9 @@ def layout(config_path: str | None, scenario: str | None, output: str) -> None:
 @click.option("--user", envvar="POINTD_USER", help="Bus login to read with, if the daemon needs one.")
 @click.option("--password", envvar="POINTD_PASSWORD", help="Its password (env POINTD_PASSWORD).")
 def dashboard(config_path: str, host: str, port: int, user: str | None, password: str | None) -> None:
-    """Serve the web dashboard of the daemon that runs FILE (a bus client; docs/bus.md)."""
+    """Serve the web dashboard of a daemon.
+
+    A page of the bus of the daemon that runs the config: map, robots, events, estop."""
     from pointd.client import ClientError
     from pointd.dashboard.server import Dashboard
 
