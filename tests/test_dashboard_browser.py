@@ -69,6 +69,9 @@ def site(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("dashboard")
     (tmp / "credentials.txt").write_text("".join(f"{u}:{p}\n" for u, p in ACCOUNTS.items()))
     security = f'credentials = "{tmp / "credentials.txt"}"\noperators = ["olga"]\n'
+    # this tests the page, not the engine under load: a stalled simulated IMU must not make
+    # the robot hold for the rest of the test on a busy machine
+    security += "\n[safety]\nstale_timeout_s = 1.0\n"
     cfg = sim_config(tmp, free_port(), security)
     env = {
         **os.environ,

@@ -50,6 +50,7 @@ DAEMON_COMMANDS = ("logs", "stop")
 class PayloadError(CommandError):
     """A payload that is too large, too deep, not JSON, or not a JSON object."""
 
+
 SCHEMA_VERSION = 1
 """Major version of the bus messages (docs/bus.md, schemas/); bumped on an incompatible change."""
 
