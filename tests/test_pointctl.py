@@ -251,9 +251,11 @@ def test_sim_passes_its_options_to_the_runner(monkeypatch):
     assert calls[0][:6] == ("landing", True, False, None, 7, "x.mcap")
     r = CliRunner().invoke(cli, ["sim"])
     assert calls[-1][:6] == ("study3d", False, False, None, 0, None)
-    assert calls[-1][-1] == {"placement": None}
+    assert calls[-1][-1] == {"placement": None, "bus": False}
     r = CliRunner().invoke(cli, ["sim", "--placement", "1,2,0,90"])
     assert calls[-1][-1]["placement"] == pytest.approx((1.0, 2.0, 0.0, 1.5707963))
+    r = CliRunner().invoke(cli, ["sim", "--config", "c.toml", "--bus"])
+    assert calls[-1][3] == "c.toml" and calls[-1][-1]["bus"] is True
 
 
 def test_pointctl_version_short_help_and_login_not_clashing_with_the_person():

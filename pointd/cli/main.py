@@ -233,6 +233,7 @@ def run(config_path: str | None, live: bool) -> None:
     "(hidden from the engine, which localizes it; default: the scenario's start position).",
 )
 @click.option("--people", default=None, help="Run it for N simulated people (or seeds A-B).")
+@click.option("--bus", is_flag=True, help="With --config: publish on Zenoh as `pointd run` does.")
 def sim(
     scenario: str,
     json_out: bool,
@@ -244,6 +245,7 @@ def sim(
     port: int,
     placement: str | None,
     people: str | None,
+    bus: bool,
 ) -> None:
     """Run a simulated session, print its metrics.
 
@@ -266,7 +268,7 @@ def sim(
             raise click.BadParameter("give four numbers: X,Y,Z,YAW_DEG", param_hint="--placement") from None
         frame = (x, y, z, math.radians(yaw_deg))
     live_port = port if live else None
-    sys.exit(run_cli(scenario, json_out, realtime, config_path, seed, record, live_port, placement=frame))
+    sys.exit(run_cli(scenario, json_out, realtime, config_path, seed, record, live_port, placement=frame, bus=bus))
 
 
 @cli.command()
@@ -431,6 +433,34 @@ def layout(config_path: str | None, scenario: str | None, output: str) -> None:
         click.echo(f"pointd layout: cannot write {output}: {exc.strerror or exc}", err=True)
         sys.exit(EXIT_FAILED)
     click.echo(f"wrote {output} (users: {', '.join(users)}; robots: {', '.join(robots)})", err=True)
+
+
+@cli.command()
+@click.option("--config", "config_path", required=True, type=click.Path(dir_okay=False))
+@click.option("--host", default="127.0.0.1", show_default=True, help="Address to serve (a tablet: the laptop's).")
+@click.option("--port", default=8080, show_default=True, type=int)
+@click.option("--user", envvar="POINTD_USER", help="Bus login to read with, if the daemon needs one.")
+@click.option("--password", envvar="POINTD_PASSWORD", help="Its password (env POINTD_PASSWORD).")
+def dashboard(config_path: str, host: str, port: int, user: str | None, password: str | None) -> None:
+    """Serve the web dashboard of a daemon.
+
+    A page of the bus of the daemon that runs the config: map, robots, events, estop."""
+    from pointd.client import ClientError
+    from pointd.dashboard.server import Dashboard
+
+    config, _ = _load(config_path, devices=False)
+    try:
+        dash = Dashboard(config, config_path, host=host, port=port, user=user, password=password)
+    except (ClientError, ValueError, OSError) as exc:
+        click.echo(f"pointd dashboard: {exc}", err=True)
+        sys.exit(EXIT_CONFIG if isinstance(exc, ValueError) else 1)
+    click.echo(f"pointd dashboard: {dash.url} (Ctrl-C stops)", err=True)
+    try:
+        dash.serve()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        dash.close()
 
 
 @cli.command(name="check-config")

@@ -8,7 +8,7 @@ Key expressions (all relative to `pointd/<node>/`):
                localize); the payload is a JSON object of arguments. Commands live in their own
                subtree so access control can guard `pointd/*/cmd/**` with one rule.
 
-Replies are JSON: {"ok": true, "result": {...}} or, through `reply_err`, {"ok": false,
+Every message carries `"schema": wire.SCHEMA_VERSION` (docs/bus.md). Replies are JSON: {"ok": true, "result": {...}} or, through `reply_err`, {"ok": false,
 "error": "why"} (plus "result" when part of it happened, e.g. an estop that reached some
 robots); a bad command never raises into the daemon. Zenoh has no asyncio API: its callbacks
 run on Zenoh threads, so a query is handed to the event loop with
@@ -61,6 +61,7 @@ from pointd.runtime.wire import (
     key,
     parse_args,
     payload_size,
+    versioned,
     zenoh_config,
 )
 
@@ -209,7 +210,7 @@ class Bus:
         state = dict(snapshot())
         if self._status is not None:
             state["daemon"] = self._status()
-        self._put(self._state_pub, "state", dumps(state))
+        self._put(self._state_pub, "state", dumps(versioned(state)))
         self.published += 1
 
     def on_events(self, events: Sequence[Event]) -> None:
@@ -218,7 +219,7 @@ class Bus:
             return
         for ev in events:
             self._put(
-                self._events_pub, "events", dumps({"t": ev.t, "kind": ev.kind, "data": ev.data})
+                self._events_pub, "events", dumps(versioned({"t": ev.t, "kind": ev.kind, "data": ev.data}))
             )
 
     def _put(self, pub: Any, what: str, text: str) -> None:
@@ -232,13 +233,13 @@ class Bus:
             name, ok, body = self._answer(query)
             if ok:
                 reply_key = key(self.node, "cmd", name) if name in KNOWN_COMMANDS else None
-                query.reply(reply_key or query.key_expr, dumps({"ok": True, "result": body}))
+                query.reply(reply_key or query.key_expr, dumps(versioned({"ok": True, "result": body})))
             else:
                 error, result = body if isinstance(body, tuple) else (body, None)
                 reply: dict[str, Any] = {"ok": False, "error": error, "node": self.node}
                 if result is not None:
                     reply["result"] = result
-                query.reply_err(dumps(reply))
+                query.reply_err(dumps(versioned(reply)))
         except Exception:
             log.exception("failed to answer query on %s", query.key_expr)
         finally:

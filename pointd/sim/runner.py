@@ -21,6 +21,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from pointd.core.engine import Engine, EngineConfig, Event
 from pointd.core.interaction import to_h
@@ -202,6 +203,7 @@ def run_cli(
     live_port: int | None = None,
     *,
     placement: tuple[float, float, float, float] | None = None,
+    bus: bool = False,
 ) -> int:
     """Entry point of `pointd sim`; returns the exit code (0 = scenario passed).
 
@@ -234,6 +236,7 @@ def run_cli(
                 record=record,
                 live_port=live_port,
                 placement=placement,
+                bus=bus,
             )
         except LiveViewError as exc:
             print(f"pointd sim: live view: {exc}", file=sys.stderr)
@@ -241,6 +244,13 @@ def run_cli(
         except (ValueError, OSError) as exc:
             print(f"pointd sim: {exc}", file=sys.stderr)
             return 2
+        except zenoh.ZError as exc:  # --bus: the endpoint or socket is taken
+            why = str(exc).split(" at ")[0]
+            print(f"pointd sim: the bus did not open: {why} (is a daemon already running?)", file=sys.stderr)
+            return 1
+    elif bus:
+        print("pointd sim: --bus needs --config (its [bus] table says where to publish)", file=sys.stderr)
+        return 2
     else:
         try:
             res = run_scenario(
@@ -425,6 +435,7 @@ def run_with_config(
     record: str | None = None,
     live_port: int | None = None,
     placement: tuple[float, float, float, float] | None = None,
+    bus: bool = False,
 ) -> dict:
     """Run the scenario's participant against the configured robots, under the Supervisor.
 
@@ -434,7 +445,8 @@ def run_with_config(
     with the scenario's interaction settings. Always wall-clock paced;
     `time_limit_s` overrides the scenario's limit. A robot without a configured `frame`
     stands at a hidden placement (`placement`, T_hr as x, y, z, yaw in radians, else the
-    scenario's start position; see LiveWorld) and is localized from motion first.
+    scenario's start position; see LiveWorld) and is localized from motion first. `bus`
+    publishes the session on Zenoh as `pointd run` would (the config's [bus]), for dashboards.
     """
     from pointd.runtime.config import load_config
     from pointd.runtime.daemon import Supervisor
@@ -477,6 +489,10 @@ def run_with_config(
         view = LiveView(telemetry=rec, engine_config=engine.config, port=live_port)
         observers.append(view)
         progress(_live_line(view.url, f"--config {config_path}"))
+    if bus:
+        from pointd.runtime.bus import Bus
+
+        observers.append(Bus.from_config(config))
     sup = Supervisor(config, imus={user: imu}, engine=engine, observers=observers)
     unframed = [r.name for r in ec.robots if r.frame is None]
     placements = {unframed[0]: placement} if placement is not None and unframed else None
