@@ -134,6 +134,9 @@ TOUR = [
     (["layout", "--scenario", "identify"], OK, "/robot/"),
     (["init", "-y", "-o", "{tmp}/init.toml"], OK, "wrote"),
     (["init", "-y", "-o", "{tmp}/init.toml"], BAD_INPUT, "--force"),
+    (["recover", "{junk}"], BAD_INPUT, "not an MCAP"),
+    (["recover", "{rec}", "-o", "{tmp}/recovered.mcap"], OK, "messages"),
+    (["dashboard", "--config", "{tmp}/missing.toml"], BAD_INPUT, "cannot read"),
 ]  # fmt: skip
 
 

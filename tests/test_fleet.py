@@ -50,6 +50,12 @@ async def three(rig: FleetRig, *, ops_fleet: dict | None = None, lab_top: dict |
 
 async def fly(ops, robot: str, server, name: str) -> None:
     """Take a remote robot off from ops and wait until its own daemon sees it hover."""
+
+    def connected() -> bool:  # a take-off is refused, truthfully, while the link is connecting
+        link = ops.sup.engine.core.robots[robot].link
+        return link is not None and link.state.value == "connected"
+
+    await wait_until(connected, 15, f"{robot}'s link at ops")
     await ops.sup.serve("takeoff", {"robot": robot})
     await wait_until(lambda: server.sup.engine.core.robots[name].mode.value == "autonomous", 15, f"{name} airborne")
     await wait_until(lambda: ops.sup.engine.core.robots[robot].mode.value == "autonomous", 5, f"{robot} airborne at ops")

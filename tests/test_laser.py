@@ -20,7 +20,7 @@ from pointd.core.pointing import Ray
 from pointd.runtime.config import ConfigError, parse_config
 from pointd.sim.modalities import _dot
 from pointd.sim.runner import run_scenario
-from tests.peers import wait_until
+from tests.peers import pointing_person, wait_until
 from tests.peers.laser_turret import TurretPeer
 
 REPO = Path(__file__).resolve().parents[1]
@@ -117,7 +117,7 @@ async def test_driver_reconnects_to_a_turret_that_stopped_answering():
 
 
 def _config(extra: str) -> dict:
-    text = (REPO / "config" / "sim.toml").read_text()
+    text = pointing_person((REPO / "config" / "sim.toml").read_text())
     text = text.replace("target = [2.0, 0.5, 0.0]", "target = [3.0, -1.0, 0.0]")
     data = tomllib.loads(text + extra)
     data["bus"] = {"enabled": False}

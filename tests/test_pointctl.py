@@ -33,9 +33,14 @@ def pointctl(*args: str, timeout: float = 20) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def daemon(tmp_path_factory):
     """`pointd run` on the simulated config, listening on a free port; SIGTERM at the end."""
+    yield from run_sim_daemon(tmp_path_factory)
+
+
+def run_sim_daemon(tmp_path_factory, patch=lambda text: text):
+    """The `daemon` fixture's body; `patch` edits config/sim.toml's text first."""
     tmp = tmp_path_factory.mktemp("pointd")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    text = (REPO / "config" / "sim.toml").read_text()
+    text = patch((REPO / "config" / "sim.toml").read_text())
     # Commands over plain TCP, as a daemon configured for network control takes them (the
     # secure default, commands only over the local socket, is covered by test_security.py).
     text = text.replace(

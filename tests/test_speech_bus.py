@@ -8,7 +8,16 @@ from __future__ import annotations
 import json
 import time
 
-from tests.test_pointctl import daemon, pointctl  # noqa: F401  (the fixture, for this module)
+import pytest
+
+from tests.peers import pointing_person
+from tests.test_pointctl import pointctl, run_sim_daemon
+
+
+@pytest.fixture(scope="module")
+def daemon(tmp_path_factory):
+    """The simulated daemon with its person pointing at the floor under sim1."""
+    yield from run_sim_daemon(tmp_path_factory, pointing_person)
 
 
 def _robot_state(endpoint: str, robot: str) -> str:

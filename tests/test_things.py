@@ -15,7 +15,7 @@ from pointd.core.pointing import Ray
 from pointd.core.things import ThingsConfig, ThingSet, ThingsFlow, ThingSpec
 from pointd.runtime.config import ConfigError, parse_config
 from pointd.sim.runner import run_scenario
-from tests.peers import wait_until
+from tests.peers import pointing_person, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -98,7 +98,7 @@ def test_things_scenario_end_to_end():
 
 
 def _sim_config(things: str, port: int) -> dict:
-    text = (REPO / "config" / "sim.toml").read_text()
+    text = pointing_person((REPO / "config" / "sim.toml").read_text())
     text = text.replace("target = [2.0, 0.5, 0.0]", "target = [2.0, 0.0, 2.0]")
     data = tomllib.loads(text + things.replace("PORT", str(port)))
     data["bus"] = {"enabled": False}

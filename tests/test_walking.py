@@ -24,7 +24,7 @@ from pointd.core.walking import UserMotion
 from pointd.runtime.config import ConfigError, parse_config
 from pointd.sim.runner import run_scenario
 from pointd.sim.scenarios import MODEL_BODY
-from tests.peers import wait_until
+from tests.peers import pointing_person, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 coord = st.floats(-5, 5)
@@ -81,7 +81,7 @@ def test_pose_message(msg, expected):
 
 
 def _config(extra: str, endpoint: str) -> dict:
-    data = tomllib.loads((REPO / "config" / "sim.toml").read_text() + extra)
+    data = tomllib.loads(pointing_person((REPO / "config" / "sim.toml").read_text()) + extra)
     data["node"] = "walknode"
     data["bus"] = {"listen": [endpoint], "security": {"enabled": False}}
     return data
@@ -137,5 +137,9 @@ def test_rays_in_the_sessions_starting_frame_matter(monkeypatch):
     monkeypatch.setattr(wk.WalkingLocalizer, "add_ray", lambda self, t, o, d: self.inner.add_ray(t, o, d))
     monkeypatch.setattr(wk.WalkingLocalizer, "estimate", lambda self, t: self.inner.estimate(t))
     naive = run_scenario("walking", seed=5)
-    assert naive["head_error_m"] > good["head_error_m"] + 0.2
-    assert naive["steering_error_m"] > good["steering_error_m"] + 0.2
+    assert good["completed"] and good["correct"]
+    if not naive["completed"]:  # the population-chosen acceptance never takes the naive frame
+        assert naive["failure"] == "localization did not converge" and naive["identified"] is None
+    else:
+        assert naive["head_error_m"] > good["head_error_m"] + 0.2
+        assert naive["steering_error_m"] > good["steering_error_m"] + 0.2

@@ -385,7 +385,10 @@ def recover(recording: str, out: str | None) -> None:
 
     try:
         done = recover_file(recording, out)
-    except (ValueError, OSError) as exc:
+    except ValueError as exc:  # not a recording: bad input, as for replay and analyze
+        click.echo(f"pointd recover: {exc}", err=True)
+        sys.exit(EXIT_CONFIG)
+    except OSError as exc:
         click.echo(f"pointd recover: {exc}", err=True)
         sys.exit(EXIT_FAILED)
     ended = "cut short; its last chunk is lost" if done.truncated else "complete"

@@ -55,3 +55,10 @@ class RobotRecorder:
     def nonfinite_poses(self) -> int:
         """Poses whose position, yaw or time is NaN or infinite."""
         return sum(not all(math.isfinite(v) for v in (*p.position, p.yaw, p.t)) for p in self.poses)
+
+
+def pointing_person(sim_toml: str, target: str = "[2.0, 0.5, 0.0]") -> str:
+    """config/sim.toml's text with its demo person pointing at `target` (in {H}) instead of
+    following robot sim1: the tests of pointing at things, spots and robots need a still aim."""
+    assert 'follow = "sim1"' in sim_toml, "config/sim.toml's demo person no longer follows sim1"
+    return sim_toml.replace('follow = "sim1"', f"target = {target}")
