@@ -63,11 +63,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import importlib.metadata
 import logging
 import math
 import queue
-import re
 import struct
 import threading
 import time
@@ -86,46 +84,25 @@ from pointd.core.types import (
     Pose,
     Setpoint,
 )
+from pointd.runtime import versions
 from pointd.runtime.devices import DeviceError, DeviceTimeout, RobotSink, honour_cancellation
 
 logger = logging.getLogger(__name__)
 
-CFLIB_MIN = (0, 1, 32)  # Crazyflie.supervisor: arming, emergency stop (link_statistics: 0.1.28)
-_CFLIB_MIN_TEXT = ".".join(map(str, CFLIB_MIN))
-_VERSION_RE = re.compile(r"(\d+)\.(\d+)(?:\.(\d+))?(.*)$")
-_PRE_RELEASE_RE = re.compile(r"[.-]?(a|b|c|rc|alpha|beta|pre|preview|dev)\d*", re.IGNORECASE)
+#: cflib's floor, from pointd's requirements (pyproject.toml: Crazyflie.supervisor for arming and
+#: the emergency stop; link_statistics came in 0.1.28).
+CFLIB_MIN = tuple(versions.floors()["cflib"].release)
 
 
 def cflib_version_problem(version: str | None) -> str | None:
-    """Why this installed cflib version cannot drive a Crazyflie (one line), or None if it can.
-
-    A pre-release of the minimum (0.1.32rc1) is older than it, as in PEP 440.
-    """
-    need = f"the Crazyflie driver needs cflib>={_CFLIB_MIN_TEXT}"
-    fix = f"pip install -U 'cflib>={_CFLIB_MIN_TEXT}'"
-    if version is None:
-        return f"cflib is not installed: {need}; install it with: {fix}"
-    m = _VERSION_RE.match(version.strip())
-    if m is None:
-        return f"cflib version {version!r} not understood: {need}; reinstall it with: {fix}"
-    release = (int(m[1]), int(m[2]), int(m[3] or 0))
-    pre = _PRE_RELEASE_RE.match(m[4]) is not None
-    if release < CFLIB_MIN or (release == CFLIB_MIN and pre):
-        return (
-            f"cflib {version} is too old: {need} (Crazyflie.supervisor for arming and the "
-            f"emergency stop); upgrade it with: {fix}"
-        )
-    return None
+    """Why this installed cflib version cannot drive a Crazyflie (one line), or None if it can."""
+    return versions.version_problem(
+        "cflib", version, needed_by="the Crazyflie driver",
+        why="Crazyflie.supervisor for arming and the emergency stop",
+    )  # fmt: skip
 
 
-def _installed_cflib() -> str | None:
-    try:
-        return importlib.metadata.version("cflib")
-    except importlib.metadata.PackageNotFoundError:
-        return None
-
-
-_CFLIB_PROBLEM = cflib_version_problem(_installed_cflib())
+_CFLIB_PROBLEM = cflib_version_problem(versions.installed("cflib"))
 if _CFLIB_PROBLEM is not None:
     raise ImportError(_CFLIB_PROBLEM)
 
