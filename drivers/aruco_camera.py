@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from drivers.passive import PassiveObserver
+from pointd.runtime import versions
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +36,10 @@ def cv2_module() -> Any:
         raise RuntimeError(MISSING) from None
     if not hasattr(cv2, "aruco"):
         raise RuntimeError(MISSING + "; this OpenCV has no aruco module")
+    # by the module's version: opencv-python, -contrib and -headless all provide cv2
+    problem = versions.version_problem("opencv-python-headless", cv2.__version__, needed_by="ArUco")
+    if problem:
+        raise RuntimeError(problem)
     return cv2
 
 

@@ -26,6 +26,7 @@ from typing import Any
 
 from drivers.passive import PassiveObserver
 from pointd.core.things import ThingSet
+from pointd.runtime import versions
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +39,8 @@ def _aiomqtt() -> Any:
         import aiomqtt
     except ImportError:
         raise RuntimeError(MISSING) from None
+    if problem := versions.problem("aiomqtt", needed_by="pointing at things over MQTT"):
+        raise RuntimeError(problem)
     return aiomqtt
 
 

@@ -25,6 +25,7 @@ from typing import Any
 
 from drivers.passive import PassiveObserver
 from pointd.core.speech import GRAMMAR, NUMBER_WORDS, WAKE_WORDS
+from pointd.runtime import versions
 
 log = logging.getLogger(__name__)
 
@@ -36,9 +37,12 @@ MISSING = (
 
 def _import(name: str) -> Any:
     try:
-        return __import__(name)
+        module = __import__(name)
     except (ImportError, OSError):  # sounddevice raises OSError without PortAudio
         raise RuntimeError(MISSING) from None
+    if problem := versions.problem(name, needed_by="offline speech"):
+        raise RuntimeError(problem)
+    return module
 
 
 def grammar_phrases() -> list[str]:

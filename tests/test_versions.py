@@ -103,3 +103,17 @@ def test_cli_refuses_a_too_old_package_in_one_line(tmp_path):
         "pointd: eclipse-zenoh 0.11.0 is too old: pointd needs eclipse-zenoh>=1.0; "
         "upgrade it with: pip install -U 'eclipse-zenoh>=1.0'"
     ]
+
+
+def test_optional_way_in_refuses_a_too_old_package(monkeypatch):
+    """The MQTT lights' aiomqtt and the ArUco camera's OpenCV are checked where they are loaded."""
+    from drivers import aruco_camera, mqtt_things
+
+    real = importlib.metadata.version
+    monkeypatch.setattr(importlib.metadata, "version", lambda d: "1.2.0" if d == "aiomqtt" else real(d))
+    with pytest.raises(RuntimeError, match=r"^aiomqtt 1\.2\.0 is too old: pointing at things over MQTT"):
+        mqtt_things._aiomqtt()
+    import cv2
+    monkeypatch.setattr(cv2, "__version__", "4.6.0")
+    with pytest.raises(RuntimeError, match=r"^opencv-python-headless 4\.6\.0 is too old: ArUco needs"):
+        aruco_camera.cv2_module()

@@ -32,6 +32,7 @@ from pointd.record.analysis import (
     group_label,
     mean_curve,
 )
+from pointd.runtime import versions
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +61,8 @@ def _pyplot() -> Any:
         raise RuntimeError(
             "pointd analyze needs matplotlib: pip install 'pointd[analysis]'"
         ) from exc
+    if problem := versions.problem("matplotlib", needed_by="pointd analyze"):
+        raise RuntimeError(problem)
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

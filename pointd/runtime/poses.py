@@ -44,6 +44,7 @@ from typing import Any
 import zenoh
 
 from pointd.core.types import Battery, FlightState, LinkStatus, Pose, Setpoint
+from pointd.runtime import versions
 from pointd.runtime.devices import Robot, RobotSink
 
 log = logging.getLogger(__name__)
@@ -234,6 +235,8 @@ def _load_motioncapture() -> Any:
         raise PoseSourceError(
             "a mocap pose source needs the optional package motioncapture: pip install 'pointd[mocap]'"
         ) from None
+    if problem := versions.problem("motioncapture", needed_by="a mocap pose source"):
+        raise PoseSourceError(problem)
     return motioncapture
 
 
