@@ -110,11 +110,11 @@ def main(argv: list[str] | None = None) -> int:
     for line in report["problems"]:
         print(f"refused: {line}")
     t1 = time.monotonic()
-    tests = _run([str(py), "-m", "pytest", "-q", "-p", "no:cacheprovider", *args.tests])
+    tests = _run([str(py), "-m", "pytest", "-q", "-rfE", "--tb=line", "-p", "no:cacheprovider", *args.tests])
     tail = tests.stdout.strip().splitlines()[-1:] or [tests.stderr.strip()]
     print(f"tests ({len(args.tests)} files): {tail[0]}")
     if tests.returncode != 0:
-        print("\n".join(line for line in tests.stdout.splitlines() if line.startswith("FAILED")))
+        print("\n".join(ln for ln in tests.stdout.splitlines() if ln.startswith(("FAILED", "ERROR"))))
     ok = not report["failed"] and not report["problems"] and tests.returncode == 0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -100,8 +100,8 @@ def test_cli_refuses_a_too_old_package_in_one_line(tmp_path):
     )
     assert res.returncode == 1, res  # sys.exit(message)
     assert res.stderr.strip().splitlines() == [
-        "pointd: eclipse-zenoh 0.11.0 is too old: pointd needs eclipse-zenoh>=1.0; "
-        "upgrade it with: pip install -U 'eclipse-zenoh>=1.0'"
+        "pointd: eclipse-zenoh 0.11.0 is too old: pointd needs eclipse-zenoh>=1.10; "
+        "upgrade it with: pip install -U 'eclipse-zenoh>=1.10'"
     ]
 
 
