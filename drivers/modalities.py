@@ -1,6 +1,6 @@
 """The daemon observers of the thesis's other ways in, built from the config: MQTT lights
 for `[[things]]` (drivers.mqtt_things), laser turrets for `[[turrets]]` (drivers.laser), an offline recognizer for `[speech]`
-(drivers.speech_vosk), user poses over Zenoh for `[tracking]` (drivers.user_pose), a wrist
+(drivers.speech_vosk or drivers.speech_pocketsphinx), user poses over Zenoh for `[tracking]` (drivers.user_pose), a wrist
 camera for `[camera]` (drivers.aruco_camera). Each optional stack is imported only when configured,
 so a missing extra fails only for the section that needs it, with a message naming it."""
 
@@ -41,11 +41,14 @@ def observers(config: Any) -> list[Any]:
         )  # fmt: skip
     speech = parse_speech(config.raw)
     if speech is not None:
-        from drivers.speech_vosk import VoskListener
+        if speech.get("recognizer", "vosk") == "pocketsphinx":
+            from drivers.speech_pocketsphinx import SphinxListener as listener
+        else:
+            from drivers.speech_vosk import VoskListener as listener
 
         out.append(
-            VoskListener(
-                speech["model"], user=speech.get("user"), device=speech.get("device"),
+            listener(
+                speech.get("model"), user=speech.get("user"), device=speech.get("device"),
                 samplerate=int(speech.get("samplerate", 16000)), restrict=bool(speech.get("restrict", True)),
             )
         )  # fmt: skip

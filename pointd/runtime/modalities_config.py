@@ -167,11 +167,15 @@ def parse_turrets(data: Mapping[str, Any]) -> tuple[TurretSpec, ...]:
 
 
 SPEECH_KEYS = {"recognizer", "model", "user", "device", "samplerate", "restrict"}
-RECOGNIZERS = ("vosk", "none")
+RECOGNIZERS = ("vosk", "pocketsphinx", "none")
 
 
 def parse_speech(data: Mapping[str, Any]) -> dict | None:
-    """The `[speech]` table (an offline recognizer on a microphone), or None if absent/none."""
+    """The `[speech]` table (an offline recognizer on a microphone), or None if absent/none.
+
+    `recognizer` is "vosk" (default; `model` is its model directory), "pocketsphinx" (its
+    bundled US English model unless `model` names an acoustic model directory) or "none".
+    """
     if "speech" not in data:
         return None
     t = _keys(data["speech"], SPEECH_KEYS, "speech")
@@ -180,11 +184,15 @@ def parse_speech(data: Mapping[str, Any]) -> dict | None:
         raise ValueError(f"speech.recognizer: must be one of {', '.join(RECOGNIZERS)}, got {rec!r}")
     if rec == "none":
         return None
-    if not isinstance(t.get("model"), str):
+    if rec == "vosk" and not isinstance(t.get("model"), str):
         raise ValueError("speech.model: missing (the directory of a Vosk model)")
+    if "model" in t and not isinstance(t["model"], str):
+        raise ValueError(f"speech.model: must be a directory, got {t['model']!r}")
     rate = t.get("samplerate", 16000)
     if isinstance(rate, bool) or not (isinstance(rate, int) and 8000 <= rate <= 48000):
         raise ValueError(f"speech.samplerate: must be an integer in [8000, 48000], got {rate!r}")
+    if rec == "pocketsphinx" and rate != 16000:
+        raise ValueError(f"speech.samplerate: pocketsphinx's model needs 16000, got {rate!r}")
     users = _user_names(data)
     if "user" in t and t["user"] not in users:
         raise ValueError(f"speech.user: {t['user']!r} is not a configured user ({users})")
