@@ -10,32 +10,28 @@ microphone never delivers digital silence; the WAV is fed at real time, as a mic
 from __future__ import annotations
 
 import asyncio
-import shutil
 import statistics
-import subprocess
 import threading
 import time
 import tomllib
-import wave
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from drivers.speech_listener import read_wav
+from tests.peers.speaker import AVAILABLE, RATE, speak
 
 REPO = Path(__file__).resolve().parents[1]
-RATE = 16000
 BLOCK = RATE // 10  # 100 ms blocks, as the microphone stream delivers them
 
 needs_espeak = pytest.mark.skipif(
-    shutil.which("espeak-ng") is None, reason="needs espeak-ng (apt-get install espeak-ng)"
+    not AVAILABLE, reason="needs espeak-ng (apt-get install espeak-ng)"
 )
 ps = pytest.importorskip("pocketsphinx", reason="needs pocketsphinx (pip install 'pointd[speech]')")
 
 from drivers.speech_pocketsphinx import SphinxListener, jsgf  # noqa: E402
 
-# utterance -> (verb the engine carried out, robots selected afterwards or None)
+# what is said, and the verb the engine must carry out
 UTTERANCES = [
     ("you and another two", "select"),
     ("go there", "go_there"),
@@ -43,31 +39,6 @@ UTTERANCES = [
     ("you", "select"),
     ("land", "land"),
 ]
-LEAD_S, TAIL_S = 0.5, 1.0
-
-
-def speak(text: str, path: Path) -> int:
-    """espeak-ng -> 16 kHz mono WAV at `path` with lead/tail noise; the sample where the voice
-    ends (the last 10 ms above 1 % of the peak: espeak's own trailing silence is not speech)."""
-    from scipy.signal import resample_poly
-
-    raw = path.with_suffix(".raw.wav")
-    subprocess.run(
-        ["espeak-ng", "-v", "en-us", "-w", str(raw), text], check=True, capture_output=True
-    )
-    with wave.open(str(raw)) as w:
-        x = np.frombuffer(w.readframes(w.getnframes()), np.int16).astype(float)
-        rate = w.getframerate()
-    y = resample_poly(x, RATE, rate)
-    lead, tail = int(LEAD_S * RATE), int(TAIL_S * RATE)
-    frames = np.abs(y[: len(y) // 160 * 160]).reshape(-1, 160).max(axis=1)
-    voice_end = lead + 160 * (int(np.nonzero(frames > 0.01 * frames.max())[0][-1]) + 1)
-    y = np.concatenate([np.zeros(lead), y, np.zeros(tail)])
-    y += np.random.default_rng(len(text)).normal(0.0, 30.0, len(y))  # -60 dBFS noise floor
-    with wave.open(str(path), "wb") as w:
-        w.setnchannels(1), w.setsampwidth(2), w.setframerate(RATE)
-        w.writeframes(np.clip(y, -32768, 32767).astype(np.int16).tobytes())
-    return voice_end
 
 
 def test_grammar_is_valid_jsgf_over_known_words():
