@@ -15,7 +15,8 @@ model, whose output the command parser then refuses unless it is a command.
 API used (pocketsphinx 5, cmusphinx/pocketsphinx `cython/pocketsphinx/__init__.py` and
 `_pocketsphinx.pyx`): `Decoder(lm=None, samprate=...)`, `add_jsgf_string`, `activate_search`,
 `start_utt`/`process_raw`/`end_utt`/`hyp`; `Endpointer(sample_rate=...)` with `frame_bytes`,
-`process`, `in_speech`. Needs the `speech` extra (``pip install 'pointd[speech]'``).
+`process`, `in_speech` (a frame out while in speech; `in_speech` turns false on the frame
+that ends an utterance, as `cython/test/endpointer_test.py` shows). Needs the `speech` extra (``pip install 'pointd[speech]'``).
 """
 
 from __future__ import annotations
