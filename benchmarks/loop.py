@@ -40,7 +40,11 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks._profile import Profiler, thread_cpu
+from benchmarks._remote_sim import RemoteFleet, SimWorker
 from pointd.core.engine import Engine
+from pointd.record.live import LiveView
+from pointd.record.recorder import Recorder
 from pointd.runtime.bus import Bus
 from pointd.runtime.config import parse_config
 from pointd.runtime.daemon import Supervisor
@@ -308,13 +312,38 @@ async def run_case(
     tick_phase: str = "input",
     fast_path: bool = True,
     hostile: bool = False,
+    devices: str = "process",
+    record: bool = True,
+    live: bool = True,
+    profile: bool = False,
 ) -> dict:
-    config = parse_config(make_config(users, robots, tick_phase))
+    raw = make_config(users, robots, tick_phase)
+    config = parse_config(raw)
     engine = TimedEngine(config.engine)
     owner_of = {f"r{i}": f"u{i}" for i in range(users)}
     probe = Probe(owner_of, engine)
     bus = Bus.from_config(config)  # state published at 20 Hz, as in the daemon
-    sup = Supervisor(config, engine=engine, observers=[probe, bus], notifier=Notifier({}))
+    observers: list = [probe, bus]
+    tmp = Path(tempfile.mkdtemp(prefix="pointd-loop-"))
+    recorder = None
+    if record:  # the daemon's own recorder, with its flush_s of 1 s
+        recorder = Recorder(tmp / "loop.mcap", engine_config=config.engine)
+        observers.append(recorder)
+    view = None
+    if live:  # served on loopback, sharing the recorder's context, no viewer connected
+        view = LiveView(telemetry=recorder, engine_config=config.engine, port=0)
+        observers.append(view)
+    fleet = worker = None
+    remote: dict = {}
+    if devices == "process":
+        fleet = RemoteFleet([u["name"] for u in raw["users"]], [r["name"] for r in raw["robots"]])
+        worker = SimWorker(raw, await fleet.open())
+        fleet.peer = worker.address
+        remote = {
+            "imus": {d.name: d for d in fleet.imus},
+            "robots": {d.name: d for d in fleet.robots},
+        }
+    sup = Supervisor(config, engine=engine, observers=observers, notifier=Notifier({}), **remote)
     sup.fast_path = fast_path
     period = 1.0 / config.tick_hz
     sup.robots = {
@@ -357,14 +386,23 @@ async def run_case(
     probe.measuring = True
     engine.cpu.clear()
     engine.fast_cpu.clear()
+    spy = Profiler(seconds) if profile else None
+    threads0 = thread_cpu()
+    worker0 = worker.cpu_seconds() if worker is not None else 0.0
     cpu0, wall0 = time.process_time(), time.monotonic()
     await asyncio.sleep(seconds)
     cpu1, wall1 = time.process_time(), time.monotonic()
+    worker_cpu = worker.cpu_seconds() - worker0 if worker is not None else None
+    threads = {k: v - threads0.get(k, 0.0) for k, v in thread_cpu().items()}
     probe.measuring = False
+    profile_out = None if spy is None else await asyncio.to_thread(spy.result)
     overruns = sup.overruns - overruns0
     hostile_stats = None if attacker is None else await asyncio.to_thread(attacker.stop)
     stop.set()
     assert await task == 0
+    if worker is not None:
+        worker.stop()
+        fleet.transport.close()
     periods = np.diff(np.asarray(probe.ticks))
     jitter = list(np.abs(periods - period))
     t0 = probe.ticks[0]
@@ -411,7 +449,17 @@ async def run_case(
             "mean": float(np.mean(engine.fast_cpu) * 1000) if engine.fast_cpu else float("nan"),
             "calls_per_s": round(len(engine.fast_cpu) / wall, 1),
         },
+        "devices": devices,
+        "recording": recorder is not None and recorder.messages > 0,
+        "recorded_messages": 0 if recorder is None else recorder.messages,
+        "live_view": view is not None,
         "process_cpu_cores": round(cores, 3),
+        "daemon_cpu_cores": round(cores, 3),
+        "device_worker_cpu_cores": None if worker_cpu is None else round(worker_cpu / wall, 3),
+        "thread_cpu_cores": {
+            k: round(v / wall, 3) for k, v in sorted(threads.items(), key=lambda kv: -kv[1]) if v > 0
+        },
+        "profile": profile_out,
         "process_cpu_per_tick_ms": round((cpu1 - cpu0) / max(1, len(probe.ticks)) * 1000, 3),
         "state_published": bus.published,
         "targets_met": {

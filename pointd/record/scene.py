@@ -23,6 +23,7 @@ Pure: no I/O, no clock; the mesh helpers are exercised by property tests.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections import deque
@@ -172,6 +173,7 @@ def grid_mesh(f: Callable[[float, float], Vec3], nu: int, nv: int) -> tuple[Vec3
     return tuple(pts)
 
 
+@functools.lru_cache(maxsize=64)
 def cylinder_mesh(
     axis: tuple[float, float], radius: float, z0: float, z1: float, segments: int = 48
 ) -> tuple[Vec3, ...]:
@@ -185,12 +187,14 @@ def cylinder_mesh(
     return grid_mesh(f, segments, 4)
 
 
+@functools.lru_cache(maxsize=64)
 def hplane_mesh(center: tuple[float, float], half: float, z: float) -> tuple[Vec3, ...]:
     """A horizontal square of half-size `half` around `center` (x, y) at height z."""
     cx, cy = center
     return grid_mesh(lambda u, v: (cx - half + 2 * half * u, cy - half + 2 * half * v, z), 4, 4)
 
 
+@functools.lru_cache(maxsize=64)
 def vplane_mesh(
     point: Vec3, normal: tuple[float, float], half: float, z0: float, z1: float
 ) -> tuple[Vec3, ...]:
@@ -205,6 +209,7 @@ def vplane_mesh(
     return grid_mesh(f, 4, 4)
 
 
+@functools.lru_cache(maxsize=64)
 def sphere_mesh(center: Vec3, radius: float, nu: int = 32, nv: int = 16) -> tuple[Vec3, ...]:
     """A latitude-longitude sphere mesh."""
     cx, cy, cz = center
@@ -244,16 +249,20 @@ def surface_entity(
     """The active workspace `kind` through `anchor` (the pointed target), seen from `origin`.
 
     The target lies on the active surface, so it fixes the cylinder's radius, the plane's
-    height and the sphere's radius exactly; None if the surface is undefined there.
+    height and the sphere's radius exactly; None if the surface is undefined there. The
+    sizes are rounded to a micrometre so that a surface that stays put (a user steering on
+    one cylinder) is the same cached mesh from update to update (the meshes are cached).
     """
     dx, dy = anchor[0] - origin[0], anchor[1] - origin[1]
-    rho = math.hypot(dx, dy)
+    rho = round(math.hypot(dx, dy), 6)
+    origin = (round(origin[0], 6), round(origin[1], 6), round(origin[2], 6))
+    anchor = (anchor[0], anchor[1], round(anchor[2], 6))
     if kind == "cylinder" and rho > 1e-6:
         pts = cylinder_mesh((origin[0], origin[1]), rho, 0.0, height)
     elif kind in ("hplane", "ground"):
         pts = hplane_mesh((origin[0], origin[1]), half, anchor[2])
     elif kind == "sphere":
-        r = math.dist(origin, anchor)
+        r = round(math.dist(origin, anchor), 6)
         if r < 1e-6:
             return None
         pts = sphere_mesh(origin, r)
@@ -501,6 +510,9 @@ def _fingertip(shoulder: Vec3, arm: float, ray: Mapping) -> Vec3 | None:
 # ----------------------------------------------------------------------------- encoding
 
 
+_ENCODED_MESHES: dict[tuple[int, Color], tuple[tuple, object]] = {}
+
+
 def to_scene_update(entities: Iterable[Entity], t: float | None = None) -> object:
     """Encode entities as a foxglove.messages.SceneUpdate (timestamp `t`, epoch seconds)."""
     from foxglove.messages import (
@@ -556,11 +568,20 @@ def to_scene_update(entities: Iterable[Entity], t: float | None = None) -> objec
                     )
                 )
             elif isinstance(p, Triangles):
-                tris.append(
-                    TriangleListPrimitive(
-                        points=pts(p.points), color=col(p.color), pose=pose((0.0, 0.0, 0.0))
+                # meshes are cached (a surface that stays put is the same tuple): so is their
+                # encoding, a thousand points of it
+                key = (id(p.points), p.color)
+                hit = _ENCODED_MESHES.get(key)
+                if hit is None or hit[0] is not p.points:
+                    if len(_ENCODED_MESHES) >= 64:
+                        _ENCODED_MESHES.clear()
+                    hit = _ENCODED_MESHES[key] = (
+                        p.points,
+                        TriangleListPrimitive(
+                            points=pts(p.points), color=col(p.color), pose=pose((0.0, 0.0, 0.0))
+                        ),
                     )
-                )
+                tris.append(hit[1])
             elif isinstance(p, Sphere):
                 d = p.diameter
                 spheres.append(

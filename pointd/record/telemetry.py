@@ -15,6 +15,8 @@ import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
+import msgspec
+
 from pointd.core.actions import Action, SendSetpoint
 from pointd.core.engine import (
     EngineConfig,
@@ -86,6 +88,20 @@ def _jsonable(value: object) -> Any:
         return _jsonable(float(value))  # type: ignore[arg-type]
     except (TypeError, ValueError):
         return repr(value)
+
+
+#: JSON for every message: msgspec's encoder is ten times json.dumps on these small dicts of
+#: floats (the recorder writes thousands a second); NaN and inf become null, numpy values and
+#: anything else it does not know go through `_jsonable`.
+def _plain(obj: object) -> Any:
+    """msgspec's hook for what it does not encode itself (numpy scalars and arrays, ...)."""
+    for kind in (float, int, str):  # subclasses (numpy.float64) as the plain type
+        if isinstance(obj, kind):
+            return kind(obj)
+    return _jsonable(obj)
+
+
+_ENCODE = msgspec.json.Encoder(enc_hook=_plain).encode
 
 
 def input_message(kind: str, obj: object, rx_t: float) -> dict:
@@ -264,8 +280,7 @@ class Telemetry:
         ch = self.channel(topic)
         if not ch.has_sinks():  # e.g. a live view nobody watches: advertise, build nothing
             return
-        data = json.dumps(msg, separators=(",", ":"), allow_nan=False, default=_jsonable)
-        ch.log(data.encode(), log_time=ns)
+        ch.log(_ENCODE(msg), log_time=ns)
         self.messages += 1
 
     def _session(self, t: float) -> None:

@@ -28,6 +28,7 @@ from contextvars import ContextVar
 from dataclasses import dataclass
 from typing import Any
 
+import msgspec
 import zenoh
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives.asymmetric.ed25519 import (
@@ -93,22 +94,15 @@ def _jsonable(obj: object) -> Any:
     return str(obj)
 
 
-def _finite(obj: Any) -> Any:
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_finite(v) for v in obj]
-    return obj
+_ENCODER = msgspec.json.Encoder(enc_hook=_jsonable)
 
 
 def dumps(obj: object) -> str:
-    """Strict JSON (NaN/inf become null) with numpy and enum support."""
-    try:
-        return json.dumps(obj, default=_jsonable, allow_nan=False, separators=(",", ":"))
-    except ValueError:
-        return json.dumps(_finite(json.loads(json.dumps(obj, default=_jsonable))))
+    """Strict JSON (NaN/inf become null) with numpy and enum support.
+
+    msgspec encodes the state snapshot (published 20 times a second) several times faster
+    than json.dumps, and writes NaN and inf as null itself."""
+    return _ENCODER.encode(obj).decode()
 
 
 _STRINGS = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"')
