@@ -95,16 +95,26 @@ class Profiler:
 
 
 def thread_cpu(pid: int | None = None) -> dict[str, float]:
-    """CPU seconds (user + system) per thread name of a process, threads of one name summed."""
+    """CPU seconds (user + system) per thread name of a process, threads of one name summed.
+
+    In this process a Python thread is named by its `threading` name (less a trailing
+    number: cflib's many "Thread-N" are summed), a native one (Zenoh's, Foxglove's) by its
+    kernel name."""
+    import threading
+
     tick = os.sysconf("SC_CLK_TCK")
     out: dict[str, float] = collections.defaultdict(float)
+    named = {}
+    if pid is None:
+        named = {t.native_id: t.name for t in threading.enumerate()}
     base = Path(f"/proc/{pid or os.getpid()}/task")
     for task in base.iterdir():
         try:
             stat = (task / "stat").read_text()
         except OSError:
             continue  # the thread ended meanwhile
-        name = stat[stat.index("(") + 1 : stat.rindex(")")]
+        name = named.get(int(task.name)) or stat[stat.index("(") + 1 : stat.rindex(")")]
+        name = name.split(" (")[0]
         fields = stat.rpartition(")")[2].split()
-        out[name.rstrip("0123456789-") or name] += (int(fields[11]) + int(fields[12])) / tick
+        out[name.rstrip("0123456789-_ ") or name] += (int(fields[11]) + int(fields[12])) / tick
     return dict(out)

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import math
 import os
@@ -35,6 +36,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -397,6 +399,10 @@ async def run_case(
     probe.measuring = False
     profile_out = None if spy is None else await asyncio.to_thread(spy.result)
     overruns = sup.overruns - overruns0
+    final_users = {
+        u: (v.get("state"), v.get("engaged_robot"))
+        for u, v in engine.snapshot(sup.clock()).get("users", {}).items()
+    }
     hostile_stats = None if attacker is None else await asyncio.to_thread(attacker.stop)
     stop.set()
     assert await task == 0
@@ -421,6 +427,7 @@ async def run_case(
         "fast_path": fast_path,
         "hostile": hostile_stats,
         "engaged": engaged,
+        "users_at_end": final_users,
         "seconds": round(wall1 - wall0, 2),
         "ticks": len(probe.ticks),
         "overruns": sup.overruns,
@@ -465,7 +472,7 @@ async def run_case(
         "targets_met": {
             "jitter_p99_lt_2ms": pct(jitter, 99) < 2.0,
             "sample_to_setpoint_p99_lt_5ms": pct(probe.latency, 99) < 5.0,
-            "cpu_lt_half_core": cores < 0.5,
+            "cpu_lt_half_core": cores <= 0.5,
             **(
                 {}
                 if hostile_stats is None
@@ -478,54 +485,261 @@ async def run_case(
     }
 
 
+MIXED = {"metawear": 3, "crazyflie": 10, "mavlink": 2, "bebop": 1}
+"""The mixed fleet: 3 operators (MetaWear boards at 100 Hz through bleak + bumble), 10
+Crazyflies (cflib), 2 ArduPilot copters (pymavlink), 1 Bebop 2 (ARSDK3), all on loopback peers."""
+
+
+async def run_mixed(seconds: float, profile: bool = False) -> dict:
+    """The daemon with the real drivers of the mixed fleet, recording and publishing."""
+    from benchmarks.robots_scale import REPO, CountingSink, _devices  # noqa: F401
+
+    hosts, devices = {}, {}
+    for kind, n in MIXED.items():
+        hosts[kind] = subprocess.Popen(
+            [sys.executable, "-m", "benchmarks._peer_host", kind, str(n)],
+            cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        )  # fmt: skip
+    try:
+        for kind, host in hosts.items():
+            hello = json.loads(host.stdout.readline())
+            devices[kind] = _devices(kind, hello)
+        robots = [d for k in ("crazyflie", "mavlink", "bebop") for d in devices[k]]
+        raw = make_config(len(devices["metawear"]), len(robots))
+        for j, d in enumerate(robots):
+            raw["robots"][j]["name"] = d.name
+        for i, d in enumerate(devices["metawear"]):
+            raw["users"][i]["name"] = d.name
+        config = parse_config(raw)
+        engine = TimedEngine(config.engine)
+        probe = Probe({}, engine)
+        bus = Bus.from_config(config)
+        recorder = Recorder(Path(tempfile.mkdtemp(prefix="pointd-mixed-")) / "m.mcap",
+                            engine_config=config.engine)  # fmt: skip
+        view = LiveView(telemetry=recorder, engine_config=config.engine, port=0)
+        sup = Supervisor(
+            config, engine=engine, observers=[probe, bus, recorder, view], notifier=Notifier({}),
+            imus={d.name: d for d in devices["metawear"]}, robots={d.name: d for d in robots},
+        )  # fmt: skip
+        stop = asyncio.Event()
+        task = asyncio.create_task(sup.run(stop))
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:  # every link up and every robot landed
+            await asyncio.sleep(0.5)
+            snap = engine.snapshot(sup.clock())
+            states = [r.get("state") for r in snap.get("robots", {}).values()]
+            if states and all(s == "landed" for s in states):
+                break
+        for d in robots:
+            with contextlib.suppress(Exception):
+                sup.command("takeoff", {"robot": d.name})
+        engaged = 0
+        for _ in range(60):
+            await asyncio.sleep(0.5)
+            engaged = 0
+            for i, u in enumerate(devices["metawear"]):
+                try:
+                    sup.command("engage", {"user": u.name, "robot": robots[i].name})
+                    engaged += 1
+                except Exception:  # noqa: BLE001 - not hovering yet: retry
+                    pass
+            if engaged == len(devices["metawear"]):
+                break
+        await asyncio.sleep(1.0)
+        overruns0 = sup.overruns
+        probe.measuring = True
+        spy = Profiler(seconds) if profile else None
+        threads0 = thread_cpu()
+        cpu0, wall0 = time.process_time(), time.monotonic()
+        await asyncio.sleep(seconds)
+        cpu1, wall1 = time.process_time(), time.monotonic()
+        threads = {k: v - threads0.get(k, 0.0) for k, v in thread_cpu().items()}
+        probe.measuring = False
+        overruns = sup.overruns - overruns0
+        profile_out = None if spy is None else await asyncio.to_thread(spy.result)
+        airborne = sup.airborne()
+        stop.set()
+        await task
+    finally:
+        for host in hosts.values():
+            try:
+                host.communicate("", timeout=30)
+            except subprocess.TimeoutExpired:
+                host.kill()
+    wall = wall1 - wall0
+    periods = np.diff(np.asarray(probe.ticks))
+    jitter = list(np.abs(periods - sup.period))
+    cores = (cpu1 - cpu0) / wall
+    return {
+        "fleet": MIXED,
+        "engaged": engaged,
+        "airborne": len(airborne),
+        "seconds": round(wall, 2),
+        "ticks": len(probe.ticks),
+        "overruns_measured": overruns,
+        "jitter_ms": {"p50": pct(jitter, 50), "p99": pct(jitter, 99), "max": pct(jitter, 100)},
+        "engine_cpu_per_tick_ms": {"mean": float(np.mean(engine.cpu) * 1000), "p99": pct(engine.cpu, 99)},
+        "daemon_cpu_cores": round(cores, 3),
+        "threads": threading.active_count(),
+        "thread_cpu_cores": {
+            k: round(v / wall, 3) for k, v in sorted(threads.items(), key=lambda kv: -kv[1]) if v > 0
+        },
+        "recorded_messages": recorder.messages,
+        "profile": profile_out,
+    }
+
+
+def _line(name: str, r: dict) -> str:
+    """One case's numbers on one line."""
+    if name == "mixed":
+        return (
+            f"mixed fleet {r['fleet']} ({r['engaged']} engaged, {r['airborne']} airborne, "
+            f"{r['ticks']} ticks): daemon {r['daemon_cpu_cores']:.3f} cores, jitter p50 "
+            f"{r['jitter_ms']['p50']:.3f} / p99 {r['jitter_ms']['p99']:.3f} / max "
+            f"{r['jitter_ms']['max']:.2f} ms, overruns {r['overruns_measured']}, "
+            f"{r['threads']} threads"
+        )
+    return (
+        f"{r['users']:>2} users x {r['robots']:>2} robots{' (hostile)' if r['hostile'] else ''} "
+        f"({r['engaged']} engaged, {r['ticks']} ticks, devices {r['devices']}, recording "
+        f"{'on' if r['recording'] else 'off'}): daemon {r['daemon_cpu_cores']:.3f} cores "
+        f"(device worker {r['device_worker_cpu_cores']}), jitter p50 {r['jitter_ms']['p50']:.3f}"
+        f" / p99 {r['jitter_ms']['p99']:.3f} / max {r['jitter_ms']['max']:.2f} ms, "
+        f"sample->setpoint p50 {r['sample_to_setpoint_ms']['p50']:.2f} / "
+        f"p99 {r['sample_to_setpoint_ms']['p99']:.2f} ms, "
+        f"setpoints {r['setpoint_hz_per_robot']['max']:.1f} Hz/robot, "
+        f"engine {r['engine_cpu_per_tick_ms']['mean']:.3f} ms/tick "
+        f"+ {r['engine_cpu_per_fast_call_ms']['mean']:.3f} ms/sample, "
+        f"overruns {r['overruns_measured']} measured ({r['overruns']} in all)"
+    )
+
+
+def _targets(name: str, r: dict) -> list[tuple[str, str, bool]]:
+    """(target, measured, met) for one case: what the issue asks of it."""
+    j99 = r["jitter_ms"]["p99"]
+    if name == "mixed":
+        return [("daemon CPU <= 1 core", f"{r['daemon_cpu_cores']:.3f}", r["daemon_cpu_cores"] <= 1.0)]
+    out = [("tick jitter p99 < 2 ms", f"{j99:.3f} ms", j99 < 2.0)]
+    following = sum(1 for state, robot in r["users_at_end"].values() if robot is not None)
+    out.append(("every user still engaged at the end", f"{following} of {r['users']}",
+                following == r["users"]))  # fmt: skip
+    if name == "10x30":
+        out += [
+            ("daemon CPU <= 0.5 core", f"{r['daemon_cpu_cores']:.3f}", r["daemon_cpu_cores"] <= 0.5),
+            ("0 overruns", str(r["overruns_measured"]), r["overruns_measured"] == 0),
+            ("recording and state publishing on", f"{r['recorded_messages']} messages, "
+             f"{r['state_published']} states", r["recording"] and r["state_published"] > 0),
+        ]  # fmt: skip
+    else:
+        s99 = r["sample_to_setpoint_ms"]["p99"]
+        out.append(("sample->setpoint p99 < 5 ms", f"{s99:.2f} ms", s99 < 5.0))
+    if name == "hostile":
+        h = r["hostile"]
+        out += [
+            ("hostile: 0 overruns", str(r["overruns_measured"]), r["overruns_measured"] == 0),
+            ("hostile: every hostile command refused", f"{h['refused']} of {h['hostile']}",
+             h["refused"] == h["hostile"]),
+        ]  # fmt: skip
+    return out
+
+
+def _print_profile(prof: dict | None, cores: float) -> None:
+    if not prof or "error" in prof:
+        print(f"  profile: {(prof or {}).get('error', 'none')}")
+        return
+    print(f"  profile ({prof['tool']}, {prof['samples']} samples; cores = share x daemon CPU):")
+    for part, v in prof["parts"].items():
+        print(f"    {part:28s} {100 * v['share']:5.1f} %  {v['share'] * cores:.3f} cores")
+    for h in prof["hottest"][:8]:
+        print(f"    {100 * h['share']:5.1f} %  {h['part']:24s} {h['frame']}")
+
+
+CASES = ("1x1", "10x30", "mixed", "hostile")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=10.0)
-    ap.add_argument("--quick", action="store_true", help="3 s per case")
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--quick", action="store_true", help="5 s per case")
+    ap.add_argument("--cases", default=",".join(CASES), help=f"of {', '.join(CASES)}")
     ap.add_argument("--out", default=str(Path("results") / "loop.json"))
     ap.add_argument("--tick-phase", default="input", choices=("input", "free"))
     ap.add_argument(
         "--no-fast-path", action="store_true", help="setpoints only at the tick (the old way)"
     )
+    ap.add_argument("--inline-devices", action="store_true",
+                    help="simulated devices inside the daemon's process (the old way)")
+    ap.add_argument("--no-recording", action="store_true")
+    ap.add_argument("--profile", action="store_true",
+                    help="attach py-spy and print where the time goes (targets not checked)")
+    ap.add_argument("--cost", action="store_true",
+                    help="10x30 in simulated time: the daemon's CPU per second, whatever the load")
     ap.add_argument("--hostile-client", metavar="ENDPOINT", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    seconds = 3.0 if args.quick else args.seconds
+    seconds = 5.0 if args.quick else args.seconds
     if args.hostile_client:
         print(json.dumps(hostile_client(args.hostile_client, seconds)))
         return
-    results = {
-        "machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
-        "cases": [],
-    }
-    for users, robots, hostile in ((1, 1, False), (10, 30, False), (1, 1, True)):
-        r = asyncio.run(
-            run_case(users, robots, seconds, args.tick_phase, not args.no_fast_path, hostile)
-        )
-        results["cases"].append(r)
-        if hostile:
+    results: dict = {
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                    "load_1min": os.getloadavg()[0]},
+        "cases": {},
+    }  # fmt: skip
+    if args.cost:
+        from benchmarks._loop_cost import cost_case
+
+        r = asyncio.run(cost_case(make_config(10, 30), seconds, record=not args.no_recording,
+                                  profile=args.profile))  # fmt: skip
+        print(f"10 users x 30 robots in simulated time ({r['engaged']} engaged): daemon "
+              f"{r['daemon_cpu_per_s']:.3f} CPU s per s + {r['wakeups_per_s']:.0f} wake-ups/s x "
+              f"{r['wakeup_cost_us']:.1f} us = {r['daemon_cores_estimate']:.3f} cores "
+              f"(simulators {r['simulators_cpu_per_s']:.3f}, not counted)")  # fmt: skip
+        _print_profile(r.pop("profile"), r["daemon_cpu_per_s"])
+        results["cases"]["cost"] = r
+        _write(args.out, results)
+        return
+    checked: list[tuple[str, str, str, bool]] = []
+    print(f"machine: {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f} (1 min)")
+    for name in args.cases.split(","):
+        if name == "mixed":
+            r = asyncio.run(run_mixed(seconds, profile=args.profile))
+        else:
+            users, robots = (10, 30) if name == "10x30" else (1, 1)
+            r = asyncio.run(run_case(
+                users, robots, seconds, args.tick_phase, not args.no_fast_path, name == "hostile",
+                devices="inline" if args.inline_devices else "process",
+                record=not args.no_recording, live=not args.no_recording, profile=args.profile,
+            ))  # fmt: skip
+        if name == "hostile":
             h = r["hostile"]
             print(
                 f"hostile client: {h['commands']} commands ({h['megabytes']} MB), "
                 f"{h['refused']} of {h['hostile']} hostile ones refused, reply p50 {h['reply_ms']['p50']:.1f} / max "
                 f"{h['reply_ms']['max']:.1f} ms"
             )
-        print(
-            f"{users:>2} users x {robots:>2} robots{' (hostile)' if hostile else ''} "
-            f"({r['engaged']} engaged, {r['ticks']} ticks): "
-            f"jitter p50 {r['jitter_ms']['p50']:.3f} / p99 {r['jitter_ms']['p99']:.3f} ms, "
-            f"sample->setpoint p50 {r['sample_to_setpoint_ms']['p50']:.2f} / "
-            f"p99 {r['sample_to_setpoint_ms']['p99']:.2f} ms "
-            f"(lead user p99 {r['lead_user_sample_to_setpoint_ms']['p99']:.2f} ms) "
-            f"(processing p99 {r['processing_ms']['p99']:.3f} ms), "
-            f"setpoints {r['setpoint_hz_per_robot']['max']:.1f} Hz/robot "
-            f"(<= {r['setpoints_per_sample_max']:.2f} per sample), "
-            f"engine {r['engine_cpu_per_tick_ms']['mean']:.3f} ms/tick "
-            f"+ {r['engine_cpu_per_fast_call_ms']['mean']:.3f} ms/sample, "
-            f"process {r['process_cpu_cores']:.2f} cores, overruns {r['overruns']} ({r['overruns_measured']} measured)"
-        )
-    out = Path(args.out)
+        print(_line(name, r), flush=True)
+        _print_profile(r.get("profile"), r["daemon_cpu_cores"])
+        r["targets"] = [{"target": t, "measured": m, "met": ok} for t, m, ok in _targets(name, r)]
+        checked += [(name, t, m, ok) for t, m, ok in _targets(name, r)]
+        results["cases"][name] = r
+    _write(args.out, results)
+    if args.profile:
+        print("profiled run: targets not checked (py-spy shares the CPU)")
+        return
+    print("targets:")
+    for name, target, measured, ok in checked:
+        print(f"  {'ok    ' if ok else 'MISSED'} {name:>8}: {target} (measured {measured})")
+    missed = [c for c in checked if not c[3]]
+    if missed:
+        print(f"{len(missed)} of {len(checked)} targets missed")
+        raise SystemExit(1)
+    print(f"all {len(checked)} targets met")
+
+
+def _write(path: str, results: dict) -> None:
+    out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(results, indent=2))
+    out.write_text(json.dumps(results, indent=2, default=str))
     print(f"wrote {out}")
 
 
