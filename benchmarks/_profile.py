@@ -2,7 +2,8 @@
 
 `Profiler(seconds)` attaches py-spy (a sampling profiler; it reads the interpreter's memory
 from outside, so the profiled process runs at full speed, unlike cProfile's per-call hooks)
-to this process for `seconds` and sorts each sampled stack into the part of pointd that owns
+to this process for `seconds`, sampling the thread that holds the GIL (a thread blocked in
+a socket read or a lock wait is not working, whatever its stack says), and sorts each sampled stack into the part of pointd that owns
 its innermost project frame: a json.dumps called from the recorder counts as recording, a
 numpy call from the core as engine. `thread_cpu()` reads each thread's CPU time from /proc, so
 native threads that py-spy cannot see (Zenoh's, the Foxglove server's) are counted too.
@@ -56,7 +57,7 @@ def summarize(raw: str, seconds: float, rate_hz: float = RATE_HZ, top: int = 12)
         leaves[(part, frames[-1])] += int(n)
     total = sum(parts.values()) or 1
     return {
-        "tool": f"py-spy record --rate {rate_hz:g} --nonblocking (sampling, Python threads)",
+        "tool": f"py-spy record --gil --rate {rate_hz:g} --nonblocking (the thread holding the GIL)",
         "samples": total,
         "parts": {
             p: {"share": round(n / total, 3), "cores": round(n / rate_hz / seconds, 3)}
@@ -78,7 +79,7 @@ class Profiler:
         self.out = Path(tempfile.mkdtemp(prefix="pointd-prof-")) / "raw.txt"
         self.proc = subprocess.Popen(
             [exe, "record", "--pid", str(pid or os.getpid()), "--duration", str(int(seconds)),
-             "--rate", str(int(rate_hz)), "--nonblocking", "--format", "raw",
+             "--rate", str(int(rate_hz)), "--nonblocking", "--gil", "--format", "raw",
              "--output", str(self.out)],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,

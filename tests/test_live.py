@@ -323,3 +323,18 @@ def test_the_foxglove_layout_reads_channels_a_simulated_session_has(tmp_path: Pa
     panels = {key.split("!")[0] for key in layout["configById"]}
     assert {"3D", "Log", "Plot"} <= panels
     assert layout["configById"]["3D!pointd-scene"]["followTf"] == "H"
+
+
+def test_a_surface_that_stays_put_is_one_cached_mesh_and_encoding() -> None:
+    """Steering on one cylinder draws the same mesh every scene update: it is built and
+    encoded once (a thousand points per user, ten times a second, were rebuilt each time)."""
+    eyes = (0.0, 0.0, 1.7)
+    a = surface_entity("u", "cylinder", eyes, (2.0, 0.0, 1.0), 2.5, 4.0)
+    b = surface_entity("u", "cylinder", eyes, (0.0, 2.0 + 1e-9, 1.4), 2.5, 4.0)
+    assert a.primitives[0].points is b.primitives[0].points
+    first = to_scene_update([a], 1.0)
+    second = to_scene_update([b], 1.0)
+    assert first.encode() == second.encode()
+    c = surface_entity("u", "cylinder", eyes, (3.0, 0.0, 1.0), 2.5, 4.0)  # another radius
+    assert np.allclose(np.hypot(*np.asarray(c.primitives[0].points)[:, :2].T), 3.0)
+    assert to_scene_update([c], 1.0).encode() != first.encode()

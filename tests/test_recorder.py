@@ -330,3 +330,19 @@ async def test_daemon_commands_are_recorded_before_they_run(tmp_path: Path) -> N
     assert replies and replies[0]["ok"]
     cmds = [m.data for m in read_recording(tmp_path / "cmd.mcap").iter(["/commands"])]
     assert [(c["name"], c["args"]) for c in cmds] == [("takeoff", {"robot": "sim1"})]
+
+
+def test_a_non_finite_value_is_recorded_as_null_and_the_recording_goes_on(tmp_path: Path) -> None:
+    """A NaN (a device's bad float, an unknown latency) is written as null: the recording
+    neither refuses the message nor stops (json.dumps(allow_nan=False) stopped it)."""
+    path = tmp_path / "nan.mcap"
+    rec = Recorder(path)
+    rec.log("/events", 1.0, {"t": 1.0, "kind": "x", "data": {"v": float("nan"), "w": np.inf}})
+    rec.log("/events", 2.0, {"t": 2.0, "kind": "y", "data": {"v": np.float64(2.5)}})
+    assert rec.active and rec.errors == []
+    rec.close()
+    got = [m.data for m in read_recording(path).by_topic("/events")]
+    assert got == [
+        {"t": 1.0, "kind": "x", "data": {"v": None, "w": None}},
+        {"t": 2.0, "kind": "y", "data": {"v": 2.5}},
+    ]
