@@ -236,11 +236,29 @@ class _WorkerProtocol(asyncio.DatagramProtocol):
         self.sock.sendto(struct.pack("<cI", b"R", rid) + pickle.dumps(error), self.addr)
 
 
+async def _warm_up() -> None:
+    """Fly a throwaway robot once so that first-use imports and set-up are paid here, not
+    by the first take-off of the run (which stalled every stream for up to half a second,
+    long enough for the daemon to call the wearables stale)."""
+    from pointd.sim.devices import create_robot
+
+    robot = create_robot({"name": "warm-up"})
+    t0 = time.monotonic()
+    robot.robot.step(t0)
+    await robot.takeoff(1.0)
+    for k in range(1, 200):
+        robot.robot.step(t0 + 0.02 * k)
+    await robot.jump()
+    await robot.hover()
+    await robot.land()
+
+
 async def run_worker(config: dict, daemon: tuple[str, int], sock: socket.socket) -> None:
     """Serve the config's sim devices to `daemon` (each starts at its hello) until stdin
     closes."""
     from pointd.sim.devices import create_imu, create_robot
 
+    await _warm_up()
     users = [dict(u["imu"], name=u["name"]) for u in config["users"]]
     imus = [create_imu(u) for u in users]
     robots = [create_robot(r) for r in config["robots"]]

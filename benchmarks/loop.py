@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import gc
 import json
 import math
 import os
@@ -117,6 +118,32 @@ def hostile_client(endpoint: str, seconds: float) -> dict:
         "megabytes": round(size / 1e6, 1),
         "reply_ms": {"p50": pct(reply_s, 50), "max": pct(reply_s, 100)},
     }
+
+
+class GcPauses:
+    """Times the cyclic garbage collector's pauses (they stop the loop, ticks included)."""
+
+    def __init__(self) -> None:
+        self.pauses: list[tuple[int, float]] = []
+        self._t0 = 0.0
+        gc.callbacks.append(self._cb)
+
+    def _cb(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter()
+        else:
+            self.pauses.append((info["generation"], time.perf_counter() - self._t0))
+
+    def stop(self) -> None:
+        gc.callbacks.remove(self._cb)
+
+    def summary(self) -> dict:
+        full = [d for g, d in self.pauses if g == 2]
+        return {
+            "collections": len(self.pauses),
+            "full": len(full),
+            "max_ms": round(1000 * max((d for _, d in self.pauses), default=0.0), 3),
+        }
 
 
 class TimedEngine(Engine):
@@ -255,6 +282,33 @@ class Probe:
             self.processing.append(now - self.last_sample[user])
 
 
+async def engage_all(sup: Supervisor, engine: Engine, pairs: dict[str, str]) -> int:
+    """Engage each user with its robot once the robot hovers; re-engage any user that was
+    released, until every pair has followed for a second in a row (at most a minute).
+    Returns how many follow at the end."""
+
+    def following() -> set[str]:
+        users = engine.snapshot(sup.clock()).get("users", {})
+        return {u for u, v in users.items() if v.get("engaged_robot") == pairs.get(u)}
+
+    steady_since = None
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline:
+        await asyncio.sleep(0.1)
+        done = following()
+        if len(done) == len(pairs):
+            steady_since = steady_since or time.monotonic()
+            if time.monotonic() - steady_since >= 1.0:
+                break
+            continue
+        steady_since = None
+        for user, robot in pairs.items():
+            if user not in done:
+                with contextlib.suppress(ValueError):  # not hovering yet: next round
+                    sup.command("engage", {"user": user, "robot": robot})
+    return len(following())
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -362,26 +416,10 @@ async def run_case(
     for j in range(robots):
         sup.command("takeoff", {"robot": f"r{j}"})
     engaged = 0
-    for _ in range(100):  # wait until the robots hover, then engage one per user
-        await asyncio.sleep(0.1)
-        engaged = 0
-        for i in range(users):
-            try:
-                sup.command("engage", {"user": f"u{i}", "robot": f"r{i}"})
-                engaged += 1
-            except ValueError:
-                pass
-        if engaged == users:
-            break
-        for i in range(users):  # retry all next round
-            try:
-                sup.command("release", {"user": f"u{i}"})
-            except ValueError:
-                pass
+    engaged = await engage_all(sup, engine, {f"u{i}": f"r{i}" for i in range(users)})
     attacker = None
     if hostile:
         endpoint = local_endpoint(socket_path(config.bus.security))
-    await asyncio.sleep(1.0)  # settle
     overruns0 = sup.overruns
     if hostile:
         attacker = Hostile(endpoint, seconds)
@@ -389,11 +427,13 @@ async def run_case(
     engine.cpu.clear()
     engine.fast_cpu.clear()
     spy = Profiler(seconds) if profile else None
+    gc_pauses = GcPauses()
     threads0 = thread_cpu()
     worker0 = worker.cpu_seconds() if worker is not None else 0.0
     cpu0, wall0 = time.process_time(), time.monotonic()
     await asyncio.sleep(seconds)
     cpu1, wall1 = time.process_time(), time.monotonic()
+    gc_pauses.stop()
     worker_cpu = worker.cpu_seconds() - worker0 if worker is not None else None
     threads = {k: v - threads0.get(k, 0.0) for k, v in thread_cpu().items()}
     probe.measuring = False
@@ -456,6 +496,7 @@ async def run_case(
             "mean": float(np.mean(engine.fast_cpu) * 1000) if engine.fast_cpu else float("nan"),
             "calls_per_s": round(len(engine.fast_cpu) / wall, 1),
         },
+        "gc_pauses": gc_pauses.summary(),
         "devices": devices,
         "recording": recorder is not None and recorder.messages > 0,
         "recorded_messages": 0 if recorder is None else recorder.messages,
@@ -533,19 +574,8 @@ async def run_mixed(seconds: float, profile: bool = False) -> dict:
         for d in robots:
             with contextlib.suppress(Exception):
                 sup.command("takeoff", {"robot": d.name})
-        engaged = 0
-        for _ in range(60):
-            await asyncio.sleep(0.5)
-            engaged = 0
-            for i, u in enumerate(devices["metawear"]):
-                try:
-                    sup.command("engage", {"user": u.name, "robot": robots[i].name})
-                    engaged += 1
-                except Exception:  # noqa: BLE001 - not hovering yet: retry
-                    pass
-            if engaged == len(devices["metawear"]):
-                break
-        await asyncio.sleep(1.0)
+        pairs = {u.name: robots[i].name for i, u in enumerate(devices["metawear"])}
+        engaged = await engage_all(sup, engine, pairs)
         overruns0 = sup.overruns
         probe.measuring = True
         spy = Profiler(seconds) if profile else None
@@ -610,7 +640,9 @@ def _line(name: str, r: dict) -> str:
         f"setpoints {r['setpoint_hz_per_robot']['max']:.1f} Hz/robot, "
         f"engine {r['engine_cpu_per_tick_ms']['mean']:.3f} ms/tick "
         f"+ {r['engine_cpu_per_fast_call_ms']['mean']:.3f} ms/sample, "
-        f"overruns {r['overruns_measured']} measured ({r['overruns']} in all)"
+        f"overruns {r['overruns_measured']} measured ({r['overruns']} in all), GC "
+        f"{r['gc_pauses']['collections']} pauses ({r['gc_pauses']['full']} full), max "
+        f"{r['gc_pauses']['max_ms']:.2f} ms"
     )
 
 

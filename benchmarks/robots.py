@@ -7,6 +7,10 @@ controller across the airframe family (benchmarks/robots_bebop_family.py: per me
 overshoot, 5 cm settling time and circle error; worst member next to the median).
 
     python -m benchmarks.robots [--seconds 60 | --quick] [--kinds crazyflie,mavlink,bebop,bebop_family]
+    python -m benchmarks.robots --scale [--seconds 20] [--n 1,5,10,30]
+
+`--scale` runs benchmarks/robots_scale.py instead: N drivers of each kind (and N MetaWear
+wearables through bleak + bumble) against N loopback peers, CPU per device for each N.
 """
 
 from __future__ import annotations
@@ -50,7 +54,18 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="10 s per kind")
     ap.add_argument("--kinds", default=",".join(KINDS))
     ap.add_argument("--out", type=Path, default=REPO / "results" / "robots.json")
+    ap.add_argument("--scale", action="store_true", help="CPU per device for N = 1, 5, 10, 30")
+    ap.add_argument("--n", default="1,5,10,30", help="with --scale: the fleet sizes")
     args = ap.parse_args()
+    if args.scale:
+        from benchmarks import robots_scale
+
+        kinds = args.kinds if args.kinds != ",".join(KINDS) else ",".join(robots_scale.KINDS)
+        out = args.out if args.out != REPO / "results" / "robots.json" else None
+        sys.argv = [sys.argv[0], "--seconds", str(10.0 if args.quick else min(args.seconds, 20.0)),
+                    "--kinds", kinds, "--n", args.n, *(["--out", str(out)] if out else [])]  # fmt: skip
+        robots_scale.main()
+        return
     seconds = 10.0 if args.quick else args.seconds
     results: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as tmp:

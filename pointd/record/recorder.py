@@ -120,12 +120,18 @@ class Recorder(Telemetry):
         self._writer: Any = None
         try:
             import foxglove
+            from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
+            # LZ4, not the default Zstd: a chunk is compressed inside the log call that fills
+            # it, on the daemon's loop; Zstd took up to 6 ms there (a late tick), LZ4 < 2 ms.
+            opts = MCAPWriteOptions(compression=MCAPCompression.Lz4)
             if self.path is not None:
                 self.path.parent.mkdir(parents=True, exist_ok=True)
-                self._writer = foxglove.open_mcap(self.path, context=self.context)
+                self._writer = foxglove.open_mcap(
+                    self.path, context=self.context, writer_options=opts
+                )
             else:
-                self._writer = foxglove.open_mcap(target, context=self.context)
+                self._writer = foxglove.open_mcap(target, context=self.context, writer_options=opts)
             log.info("recording to %s", self.path or target)
         except Exception as exc:  # noqa: BLE001 - any failure must only stop the recording
             self._fail("open", exc)

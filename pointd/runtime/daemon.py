@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import gc
 import inspect
 import logging
 import os
@@ -672,6 +673,10 @@ class Supervisor:
                         await result
             self.started_at = self.clock()
             self._start_devices()
+            # Everything loaded so far (numpy, scipy, numba, the drivers' libraries) lives as
+            # long as the daemon: out of the collector's sight, a full collection scans only
+            # what the run makes (a full one over it all stopped the loop for ~40 ms).
+            gc.freeze()
             self.running = True
             self.notifier.ready(self.status_line())
             log.info(
