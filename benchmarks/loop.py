@@ -142,6 +142,8 @@ class GcPauses:
         return {
             "collections": len(self.pauses),
             "full": len(full),
+            "over_1ms": sum(1 for _, d in self.pauses if d > 0.001),
+            "total_ms": round(1000 * sum(d for _, d in self.pauses), 1),
             "max_ms": round(1000 * max((d for _, d in self.pauses), default=0.0), 3),
         }
 

@@ -421,3 +421,51 @@ async def test_observers_may_tap_commands():
     stop.set()
     assert await asyncio.wait_for(task, 10) == 0
     assert tap.commands == [("takeoff", {"robot": "r0"}), ("land", {"robot": "nope"})]
+
+
+async def test_garbage_is_collected_right_after_ticks_not_inside_callbacks():
+    """While the daemon runs, the collector runs only right after a tick (an automatic one
+    inside a device callback or the tick delayed the next tick by milliseconds), cyclic
+    garbage is still reclaimed, and automatic collection is back after the run."""
+    import gc
+    import weakref
+
+    class Cycle:
+        pass
+
+    in_tick = [False]
+    starts: list[bool] = []  # for each collection: did it start inside a tick?
+    refs: list[weakref.ref] = []
+
+    def hook(t: float, engine: object) -> None:
+        c = Cycle()
+        c.me = c  # only the cyclic collector can free this
+        refs.append(weakref.ref(c))
+        junk = [[] for _ in range(2000)]  # enough live objects to trip an automatic one
+        del junk
+
+    sup = make_supervisor(on_tick=hook)
+    tick = sup.tick
+
+    def timed_tick(t: float) -> list:
+        in_tick[0] = True
+        try:
+            return tick(t)
+        finally:
+            in_tick[0] = False
+
+    sup.tick = timed_tick
+
+    def on_gc(phase: str, info: dict) -> None:
+        if phase == "start":
+            starts.append(in_tick[0])
+
+    gc.callbacks.append(on_gc)
+    try:
+        assert await run_for(sup, 1.0) == 0
+    finally:
+        gc.callbacks.remove(on_gc)
+    assert gc.isenabled()
+    assert sup.ticks >= 10 and starts, (sup.ticks, starts)
+    assert not any(starts), f"{sum(starts)} of {len(starts)} collections ran inside a tick"
+    assert sum(r() is None for r in refs) >= len(refs) - 2  # cycles of past ticks reclaimed

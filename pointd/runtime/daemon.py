@@ -634,21 +634,26 @@ class Supervisor:
         start = loop.time()
         offset = 0.0  # phase shift from the phase lock, slewed a fraction of a ms per tick
         k = 0
-        while not stop.is_set():
-            self.tick(self.clock())
-            k += 1
-            deadline = start + offset + k * self.period
-            if self.phase_lock is not None:
-                shift = self.phase_lock.correction(deadline)
-                offset += shift
-                deadline += shift
-            now = loop.time()
-            if now > deadline:  # overrun: skip the missed slots, keep the phase
-                missed = int((now - deadline) / self.period) + 1
-                self.overruns += missed
-                k += missed
-                deadline += missed * self.period
-            await asyncio.sleep(max(0.0, deadline - loop.time()))
+        collector = _TickCollector()
+        try:
+            while not stop.is_set():
+                self.tick(self.clock())
+                k += 1
+                collector.after_tick(k)
+                deadline = start + offset + k * self.period
+                if self.phase_lock is not None:
+                    shift = self.phase_lock.correction(deadline)
+                    offset += shift
+                    deadline += shift
+                now = loop.time()
+                if now > deadline:  # overrun: skip the missed slots, keep the phase
+                    missed = int((now - deadline) / self.period) + 1
+                    self.overruns += missed
+                    k += missed
+                    deadline += missed * self.period
+                await asyncio.sleep(max(0.0, deadline - loop.time()))
+        finally:
+            collector.close()
 
     # -- lifecycle ------------------------------------------------------------------------
 
@@ -751,6 +756,33 @@ class Supervisor:
                 log.exception("observer %r failed to close", obs)
         self.notifier.close()
         log.info("pointd %s stopped after %d ticks", self.config.node, self.ticks)
+
+
+class _TickCollector:
+    """Runs the cyclic garbage collector right after a tick instead of whenever an
+    allocation trips it.
+
+    Why: an automatic collection runs inside whatever allocates, a datagram callback or the
+    tick itself, and a young-generation pass took up to ~5 ms there: a late tick. Right after
+    a tick the loop has most of a period to spare. The youngest generation is collected
+    every tick, the middle one every `MIDDLE` ticks, everything every `FULL` ticks (objects
+    loaded at start are frozen out of it, see `run`). Automatic collection is restored when
+    the tick loop ends.
+    """
+
+    MIDDLE = 10
+    FULL = 1500
+
+    def __init__(self) -> None:
+        self._was_enabled = gc.isenabled()
+        gc.disable()
+
+    def after_tick(self, k: int) -> None:
+        gc.collect(2 if k % self.FULL == 0 else 1 if k % self.MIDDLE == 0 else 0)
+
+    def close(self) -> None:
+        if self._was_enabled:
+            gc.enable()
 
 
 def _lazy_snapshot(engine: Engine, t: float) -> Callable[[], dict]:
