@@ -437,7 +437,10 @@ async def test_garbage_is_collected_right_after_ticks_not_inside_callbacks():
     starts: list[bool] = []  # for each collection: did it start inside a tick?
     refs: list[weakref.ref] = []
 
+    frozen: list[int] = []
+
     def hook(t: float, engine: object) -> None:
+        frozen.append(gc.get_freeze_count())
         c = Cycle()
         c.me = c  # only the cyclic collector can free this
         refs.append(weakref.ref(c))
@@ -465,7 +468,8 @@ async def test_garbage_is_collected_right_after_ticks_not_inside_callbacks():
         assert await run_for(sup, 1.0) == 0
     finally:
         gc.callbacks.remove(on_gc)
-    assert gc.isenabled()
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+    assert min(frozen) > 1000  # what was loaded at start is out of the collector's sight
     assert sup.ticks >= 10 and starts, (sup.ticks, starts)
     assert not any(starts), f"{sum(starts)} of {len(starts)} collections ran inside a tick"
     assert sum(r() is None for r in refs) >= len(refs) - 2  # cycles of past ticks reclaimed

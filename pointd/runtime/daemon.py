@@ -693,6 +693,7 @@ class Supervisor:
             )
             await self._tick_loop(stop)
         finally:
+            gc.unfreeze()  # a process that runs several (the tests) gets them back
             self.running = False
             self.notifier.stopping("stopping: " + self.config.on_stop)
             await self._shutdown()
