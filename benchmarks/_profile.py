@@ -21,6 +21,7 @@ from pathlib import Path
 
 #: Parts of the daemon, first match wins, by a substring of the frame ("func (file:line)").
 PARTS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("simulators (not the daemon's)", ("pointd/sim/", "benchmarks/_loop_cost.py")),
     ("devices", ("benchmarks/_remote_sim.py", "drivers/", "pointd/sim/", "cflib/", "pymavlink/",
                  "bleak/", "bumble/", "tests/peers/")),
     ("engine", ("pointd/core/",)),

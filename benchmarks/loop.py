@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks._profile import Profiler, thread_cpu
+from benchmarks._profile import PARTS, Profiler, thread_cpu
 from benchmarks._remote_sim import RemoteFleet, SimWorker
 from pointd.core.engine import Engine
 from pointd.record.live import LiveView
@@ -681,14 +681,21 @@ def _print_profile(prof: dict | None, cores: float) -> None:
     if not prof or "error" in prof:
         print(f"  profile: {(prof or {}).get('error', 'none')}")
         return
-    print(f"  profile ({prof['tool']}, {prof['samples']} samples; cores = share x daemon CPU):")
+    sim = prof["parts"].get(SIMULATORS, {}).get("share", 0.0)
+    print(f"  profile ({prof['tool']}, {prof['samples']} samples; the daemon's parts as shares"
+          " of the daemon's samples, cores = share x daemon CPU):")  # fmt: skip
     for part, v in prof["parts"].items():
-        print(f"    {part:28s} {100 * v['share']:5.1f} %  {v['share'] * cores:.3f} cores")
+        if part == SIMULATORS:
+            print(f"    {part:28s} ({100 * v['share']:.1f} % of all samples, left out)")
+            continue
+        share = v["share"] / max(1e-9, 1.0 - sim)
+        print(f"    {part:28s} {100 * share:5.1f} %  {share * cores:.3f} cores")
     for h in prof["hottest"][:8]:
         print(f"    {100 * h['share']:5.1f} %  {h['part']:24s} {h['frame']}")
 
 
 CASES = ("1x1", "10x30", "mixed", "hostile")
+SIMULATORS = PARTS[0][0]
 
 
 def main() -> None:
