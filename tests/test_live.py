@@ -46,7 +46,7 @@ def test_cylinder_mesh_lies_on_the_cylinder(
     ax: float, ay: float, r: float, z0: float, z1: float, n: int
 ) -> None:
     pts = np.asarray(cylinder_mesh((ax, ay), r, z0, z1, segments=n))
-    assert len(pts) == 6 * n * 4  # two triangles per quad, 4 rows
+    assert len(pts) == 6 * n  # two triangles per quad, one row (a straight side)
     assert np.allclose(np.hypot(pts[:, 0] - ax, pts[:, 1] - ay), r)
     assert pts[:, 2].min() == pytest.approx(z0) and pts[:, 2].max() == pytest.approx(z1)
 

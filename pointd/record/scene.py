@@ -184,7 +184,7 @@ def cylinder_mesh(
         a = 2 * math.pi * u
         return (ax + radius * math.cos(a), ay + radius * math.sin(a), z0 + (z1 - z0) * v)
 
-    return grid_mesh(f, segments, 4)
+    return grid_mesh(f, segments, 1)  # one row: a straight side gains nothing from more
 
 
 @functools.lru_cache(maxsize=64)
