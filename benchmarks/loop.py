@@ -586,6 +586,7 @@ async def run_mixed(seconds: float, profile: bool = False) -> dict:
         await asyncio.sleep(seconds)
         cpu1, wall1 = time.process_time(), time.monotonic()
         threads = {k: v - threads0.get(k, 0.0) for k, v in thread_cpu().items()}
+        n_threads = threading.active_count()
         probe.measuring = False
         overruns = sup.overruns - overruns0
         profile_out = None if spy is None else await asyncio.to_thread(spy.result)
@@ -612,7 +613,7 @@ async def run_mixed(seconds: float, profile: bool = False) -> dict:
         "jitter_ms": {"p50": pct(jitter, 50), "p99": pct(jitter, 99), "max": pct(jitter, 100)},
         "engine_cpu_per_tick_ms": {"mean": float(np.mean(engine.cpu) * 1000), "p99": pct(engine.cpu, 99)},
         "daemon_cpu_cores": round(cores, 3),
-        "threads": threading.active_count(),
+        "threads": n_threads,
         "thread_cpu_cores": {
             k: round(v / wall, 3) for k, v in sorted(threads.items(), key=lambda kv: -kv[1]) if v > 0
         },

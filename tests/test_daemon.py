@@ -473,3 +473,16 @@ async def test_garbage_is_collected_right_after_ticks_not_inside_callbacks():
     assert sup.ticks >= 10 and starts, (sup.ticks, starts)
     assert not any(starts), f"{sum(starts)} of {len(starts)} collections ran inside a tick"
     assert sum(r() is None for r in refs) >= len(refs) - 2  # cycles of past ticks reclaimed
+
+
+async def test_a_driver_thread_holding_the_gil_delays_the_loop_by_half_a_millisecond_at_most():
+    """cflib runs four threads per Crazyflie: while the daemon runs, a thread that holds the
+    GIL must hand it back within SWITCH_INTERVAL_S (Python's default lets it keep it 5 ms)."""
+    import sys
+
+    before = sys.getswitchinterval()
+    seen: list[float] = []
+    sup = make_supervisor(on_tick=lambda t, e: seen.append(sys.getswitchinterval()))
+    assert await run_for(sup, 0.3) == 0
+    assert seen and max(seen) <= daemon_mod.SWITCH_INTERVAL_S <= 0.001
+    assert sys.getswitchinterval() == before

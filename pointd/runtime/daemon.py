@@ -30,6 +30,7 @@ import inspect
 import logging
 import os
 import signal
+import sys
 import time
 from collections.abc import Awaitable, Callable, Iterable, Sequence
 from typing import Any, Protocol, runtime_checkable
@@ -66,6 +67,8 @@ ACCEPT_S = 0.5
 action still running then (a take-off climbing) is reported `in progress`. An estop waits for
 the whole deadline: it must say whether the motors are off."""
 LOG_LINES = 1000
+SWITCH_INTERVAL_S = 0.0005
+"""The longest a driver thread holding the GIL can keep the loop (and its tick) waiting."""
 _FLIGHT_ACTIONS = (Takeoff, Land, Hover, EmergencyStop)
 
 
@@ -669,6 +672,7 @@ class Supervisor:
         installed = _install_signals(loop, stop)
         root = logging.getLogger()
         root.addHandler(self.log_ring)
+        switch: float | None = None
         try:
             for obs in self.observers:
                 start = getattr(obs, "start", None)
@@ -682,6 +686,10 @@ class Supervisor:
             # long as the daemon: out of the collector's sight, a full collection scans only
             # what the run makes (a full one over it all stopped the loop for ~40 ms).
             gc.freeze()
+            # Drivers run threads of their own (cflib: four per Crazyflie); one that holds the
+            # GIL keeps the loop from its tick for up to the switch interval, 5 ms by default.
+            switch = sys.getswitchinterval()
+            sys.setswitchinterval(min(switch, SWITCH_INTERVAL_S))
             self.running = True
             self.notifier.ready(self.status_line())
             log.info(
@@ -693,6 +701,8 @@ class Supervisor:
             )
             await self._tick_loop(stop)
         finally:
+            if switch is not None:
+                sys.setswitchinterval(switch)
             gc.unfreeze()  # a process that runs several (the tests) gets them back
             self.running = False
             self.notifier.stopping("stopping: " + self.config.on_stop)
