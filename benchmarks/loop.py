@@ -1,26 +1,36 @@
-"""Loop benchmark: the real Supervisor with simulated devices, in real time.
+"""Loop benchmark: the real Supervisor with the bus, the MCAP recorder and the live view, in
+real time, and the targets it must meet (printed; exit status 1 when one is missed).
 
-For 1 user x 1 robot and 10 users x 30 robots (each user engaged with one robot and following,
-the other robots hovering) it measures
-  - tick period jitter: |period - 1/tick_hz| between consecutive ticks (p50/p99, ms), and the
-    lateness of each tick against its absolute deadline;
-  - sample-to-setpoint latency: from the arrival of the IMU sample a setpoint was computed from
-    (the engaged user's newest sample, stamped as the wearable hands it to the daemon) to the
-    hand-over of that setpoint to the robot driver (p50/p99, ms). With the Supervisor's fast
-    path (default) each sample's setpoint goes out on arrival (Engine.step_user); with
-    --no-fast-path setpoints wait for the tick, whose phase only follows the first user. The
-    processing part alone (arrival or tick start to hand-over) is `processing`, and setpoints
-    per robot per second are compared with samples per user per second;
-  - CPU: process CPU time over wall time (cores, including the simulated devices themselves),
-    engine CPU per tick (thread time inside Engine.tick, ms) and per fast-path call.
-Targets: jitter p99 < 2 ms, sample-to-setpoint p99 < 5 ms, 10x30 within half a core.
+Cases (`--cases`, all by default, `--seconds` each, 60):
+  1x1      one user, one robot;
+  10x30    10 users x 30 robots, each user engaged with one robot and following, the others
+           hovering; state published at 20 Hz and everything recorded (`--no-recording` to
+           compare). The simulated wearables and robots run in a worker process of their own
+           (benchmarks/_remote_sim.py) and reach the daemon as one UDP datagram per sample or
+           pose, so the daemon's CPU is the daemon's: the simulators' is reported apart
+           (`--inline-devices` puts them back into the daemon's process, the old way);
+  mixed    3 operators (MetaWear boards over bleak + bumble), 10 Crazyflies (cflib), 2
+           ArduPilot copters (pymavlink) and 1 Bebop 2 (ARSDK3), real drivers in the daemon,
+           loopback peers in processes of their own (benchmarks/_peer_host.py);
+  hostile  1x1 with a hostile client on the command socket (an operator's login: one 10 MB
+           command per second, ten 900-deep nested ones, ten 15 KB ones that are answered).
+Measured: tick period jitter |period - 1/tick_hz| (p50/p99/max), overruns (missed tick
+slots), sample-to-setpoint latency (the engaged user's sample arrival to the setpoint's
+hand-over to the driver; with the fast path each sample's setpoint goes out on arrival),
+daemon CPU (process time over wall time) and CPU per thread (Zenoh's and cflib's threads by
+name), engine CPU per tick and per fast-path call, garbage-collector pauses.
+Targets: 10x30 daemon CPU <= 0.5 core, jitter p99 < 2 ms, 0 overruns, recording and state
+publishing on, every user still following at the end; mixed fleet within one core; 1x1 and
+hostile jitter p99 < 2 ms and sample-to-setpoint p99 < 5 ms; hostile 0 overruns and every
+hostile command refused.
 
-A third case repeats 1 x 1 with a hostile client on the command socket (an operator's login,
-the worst place for it: a reader's queries never reach the daemon): one 10 MB command per
-second, plus ten 900-deep nested ones and ten 15 KB ones (within the limit: answered). Target: 0 overruns, every hostile
-command refused.
+`--profile` attaches py-spy and prints the daemon's CPU by part (engine, devices, bus,
+recording, live view, tick and dispatch, event loop; targets are not checked then). `--cost`
+runs 10x30 in simulated time (benchmarks/_loop_cost.py): the daemon's CPU per second of
+operation whatever the machine's load, for comparing changes on a busy machine.
 
-Usage: python benchmarks/loop.py [--seconds 10] [--quick] [--no-fast-path] [--out results/loop.json]
+Usage: python -m benchmarks.loop [--seconds 60] [--quick] [--cases 10x30,mixed] [--profile]
+       [--cost] [--no-fast-path] [--out results/loop.json]
 """
 
 from __future__ import annotations
