@@ -32,6 +32,8 @@ REPO = Path(__file__).resolve().parents[1]
 KINDS = ("crazyflie", "mavlink", "bebop", "metawear")
 NS = (1, 5, 10, 30)
 CONNECT_S = 120.0
+#: Threads the driver process runs of its own: the event loop and the Crazyflie worker.
+OURS = {"MainThread", "cf-worker-cf", "python"}
 
 
 class CountingSink:
@@ -168,6 +170,8 @@ async def one(kind: str, n: int, seconds: float) -> dict:
         "rx_hz_per_device": {"median": round(statistics.median(rates), 1),
                              "worst": round(min(rates), 1)},  # fmt: skip
         "peer_process_cores": round(peer_cpu / wall, 3),
+        # the library's own threads (cflib's packet handler, UDP receiver, pinger): not ours
+        "library_thread_cores": round(sum(v for k, v in threads.items() if k not in OURS) / wall, 4),
     }
 
 
@@ -186,8 +190,8 @@ def run_one(kind: str, n: int, seconds: float) -> dict:
 
 def table(results: list[dict]) -> str:
     """The per-kind table: CPU per device (% of a core) and rates, by N."""
-    rows = [f"{'kind':<10} {'N':>3} {'cores':>6} {'%core/dev':>9} {'threads':>7} "
-            f"{'rx Hz/dev med/worst':>20} {'connect s':>9}"]  # fmt: skip
+    rows = [f"{'kind':<10} {'N':>3} {'cores':>6} {'%core/dev':>9} {'library threads':>15} "
+            f"{'threads':>7} {'rx Hz/dev med/worst':>20} {'connect s':>9}"]  # fmt: skip
     for r in results:
         if "error" in r:
             rows.append(f"{r['kind']:<10} {r['n']:>3} error: {r['error']}")
@@ -195,7 +199,8 @@ def table(results: list[dict]) -> str:
         rx = r["rx_hz_per_device"]
         rows.append(
             f"{r['kind']:<10} {r['n']:>3} {r['driver_cores']:>6.3f} "
-            f"{100 * r['cores_per_device']:>9.2f} {r['threads']:>7} "
+            f"{100 * r['cores_per_device']:>9.2f} {r['library_thread_cores']:>15.3f} "
+            f"{r['threads']:>7} "
             f"{rx['median']:>9.1f} / {rx['worst']:<8.1f} {r['connect_s']:>9.1f}"
         )
     return "\n".join(rows)
