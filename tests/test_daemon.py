@@ -486,3 +486,32 @@ async def test_a_driver_thread_holding_the_gil_delays_the_loop_by_half_a_millise
     assert await run_for(sup, 0.3) == 0
     assert seen and max(seen) <= daemon_mod.SWITCH_INTERVAL_S <= 0.001
     assert sys.getswitchinterval() == before
+
+
+def test_older_generations_wait_for_a_tick_with_time_to_spare():
+    """A middle or full pass owed after a long tick (little time left before the next one)
+    waits for a tick that leaves room for it; the youngest is collected every tick."""
+    import gc
+
+    gens: list[int] = []
+
+    def on_gc(phase: str, info: dict) -> None:
+        if phase == "start":
+            gens.append(info["generation"])
+
+    c = daemon_mod._TickCollector()
+    gc.callbacks.append(on_gc)
+    try:
+        for _ in range(c.FULL - 1):
+            c.after_tick(0.0005)  # long ticks: no room for more than the youngest
+        assert set(gens) == {0}
+        gens.clear()
+        c.after_tick(0.0005)  # the full pass falls due, without room
+        c.after_tick(0.005)  # room for the middle generation, not for a full pass
+        c.after_tick(0.015)  # room for everything: the owed full pass runs
+        c.after_tick(0.015)  # nothing owed any more
+        assert gens == [0, 1, 2, 0]
+    finally:
+        gc.callbacks.remove(on_gc)
+        c.close()
+    assert gc.isenabled()

@@ -642,12 +642,12 @@ class Supervisor:
             while not stop.is_set():
                 self.tick(self.clock())
                 k += 1
-                collector.after_tick(k)
                 deadline = start + offset + k * self.period
                 if self.phase_lock is not None:
                     shift = self.phase_lock.correction(deadline)
                     offset += shift
                     deadline += shift
+                collector.after_tick(deadline - loop.time())
                 now = loop.time()
                 if now > deadline:  # overrun: skip the missed slots, keep the phase
                     missed = int((now - deadline) / self.period) + 1
@@ -770,26 +770,41 @@ class Supervisor:
 
 
 class _TickCollector:
-    """Runs the cyclic garbage collector right after a tick instead of whenever an
+    """Runs the cyclic garbage collector in the slack after a tick instead of whenever an
     allocation trips it.
 
     Why: an automatic collection runs inside whatever allocates, a datagram callback or the
-    tick itself, and a young-generation pass took up to ~5 ms there: a late tick. Right after
-    a tick the loop has most of a period to spare. The youngest generation is collected
-    every tick, the middle one every `MIDDLE` ticks, everything every `FULL` ticks (objects
-    loaded at start are frozen out of it, see `run`). Automatic collection is restored when
-    the tick loop ends.
+    tick itself, and a pass took up to ~5 ms there: a late tick. After a tick the loop has
+    most of a period to spare. The youngest generation is collected after every tick, the
+    middle one every `MIDDLE` ticks and all of them every `FULL` ticks, each only when the
+    time left before the next tick exceeds its `NEEDS_S` (else it waits for a later tick).
+    Objects loaded at start are frozen out of the full pass (see `Supervisor.run`).
+    Automatic collection is restored when the tick loop ends.
     """
 
     MIDDLE = 10
-    FULL = 1500
+    FULL = 3000  # once a minute at 50 Hz
+    NEEDS_S = (0.0, 0.004, 0.012)  # slack each generation's pass needs (a full one ~5 ms)
 
     def __init__(self) -> None:
         self._was_enabled = gc.isenabled()
+        self._ticks = 0
+        self._due = 0  # the oldest generation owed a pass
         gc.disable()
 
-    def after_tick(self, k: int) -> None:
-        gc.collect(2 if k % self.FULL == 0 else 1 if k % self.MIDDLE == 0 else 0)
+    def after_tick(self, slack: float) -> None:
+        """Collect what is due and fits in `slack` seconds (time left before the next tick)."""
+        self._ticks += 1
+        if self._ticks % self.FULL == 0:
+            self._due = 2
+        elif self._ticks % self.MIDDLE == 0:
+            self._due = max(self._due, 1)
+        gen = self._due
+        while gen > 0 and slack < self.NEEDS_S[gen]:
+            gen -= 1
+        gc.collect(gen)
+        if gen == self._due:
+            self._due = 0
 
     def close(self) -> None:
         if self._was_enabled:
