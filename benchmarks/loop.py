@@ -1,32 +1,44 @@
-"""Loop benchmark: the real Supervisor with simulated devices, in real time.
+"""Loop benchmark: the real Supervisor with the bus, the MCAP recorder and the live view, in
+real time, and the targets it must meet (printed; exit status 1 when one is missed).
 
-For 1 user x 1 robot and 10 users x 30 robots (each user engaged with one robot and following,
-the other robots hovering) it measures
-  - tick period jitter: |period - 1/tick_hz| between consecutive ticks (p50/p99, ms), and the
-    lateness of each tick against its absolute deadline;
-  - sample-to-setpoint latency: from the arrival of the IMU sample a setpoint was computed from
-    (the engaged user's newest sample, stamped as the wearable hands it to the daemon) to the
-    hand-over of that setpoint to the robot driver (p50/p99, ms). With the Supervisor's fast
-    path (default) each sample's setpoint goes out on arrival (Engine.step_user); with
-    --no-fast-path setpoints wait for the tick, whose phase only follows the first user. The
-    processing part alone (arrival or tick start to hand-over) is `processing`, and setpoints
-    per robot per second are compared with samples per user per second;
-  - CPU: process CPU time over wall time (cores, including the simulated devices themselves),
-    engine CPU per tick (thread time inside Engine.tick, ms) and per fast-path call.
-Targets: jitter p99 < 2 ms, sample-to-setpoint p99 < 5 ms, 10x30 within half a core.
+Cases (`--cases`, all by default, `--seconds` each, 60):
+  1x1      one user, one robot;
+  10x30    10 users x 30 robots, each user engaged with one robot and following, the others
+           hovering; state published at 20 Hz and everything recorded (`--no-recording` to
+           compare). The simulated wearables and robots run in a worker process of their own
+           (benchmarks/_remote_sim.py) and reach the daemon as one UDP datagram per sample or
+           pose, so the daemon's CPU is the daemon's: the simulators' is reported apart
+           (`--inline-devices` puts them back into the daemon's process, the old way);
+  mixed    3 operators (MetaWear boards over bleak + bumble), 10 Crazyflies (cflib), 2
+           ArduPilot copters (pymavlink) and 1 Bebop 2 (ARSDK3), real drivers in the daemon,
+           loopback peers in processes of their own (benchmarks/_peer_host.py);
+  hostile  1x1 with a hostile client on the command socket (an operator's login: one 10 MB
+           command per second, ten 900-deep nested ones, ten 15 KB ones that are answered).
+Measured: tick period jitter |period - 1/tick_hz| (p50/p99/max), overruns (missed tick
+slots), sample-to-setpoint latency (the engaged user's sample arrival to the setpoint's
+hand-over to the driver; with the fast path each sample's setpoint goes out on arrival),
+daemon CPU (process time over wall time) and CPU per thread (Zenoh's and cflib's threads by
+name), engine CPU per tick and per fast-path call, garbage-collector pauses.
+Targets: 10x30 daemon CPU <= 0.5 core, jitter p99 < 2 ms, 0 overruns, recording and state
+publishing on, every user still following at the end; mixed fleet within one core; 1x1 and
+hostile jitter p99 < 2 ms and sample-to-setpoint p99 < 5 ms; hostile 0 overruns and every
+hostile command refused.
 
-A third case repeats 1 x 1 with a hostile client on the command socket (an operator's login,
-the worst place for it: a reader's queries never reach the daemon): one 10 MB command per
-second, plus ten 900-deep nested ones and ten 15 KB ones (within the limit: answered). Target: 0 overruns, every hostile
-command refused.
+`--profile` attaches py-spy and prints the daemon's CPU by part (engine, devices, bus,
+recording, live view, tick and dispatch, event loop; targets are not checked then). `--cost`
+runs 10x30 in simulated time (benchmarks/_loop_cost.py): the daemon's CPU per second of
+operation whatever the machine's load, for comparing changes on a busy machine.
 
-Usage: python benchmarks/loop.py [--seconds 10] [--quick] [--no-fast-path] [--out results/loop.json]
+Usage: python -m benchmarks.loop [--seconds 60] [--quick] [--cases 10x30,mixed] [--profile]
+       [--cost] [--no-fast-path] [--out results/loop.json]
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
+import gc
 import json
 import math
 import os
@@ -35,12 +47,17 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks._profile import PARTS, Profiler, thread_cpu
+from benchmarks._remote_sim import RemoteFleet, SimWorker
 from pointd.core.engine import Engine
+from pointd.record.live import LiveView
+from pointd.record.recorder import Recorder
 from pointd.runtime.bus import Bus
 from pointd.runtime.config import parse_config
 from pointd.runtime.daemon import Supervisor
@@ -114,6 +131,34 @@ def hostile_client(endpoint: str, seconds: float) -> dict:
         "reply_ms": {"p50": pct(reply_s, 50), "max": pct(reply_s, 100)},
         "huge_at": huge_at,
     }
+
+
+class GcPauses:
+    """Times the cyclic garbage collector's pauses (they stop the loop, ticks included)."""
+
+    def __init__(self) -> None:
+        self.pauses: list[tuple[int, float]] = []
+        self._t0 = 0.0
+        gc.callbacks.append(self._cb)
+
+    def _cb(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter()
+        else:
+            self.pauses.append((info["generation"], time.perf_counter() - self._t0))
+
+    def stop(self) -> None:
+        gc.callbacks.remove(self._cb)
+
+    def summary(self) -> dict:
+        full = [d for g, d in self.pauses if g == 2]
+        return {
+            "collections": len(self.pauses),
+            "full": len(full),
+            "over_1ms": sum(1 for _, d in self.pauses if d > 0.001),
+            "total_ms": round(1000 * sum(d for _, d in self.pauses), 1),
+            "max_ms": round(1000 * max((d for _, d in self.pauses), default=0.0), 3),
+        }
 
 
 class TimedEngine(Engine):
@@ -252,6 +297,33 @@ class Probe:
             self.processing.append(now - self.last_sample[user])
 
 
+async def engage_all(sup: Supervisor, engine: Engine, pairs: dict[str, str]) -> int:
+    """Engage each user with its robot once the robot hovers; re-engage any user that was
+    released, until every pair has followed for a second in a row (at most a minute).
+    Returns how many follow at the end."""
+
+    def following() -> set[str]:
+        users = engine.snapshot(sup.clock()).get("users", {})
+        return {u for u, v in users.items() if v.get("engaged_robot") == pairs.get(u)}
+
+    steady_since = None
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline:
+        await asyncio.sleep(0.1)
+        done = following()
+        if len(done) == len(pairs):
+            steady_since = steady_since or time.monotonic()
+            if time.monotonic() - steady_since >= 1.0:
+                break
+            continue
+        steady_since = None
+        for user, robot in pairs.items():
+            if user not in done:
+                with contextlib.suppress(ValueError):  # not hovering yet: next round
+                    sup.command("engage", {"user": user, "robot": robot})
+    return len(following())
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -311,8 +383,13 @@ async def run_case(
     tick_phase: str = "input",
     fast_path: bool = True,
     hostile: bool = False,
+    devices: str = "process",
+    record: bool = True,
+    live: bool = True,
+    profile: bool = False,
 ) -> dict:
-    config = parse_config(make_config(users, robots, tick_phase))
+    raw = make_config(users, robots, tick_phase)
+    config = parse_config(raw)
     engine = TimedEngine(config.engine)
     owner_of = {f"r{i}": f"u{i}" for i in range(users)}
     probe = Probe(owner_of, engine)
@@ -329,7 +406,27 @@ async def run_case(
                 intake.append(time.perf_counter() - t0)
 
         bus._on_query = timed
-    sup = Supervisor(config, engine=engine, observers=[probe, bus], notifier=Notifier({}))
+    observers: list = [probe, bus]
+    tmp = Path(tempfile.mkdtemp(prefix="pointd-loop-"))
+    recorder = None
+    if record:  # the daemon's own recorder, with its flush_s of 1 s
+        recorder = Recorder(tmp / "loop.mcap", engine_config=config.engine)
+        observers.append(recorder)
+    view = None
+    if live:  # served on loopback, sharing the recorder's context, no viewer connected
+        view = LiveView(telemetry=recorder, engine_config=config.engine, port=0)
+        observers.append(view)
+    fleet = worker = None
+    remote: dict = {}
+    if devices == "process":
+        fleet = RemoteFleet([u["name"] for u in raw["users"]], [r["name"] for r in raw["robots"]])
+        worker = SimWorker(raw, await fleet.open())
+        fleet.peer = worker.address
+        remote = {
+            "imus": {d.name: d for d in fleet.imus},
+            "robots": {d.name: d for d in fleet.robots},
+        }
+    sup = Supervisor(config, engine=engine, observers=observers, notifier=Notifier({}), **remote)
     sup.fast_path = fast_path
     period = 1.0 / config.tick_hz
     sup.robots = {
@@ -346,40 +443,39 @@ async def run_case(
     for j in range(robots):
         sup.command("takeoff", {"robot": f"r{j}"})
     engaged = 0
-    for _ in range(100):  # wait until the robots hover, then engage one per user
-        await asyncio.sleep(0.1)
-        engaged = 0
-        for i in range(users):
-            try:
-                sup.command("engage", {"user": f"u{i}", "robot": f"r{i}"})
-                engaged += 1
-            except ValueError:
-                pass
-        if engaged == users:
-            break
-        for i in range(users):  # retry all next round
-            try:
-                sup.command("release", {"user": f"u{i}"})
-            except ValueError:
-                pass
+    engaged = await engage_all(sup, engine, {f"u{i}": f"r{i}" for i in range(users)})
     attacker = None
     if hostile:
         endpoint = local_endpoint(socket_path(config.bus.security))
-    await asyncio.sleep(1.0)  # settle
     overruns0 = sup.overruns
     if hostile:
         attacker = Hostile(endpoint, seconds)
     probe.measuring = True
     engine.cpu.clear()
     engine.fast_cpu.clear()
+    spy = Profiler(seconds) if profile else None
+    gc_pauses = GcPauses()
+    threads0 = thread_cpu()
+    worker0 = worker.cpu_seconds() if worker is not None else 0.0
     cpu0, wall0 = time.process_time(), time.monotonic()
     await asyncio.sleep(seconds)
     cpu1, wall1 = time.process_time(), time.monotonic()
+    gc_pauses.stop()
+    worker_cpu = worker.cpu_seconds() - worker0 if worker is not None else None
+    threads = {k: v - threads0.get(k, 0.0) for k, v in thread_cpu().items()}
     probe.measuring = False
+    profile_out = None if spy is None else await asyncio.to_thread(spy.result)
     overruns = sup.overruns - overruns0
+    final_users = {
+        u: (v.get("state"), v.get("engaged_robot"))
+        for u, v in engine.snapshot(sup.clock()).get("users", {}).items()
+    }
     hostile_stats = None if attacker is None else await asyncio.to_thread(attacker.stop)
     stop.set()
     assert await task == 0
+    if worker is not None:
+        worker.stop()
+        fleet.transport.close()
     periods = np.diff(np.asarray(probe.ticks))
     jitter = list(np.abs(periods - period))
     if hostile_stats is not None:  # were the late ticks the 10 MB commands' doing?
@@ -407,6 +503,7 @@ async def run_case(
         "fast_path": fast_path,
         "hostile": hostile_stats,
         "engaged": engaged,
+        "users_at_end": final_users,
         "seconds": round(wall1 - wall0, 2),
         "ticks": len(probe.ticks),
         "overruns": sup.overruns,
@@ -435,13 +532,24 @@ async def run_case(
             "mean": float(np.mean(engine.fast_cpu) * 1000) if engine.fast_cpu else float("nan"),
             "calls_per_s": round(len(engine.fast_cpu) / wall, 1),
         },
+        "gc_pauses": gc_pauses.summary(),
+        "devices": devices,
+        "recording": recorder is not None and recorder.messages > 0,
+        "recorded_messages": 0 if recorder is None else recorder.messages,
+        "live_view": view is not None,
         "process_cpu_cores": round(cores, 3),
+        "daemon_cpu_cores": round(cores, 3),
+        "device_worker_cpu_cores": None if worker_cpu is None else round(worker_cpu / wall, 3),
+        "thread_cpu_cores": {
+            k: round(v / wall, 3) for k, v in sorted(threads.items(), key=lambda kv: -kv[1]) if v > 0
+        },
+        "profile": profile_out,
         "process_cpu_per_tick_ms": round((cpu1 - cpu0) / max(1, len(probe.ticks)) * 1000, 3),
         "state_published": bus.published,
         "targets_met": {
             "jitter_p99_lt_2ms": pct(jitter, 99) < 2.0,
             "sample_to_setpoint_p99_lt_5ms": pct(probe.latency, 99) < 5.0,
-            "cpu_lt_half_core": cores < 0.5,
+            "cpu_lt_half_core": cores <= 0.5,
             **(
                 {}
                 if hostile_stats is None
@@ -454,31 +562,231 @@ async def run_case(
     }
 
 
+MIXED = {"metawear": 3, "crazyflie": 10, "mavlink": 2, "bebop": 1}
+"""The mixed fleet: 3 operators (MetaWear boards at 100 Hz through bleak + bumble), 10
+Crazyflies (cflib), 2 ArduPilot copters (pymavlink), 1 Bebop 2 (ARSDK3), all on loopback peers."""
+
+
+async def run_mixed(seconds: float, profile: bool = False) -> dict:
+    """The daemon with the real drivers of the mixed fleet, recording and publishing."""
+    from benchmarks.robots_scale import REPO, CountingSink, _devices  # noqa: F401
+
+    hosts, devices = {}, {}
+    for kind, n in MIXED.items():
+        hosts[kind] = subprocess.Popen(
+            [sys.executable, "-m", "benchmarks._peer_host", kind, str(n)],
+            cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        )  # fmt: skip
+    try:
+        for kind, host in hosts.items():
+            hello = json.loads(host.stdout.readline())
+            devices[kind] = _devices(kind, hello)
+        robots = [d for k in ("crazyflie", "mavlink", "bebop") for d in devices[k]]
+        raw = make_config(len(devices["metawear"]), len(robots))
+        for j, d in enumerate(robots):
+            raw["robots"][j]["name"] = d.name
+        for i, d in enumerate(devices["metawear"]):
+            raw["users"][i]["name"] = d.name
+        config = parse_config(raw)
+        engine = TimedEngine(config.engine)
+        probe = Probe({}, engine)
+        bus = Bus.from_config(config)
+        recorder = Recorder(Path(tempfile.mkdtemp(prefix="pointd-mixed-")) / "m.mcap",
+                            engine_config=config.engine)  # fmt: skip
+        view = LiveView(telemetry=recorder, engine_config=config.engine, port=0)
+        sup = Supervisor(
+            config, engine=engine, observers=[probe, bus, recorder, view], notifier=Notifier({}),
+            imus={d.name: d for d in devices["metawear"]}, robots={d.name: d for d in robots},
+        )  # fmt: skip
+        stop = asyncio.Event()
+        task = asyncio.create_task(sup.run(stop))
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:  # every link up and every robot landed
+            await asyncio.sleep(0.5)
+            snap = engine.snapshot(sup.clock())
+            states = [r.get("state") for r in snap.get("robots", {}).values()]
+            if states and all(s == "landed" for s in states):
+                break
+        for d in robots:
+            with contextlib.suppress(Exception):
+                sup.command("takeoff", {"robot": d.name})
+        pairs = {u.name: robots[i].name for i, u in enumerate(devices["metawear"])}
+        engaged = await engage_all(sup, engine, pairs)
+        overruns0 = sup.overruns
+        probe.measuring = True
+        spy = Profiler(seconds) if profile else None
+        threads0 = thread_cpu()
+        cpu0, wall0 = time.process_time(), time.monotonic()
+        await asyncio.sleep(seconds)
+        cpu1, wall1 = time.process_time(), time.monotonic()
+        threads = {k: v - threads0.get(k, 0.0) for k, v in thread_cpu().items()}
+        n_threads = threading.active_count()
+        probe.measuring = False
+        overruns = sup.overruns - overruns0
+        profile_out = None if spy is None else await asyncio.to_thread(spy.result)
+        airborne = sup.airborne()
+        stop.set()
+        await task
+    finally:
+        for host in hosts.values():
+            try:
+                host.communicate("", timeout=30)
+            except subprocess.TimeoutExpired:
+                host.kill()
+    wall = wall1 - wall0
+    periods = np.diff(np.asarray(probe.ticks))
+    jitter = list(np.abs(periods - sup.period))
+    cores = (cpu1 - cpu0) / wall
+    return {
+        "fleet": MIXED,
+        "engaged": engaged,
+        "airborne": len(airborne),
+        "seconds": round(wall, 2),
+        "ticks": len(probe.ticks),
+        "overruns_measured": overruns,
+        "jitter_ms": {"p50": pct(jitter, 50), "p99": pct(jitter, 99), "max": pct(jitter, 100)},
+        "engine_cpu_per_tick_ms": {"mean": float(np.mean(engine.cpu) * 1000), "p99": pct(engine.cpu, 99)},
+        "daemon_cpu_cores": round(cores, 3),
+        "threads": n_threads,
+        "thread_cpu_cores": {
+            k: round(v / wall, 3) for k, v in sorted(threads.items(), key=lambda kv: -kv[1]) if v > 0
+        },
+        "recorded_messages": recorder.messages,
+        "profile": profile_out,
+    }
+
+
+def _line(name: str, r: dict) -> str:
+    """One case's numbers on one line."""
+    if name == "mixed":
+        return (
+            f"mixed fleet {r['fleet']} ({r['engaged']} engaged, {r['airborne']} airborne, "
+            f"{r['ticks']} ticks): daemon {r['daemon_cpu_cores']:.3f} cores, jitter p50 "
+            f"{r['jitter_ms']['p50']:.3f} / p99 {r['jitter_ms']['p99']:.3f} / max "
+            f"{r['jitter_ms']['max']:.2f} ms, overruns {r['overruns_measured']}, "
+            f"{r['threads']} threads"
+        )
+    return (
+        f"{r['users']:>2} users x {r['robots']:>2} robots{' (hostile)' if r['hostile'] else ''} "
+        f"({r['engaged']} engaged, {r['ticks']} ticks, devices {r['devices']}, recording "
+        f"{'on' if r['recording'] else 'off'}): daemon {r['daemon_cpu_cores']:.3f} cores "
+        f"(device worker {r['device_worker_cpu_cores']}), jitter p50 {r['jitter_ms']['p50']:.3f}"
+        f" / p99 {r['jitter_ms']['p99']:.3f} / max {r['jitter_ms']['max']:.2f} ms, "
+        f"sample->setpoint p50 {r['sample_to_setpoint_ms']['p50']:.2f} / "
+        f"p99 {r['sample_to_setpoint_ms']['p99']:.2f} ms, "
+        f"setpoints {r['setpoint_hz_per_robot']['max']:.1f} Hz/robot, "
+        f"engine {r['engine_cpu_per_tick_ms']['mean']:.3f} ms/tick "
+        f"+ {r['engine_cpu_per_fast_call_ms']['mean']:.3f} ms/sample, "
+        f"overruns {r['overruns_measured']} measured ({r['overruns']} in all), GC "
+        f"{r['gc_pauses']['collections']} pauses ({r['gc_pauses']['full']} full), max "
+        f"{r['gc_pauses']['max_ms']:.2f} ms"
+    )
+
+
+def _targets(name: str, r: dict) -> list[tuple[str, str, bool]]:
+    """(target, measured, met) for one case: what the issue asks of it."""
+    j99 = r["jitter_ms"]["p99"]
+    if name == "mixed":
+        return [("daemon CPU <= 1 core", f"{r['daemon_cpu_cores']:.3f}", r["daemon_cpu_cores"] <= 1.0)]
+    out = [("tick jitter p99 < 2 ms", f"{j99:.3f} ms", j99 < 2.0)]
+    following = sum(1 for state, robot in r["users_at_end"].values() if robot is not None)
+    out.append(("every user still engaged at the end", f"{following} of {r['users']}",
+                following == r["users"]))  # fmt: skip
+    if name == "10x30":
+        out += [
+            ("daemon CPU <= 0.5 core", f"{r['daemon_cpu_cores']:.3f}", r["daemon_cpu_cores"] <= 0.5),
+            ("0 overruns", str(r["overruns_measured"]), r["overruns_measured"] == 0),
+            ("recording and state publishing on", f"{r['recorded_messages']} messages, "
+             f"{r['state_published']} states", r["recording"] and r["state_published"] > 0),
+        ]  # fmt: skip
+    else:
+        s99 = r["sample_to_setpoint_ms"]["p99"]
+        out.append(("sample->setpoint p99 < 5 ms", f"{s99:.2f} ms", s99 < 5.0))
+    if name == "hostile":
+        h = r["hostile"]
+        out += [
+            ("hostile: 0 overruns", str(r["overruns_measured"]), r["overruns_measured"] == 0),
+            ("hostile: every hostile command refused", f"{h['refused']} of {h['hostile']}",
+             h["refused"] == h["hostile"]),
+        ]  # fmt: skip
+    return out
+
+
+def _print_profile(prof: dict | None, cores: float) -> None:
+    if not prof or "error" in prof:
+        print(f"  profile: {(prof or {}).get('error', 'none')}")
+        return
+    sim = prof["parts"].get(SIMULATORS, {}).get("share", 0.0)
+    print(f"  profile ({prof['tool']}, {prof['samples']} samples; the daemon's parts as shares"
+          " of the daemon's samples, cores = share x daemon CPU):")  # fmt: skip
+    for part, v in prof["parts"].items():
+        if part == SIMULATORS:
+            print(f"    {part:28s} ({100 * v['share']:.1f} % of all samples, left out)")
+            continue
+        share = v["share"] / max(1e-9, 1.0 - sim)
+        print(f"    {part:28s} {100 * share:5.1f} %  {share * cores:.3f} cores")
+    for h in prof["hottest"][:8]:
+        print(f"    {100 * h['share']:5.1f} %  {h['part']:24s} {h['frame']}")
+
+
+CASES = ("1x1", "10x30", "mixed", "hostile")
+SIMULATORS = PARTS[0][0]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=10.0)
-    ap.add_argument("--quick", action="store_true", help="3 s per case")
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--quick", action="store_true", help="5 s per case")
+    ap.add_argument("--cases", default=",".join(CASES), help=f"of {', '.join(CASES)}")
     ap.add_argument("--out", default=str(Path("results") / "loop.json"))
     ap.add_argument("--tick-phase", default="input", choices=("input", "free"))
     ap.add_argument(
         "--no-fast-path", action="store_true", help="setpoints only at the tick (the old way)"
     )
+    ap.add_argument("--inline-devices", action="store_true",
+                    help="simulated devices inside the daemon's process (the old way)")
+    ap.add_argument("--no-recording", action="store_true")
+    ap.add_argument("--profile", action="store_true",
+                    help="attach py-spy and print where the time goes (targets not checked)")
+    ap.add_argument("--cost", action="store_true",
+                    help="10x30 in simulated time: the daemon's CPU per second, whatever the load")
     ap.add_argument("--hostile-client", metavar="ENDPOINT", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    seconds = 3.0 if args.quick else args.seconds
+    seconds = 5.0 if args.quick else args.seconds
     if args.hostile_client:
         print(json.dumps(hostile_client(args.hostile_client, seconds)))
         return
-    results = {
-        "machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
-        "cases": [],
-    }
-    for users, robots, hostile in ((1, 1, False), (10, 30, False), (1, 1, True)):
-        r = asyncio.run(
-            run_case(users, robots, seconds, args.tick_phase, not args.no_fast_path, hostile)
-        )
-        results["cases"].append(r)
-        if hostile:
+    results: dict = {
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                    "load_1min": os.getloadavg()[0]},
+        "cases": {},
+    }  # fmt: skip
+    if args.cost:
+        from benchmarks._loop_cost import cost_case
+
+        r = asyncio.run(cost_case(make_config(10, 30), seconds, record=not args.no_recording,
+                                  profile=args.profile))  # fmt: skip
+        print(f"10 users x 30 robots in simulated time ({r['engaged']} engaged): daemon "
+              f"{r['daemon_cpu_per_s']:.3f} CPU s per s + {r['wakeups_per_s']:.0f} wake-ups/s x "
+              f"{r['wakeup_cost_us']:.1f} us = {r['daemon_cores_estimate']:.3f} cores "
+              f"(simulators {r['simulators_cpu_per_s']:.3f}, not counted)")  # fmt: skip
+        _print_profile(r.pop("profile"), r["daemon_cpu_per_s"])
+        results["cases"]["cost"] = r
+        _write(args.out, results)
+        return
+    checked: list[tuple[str, str, str, bool]] = []
+    print(f"machine: {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f} (1 min)")
+    for name in args.cases.split(","):
+        if name == "mixed":
+            r = asyncio.run(run_mixed(seconds, profile=args.profile))
+        else:
+            users, robots = (10, 30) if name == "10x30" else (1, 1)
+            r = asyncio.run(run_case(
+                users, robots, seconds, args.tick_phase, not args.no_fast_path, name == "hostile",
+                devices="inline" if args.inline_devices else "process",
+                record=not args.no_recording, live=not args.no_recording, profile=args.profile,
+            ))  # fmt: skip
+        if name == "hostile":
             h = r["hostile"]
             print(
                 f"hostile client: {h['commands']} commands ({h['megabytes']} MB), "
@@ -489,23 +797,29 @@ def main() -> None:
                 f" reply p50 {h['reply_ms']['p50']:.1f} / max "
                 f"{h['reply_ms']['max']:.1f} ms"
             )
-        print(
-            f"{users:>2} users x {robots:>2} robots{' (hostile)' if hostile else ''} "
-            f"({r['engaged']} engaged, {r['ticks']} ticks): "
-            f"jitter p50 {r['jitter_ms']['p50']:.3f} / p99 {r['jitter_ms']['p99']:.3f} ms, "
-            f"sample->setpoint p50 {r['sample_to_setpoint_ms']['p50']:.2f} / "
-            f"p99 {r['sample_to_setpoint_ms']['p99']:.2f} ms "
-            f"(lead user p99 {r['lead_user_sample_to_setpoint_ms']['p99']:.2f} ms) "
-            f"(processing p99 {r['processing_ms']['p99']:.3f} ms), "
-            f"setpoints {r['setpoint_hz_per_robot']['max']:.1f} Hz/robot "
-            f"(<= {r['setpoints_per_sample_max']:.2f} per sample), "
-            f"engine {r['engine_cpu_per_tick_ms']['mean']:.3f} ms/tick "
-            f"+ {r['engine_cpu_per_fast_call_ms']['mean']:.3f} ms/sample, "
-            f"process {r['process_cpu_cores']:.2f} cores, overruns {r['overruns']} ({r['overruns_measured']} measured)"
-        )
-    out = Path(args.out)
+        print(_line(name, r), flush=True)
+        _print_profile(r.get("profile"), r["daemon_cpu_cores"])
+        r["targets"] = [{"target": t, "measured": m, "met": ok} for t, m, ok in _targets(name, r)]
+        checked += [(name, t, m, ok) for t, m, ok in _targets(name, r)]
+        results["cases"][name] = r
+    _write(args.out, results)
+    if args.profile:
+        print("profiled run: targets not checked (py-spy shares the CPU)")
+        return
+    print("targets:")
+    for name, target, measured, ok in checked:
+        print(f"  {'ok    ' if ok else 'MISSED'} {name:>8}: {target} (measured {measured})")
+    missed = [c for c in checked if not c[3]]
+    if missed:
+        print(f"{len(missed)} of {len(checked)} targets missed")
+        raise SystemExit(1)
+    print(f"all {len(checked)} targets met")
+
+
+def _write(path: str, results: dict) -> None:
+    out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(results, indent=2))
+    out.write_text(json.dumps(results, indent=2, default=str))
     print(f"wrote {out}")
 
 

@@ -421,3 +421,97 @@ async def test_observers_may_tap_commands():
     stop.set()
     assert await asyncio.wait_for(task, 10) == 0
     assert tap.commands == [("takeoff", {"robot": "r0"}), ("land", {"robot": "nope"})]
+
+
+async def test_garbage_is_collected_right_after_ticks_not_inside_callbacks():
+    """While the daemon runs, the collector runs only right after a tick (an automatic one
+    inside a device callback or the tick delayed the next tick by milliseconds), cyclic
+    garbage is still reclaimed, and automatic collection is back after the run."""
+    import gc
+    import weakref
+
+    class Cycle:
+        pass
+
+    in_tick = [False]
+    starts: list[bool] = []  # for each collection: did it start inside a tick?
+    refs: list[weakref.ref] = []
+
+    frozen: list[int] = []
+
+    def hook(t: float, engine: object) -> None:
+        frozen.append(gc.get_freeze_count())
+        c = Cycle()
+        c.me = c  # only the cyclic collector can free this
+        refs.append(weakref.ref(c))
+        junk = [[] for _ in range(2000)]  # enough live objects to trip an automatic one
+        del junk
+
+    sup = make_supervisor(on_tick=hook)
+    tick = sup.tick
+
+    def timed_tick(t: float) -> list:
+        in_tick[0] = True
+        try:
+            return tick(t)
+        finally:
+            in_tick[0] = False
+
+    sup.tick = timed_tick
+
+    def on_gc(phase: str, info: dict) -> None:
+        if phase == "start":
+            starts.append(in_tick[0])
+
+    gc.callbacks.append(on_gc)
+    try:
+        assert await run_for(sup, 1.0) == 0
+    finally:
+        gc.callbacks.remove(on_gc)
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+    assert min(frozen) > 1000  # what was loaded at start is out of the collector's sight
+    assert sup.ticks >= 10 and starts, (sup.ticks, starts)
+    assert not any(starts), f"{sum(starts)} of {len(starts)} collections ran inside a tick"
+    assert sum(r() is None for r in refs) >= len(refs) - 2  # cycles of past ticks reclaimed
+
+
+async def test_a_driver_thread_holding_the_gil_delays_the_loop_by_half_a_millisecond_at_most():
+    """cflib runs four threads per Crazyflie: while the daemon runs, a thread that holds the
+    GIL must hand it back within SWITCH_INTERVAL_S (Python's default lets it keep it 5 ms)."""
+    import sys
+
+    before = sys.getswitchinterval()
+    seen: list[float] = []
+    sup = make_supervisor(on_tick=lambda t, e: seen.append(sys.getswitchinterval()))
+    assert await run_for(sup, 0.3) == 0
+    assert seen and max(seen) <= daemon_mod.SWITCH_INTERVAL_S <= 0.001
+    assert sys.getswitchinterval() == before
+
+
+def test_older_generations_wait_for_a_tick_with_time_to_spare():
+    """A middle or full pass owed after a long tick (little time left before the next one)
+    waits for a tick that leaves room for it; the youngest is collected every tick."""
+    import gc
+
+    gens: list[int] = []
+
+    def on_gc(phase: str, info: dict) -> None:
+        if phase == "start":
+            gens.append(info["generation"])
+
+    c = daemon_mod._TickCollector()
+    gc.callbacks.append(on_gc)
+    try:
+        for _ in range(c.FULL - 1):
+            c.after_tick(0.0005)  # long ticks: no room for more than the youngest
+        assert set(gens) == {0}
+        gens.clear()
+        c.after_tick(0.0005)  # the full pass falls due, without room
+        c.after_tick(0.005)  # room for the middle generation, not for a full pass
+        c.after_tick(0.015)  # room for everything: the owed full pass runs
+        c.after_tick(0.015)  # nothing owed any more
+        assert gens == [0, 1, 2, 0]
+    finally:
+        gc.callbacks.remove(on_gc)
+        c.close()
+    assert gc.isenabled()

@@ -25,10 +25,12 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import gc
 import inspect
 import logging
 import os
 import signal
+import sys
 import time
 from collections.abc import Awaitable, Callable, Iterable, Sequence
 from typing import Any, Protocol, runtime_checkable
@@ -65,6 +67,8 @@ ACCEPT_S = 0.5
 action still running then (a take-off climbing) is reported `in progress`. An estop waits for
 the whole deadline: it must say whether the motors are off."""
 LOG_LINES = 1000
+SWITCH_INTERVAL_S = 0.0005
+"""The longest a driver thread holding the GIL can keep the loop (and its tick) waiting."""
 _FLIGHT_ACTIONS = (Takeoff, Land, Hover, EmergencyStop)
 
 
@@ -633,21 +637,26 @@ class Supervisor:
         start = loop.time()
         offset = 0.0  # phase shift from the phase lock, slewed a fraction of a ms per tick
         k = 0
-        while not stop.is_set():
-            self.tick(self.clock())
-            k += 1
-            deadline = start + offset + k * self.period
-            if self.phase_lock is not None:
-                shift = self.phase_lock.correction(deadline)
-                offset += shift
-                deadline += shift
-            now = loop.time()
-            if now > deadline:  # overrun: skip the missed slots, keep the phase
-                missed = int((now - deadline) / self.period) + 1
-                self.overruns += missed
-                k += missed
-                deadline += missed * self.period
-            await asyncio.sleep(max(0.0, deadline - loop.time()))
+        collector = _TickCollector()
+        try:
+            while not stop.is_set():
+                self.tick(self.clock())
+                k += 1
+                deadline = start + offset + k * self.period
+                if self.phase_lock is not None:
+                    shift = self.phase_lock.correction(deadline)
+                    offset += shift
+                    deadline += shift
+                collector.after_tick(deadline - loop.time())
+                now = loop.time()
+                if now > deadline:  # overrun: skip the missed slots, keep the phase
+                    missed = int((now - deadline) / self.period) + 1
+                    self.overruns += missed
+                    k += missed
+                    deadline += missed * self.period
+                await asyncio.sleep(max(0.0, deadline - loop.time()))
+        finally:
+            collector.close()
 
     # -- lifecycle ------------------------------------------------------------------------
 
@@ -663,6 +672,7 @@ class Supervisor:
         installed = _install_signals(loop, stop)
         root = logging.getLogger()
         root.addHandler(self.log_ring)
+        switch: float | None = None
         try:
             for obs in self.observers:
                 start = getattr(obs, "start", None)
@@ -672,6 +682,14 @@ class Supervisor:
                         await result
             self.started_at = self.clock()
             self._start_devices()
+            # Everything loaded so far (numpy, scipy, numba, the drivers' libraries) lives as
+            # long as the daemon: out of the collector's sight, a full collection scans only
+            # what the run makes (a full one over it all stopped the loop for ~40 ms).
+            gc.freeze()
+            # Drivers run threads of their own (cflib: four per Crazyflie); one that holds the
+            # GIL keeps the loop from its tick for up to the switch interval, 5 ms by default.
+            switch = sys.getswitchinterval()
+            sys.setswitchinterval(min(switch, SWITCH_INTERVAL_S))
             self.running = True
             self.notifier.ready(self.status_line())
             log.info(
@@ -683,6 +701,9 @@ class Supervisor:
             )
             await self._tick_loop(stop)
         finally:
+            if switch is not None:
+                sys.setswitchinterval(switch)
+            gc.unfreeze()  # a process that runs several (the tests) gets them back
             self.running = False
             self.notifier.stopping("stopping: " + self.config.on_stop)
             await self._shutdown()
@@ -746,6 +767,48 @@ class Supervisor:
                 log.exception("observer %r failed to close", obs)
         self.notifier.close()
         log.info("pointd %s stopped after %d ticks", self.config.node, self.ticks)
+
+
+class _TickCollector:
+    """Runs the cyclic garbage collector in the slack after a tick instead of whenever an
+    allocation trips it.
+
+    Why: an automatic collection runs inside whatever allocates, a datagram callback or the
+    tick itself, and a pass took up to ~5 ms there: a late tick. After a tick the loop has
+    most of a period to spare. The youngest generation is collected after every tick, the
+    middle one every `MIDDLE` ticks and all of them every `FULL` ticks, each only when the
+    time left before the next tick exceeds its `NEEDS_S` (else it waits for a later tick).
+    Objects loaded at start are frozen out of the full pass (see `Supervisor.run`).
+    Automatic collection is restored when the tick loop ends.
+    """
+
+    MIDDLE = 10
+    FULL = 3000  # once a minute at 50 Hz
+    NEEDS_S = (0.0, 0.004, 0.012)  # slack each generation's pass needs (a full one ~5 ms)
+
+    def __init__(self) -> None:
+        self._was_enabled = gc.isenabled()
+        self._ticks = 0
+        self._due = 0  # the oldest generation owed a pass
+        gc.disable()
+
+    def after_tick(self, slack: float) -> None:
+        """Collect what is due and fits in `slack` seconds (time left before the next tick)."""
+        self._ticks += 1
+        if self._ticks % self.FULL == 0:
+            self._due = 2
+        elif self._ticks % self.MIDDLE == 0:
+            self._due = max(self._due, 1)
+        gen = self._due
+        while gen > 0 and slack < self.NEEDS_S[gen]:
+            gen -= 1
+        gc.collect(gen)
+        if gen == self._due:
+            self._due = 0
+
+    def close(self) -> None:
+        if self._was_enabled:
+            gc.enable()
 
 
 def _lazy_snapshot(engine: Engine, t: float) -> Callable[[], dict]:
