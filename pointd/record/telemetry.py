@@ -361,6 +361,10 @@ class Telemetry:
         if t - self._state_at >= self.state_period - 1e-9:
             self._state_at = t
             self.log("/state", t, snap)
+        if self._scene_at == -math.inf and math.isfinite(self.state_period):
+            # the scene half a state period after the /state snapshot: the two heaviest
+            # messages of a tick never share one (a long tick delays the next one's inputs)
+            self._scene_at = t - self.scene_period + self.state_period / 2
         if t - self._scene_at >= self.scene_period - 1e-9:
             self._scene_at = t
             self.log_scene(t, snap)
