@@ -61,14 +61,14 @@ def test_every_third_party_import_has_a_floor():
 
 @pytest.mark.parametrize(
     ("version", "refused"),
-    [("0.18.2", True), ("0.19.0rc1", True), ("0.19.0", False), ("0.19.0.post1", False),
+    [("0.29.9", True), ("0.30.0rc1", True), ("0.30.0", False), ("0.30.0.post1", False),
      ("1.0", False), ("garbage", True), (None, True)],
 )  # fmt: skip
 def test_version_problem(version, refused):
     msg = versions.version_problem("foxglove-sdk", version)
     assert (msg is not None) is refused
     if msg:
-        assert "\n" not in msg and "pip install -U 'foxglove-sdk>=0.19'" in msg
+        assert "\n" not in msg and "pip install -U 'foxglove-sdk>=0.30'" in msg
 
 
 def test_too_old_version_refused_with_one_line(monkeypatch):
@@ -77,8 +77,8 @@ def test_too_old_version_refused_with_one_line(monkeypatch):
         importlib.metadata, "version", lambda d: "1.3.0" if d == "bleak-retry-connector" else real(d)
     )
     assert versions.problems() == [
-        "bleak-retry-connector 1.3.0 is too old: pointd needs bleak-retry-connector>=4.0; "
-        "upgrade it with: pip install -U 'bleak-retry-connector>=4.0'"
+        "bleak-retry-connector 1.3.0 is too old: pointd needs bleak-retry-connector>=4.7; "
+        "upgrade it with: pip install -U 'bleak-retry-connector>=4.7'"
     ]
     with pytest.raises(ImportError, match=r"^bleak-retry-connector 1\.3\.0 is too old"):
         versions.require("bleak-retry-connector")
