@@ -589,6 +589,7 @@ class MavlinkRobot:
         self._cmd_pos: Vec3 | None = None
         self._jump_dz = 0.0
         self._jump_vz = 0.0
+        self._jump_ff_until = -math.inf  # the clock time the hop's feed-forward ends
         self._streaming = False
         self._emergency = False
         self._pending: dict[int, asyncio.Future[int]] = {}
@@ -1202,7 +1203,9 @@ class MavlinkRobot:
             mask, yaw = MASK_POSITION_ONLY, 0.0
         else:
             mask, yaw = MASK_POSITION_YAW, yaw_enu_to_ned(self._target_yaw)
-        vd = -self._jump_vz  # NED down velocity
+        # NED down velocity, only within the phase's time: a late wake-up of jump() (a busy
+        # loop) then holds the hop's height instead of climbing on at the feed-forward speed
+        vd = -self._jump_vz if self._clock() < self._jump_ff_until else 0.0
         if vd:
             mask &= ~MASK_VELOCITY_BITS
         self._mav.set_position_target_local_ned_send(
@@ -1462,8 +1465,10 @@ class MavlinkRobot:
             raise DeviceError(f"{self.name}: cannot jump, not flying under driver control")
         h, up, down = self.options.jump_height, self.options.jump_up_s, self.options.jump_down_s
         try:
+            self._jump_ff_until = self._clock() + up
             self._jump_dz, self._jump_vz = h, h / up
             await asyncio.sleep(up)
+            self._jump_ff_until = self._clock() + down
             self._jump_dz, self._jump_vz = 0.0, -h / down
             await asyncio.sleep(down)
         finally:

@@ -18,6 +18,7 @@ import wave
 from typing import Any
 
 from drivers.passive import PassiveObserver
+from pointd.core.engine import MAX_AGO_S
 from pointd.core.speech import GRAMMAR, NUMBER_WORDS, WAKE_WORDS
 from pointd.runtime import versions
 
@@ -62,9 +63,12 @@ class SpokenCommands:
         self.sup, self.user = supervisor, user
         self.heard: list[dict] = []
 
-    def on_text(self, text: str, recognizer_s: float = 0.0) -> dict:
-        """Send `text` as `say`; returns (and reports) what became of it."""
+    def on_text(self, text: str, recognizer_s: float = 0.0, heard_at: float | None = None) -> dict:
+        """Send `text`, heard at `heard_at` (time.monotonic), as `say`; returns (and reports)
+        what became of it."""
         args: dict[str, Any] = {"text": text}
+        if heard_at is not None:
+            args["spoken_s_ago"] = min(max(time.monotonic() - heard_at, 0.0), MAX_AGO_S)
         if self.user is not None:
             args["user"] = self.user
         t0 = time.monotonic()
@@ -163,7 +167,7 @@ class Listener(PassiveObserver):
             if text and text != "[unk]":
                 latency = time.monotonic() - t_in
                 assert self._loop is not None and self.commands is not None
-                self._loop.call_soon_threadsafe(self.commands.on_text, text, latency)
+                self._loop.call_soon_threadsafe(self.commands.on_text, text, latency, t_in)
 
 
 def read_wav(path: str, samplerate: int = 16000) -> bytes:

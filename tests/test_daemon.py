@@ -316,13 +316,32 @@ async def test_tick_schedule_is_drift_free_and_skips_missed_slots():
     assert await run_for(sup, 1.2) == 0
     t = rec.ticks
     period = 0.02
-    # every tick sits on the absolute grid start + k * period (no accumulated drift)
+    # ticks sit on the absolute grid start + k * period (no accumulated drift); the median, as
+    # a loaded machine delays single ticks (the schedule itself is checked exactly below)
     phase = [((ti - t[0]) / period) % 1.0 for ti in t]
-    off = [min(p, 1 - p) * period for p in phase]
-    assert sorted(off)[int(0.9 * len(off))] < 0.005, max(off)
+    off = sorted(min(p, 1 - p) * period for p in phase)
+    assert off[len(off) // 2] < 0.005, off
     assert sup.overruns >= 2  # the 50 ms ticks skipped slots instead of bunching up
-    gaps = [b - a for a, b in zip(t, t[1:], strict=False)]
-    assert min(gaps) > 0.01  # no burst of catch-up ticks
+    gaps = sorted(b - a for a, b in zip(t, t[1:], strict=False))
+    assert gaps[len(gaps) // 10] > 0.01, gaps  # no burst of catch-up ticks
+
+
+def test_skip_missed_keeps_the_grid_and_never_bunches():
+    from pointd.runtime.daemon import skip_missed
+
+    assert skip_missed(1.0, 0.99, 0.02) == (0, 1.0)  # on time: nothing skipped
+    assert skip_missed(1.0, 1.0, 0.02) == (0, 1.0)
+    missed, nxt = skip_missed(1.0, 1.05, 0.02)  # a 50 ms tick: slots 1.00, 1.02, 1.04 missed
+    assert missed == 3 and nxt == pytest.approx(1.06)
+    period, start, deadline, now, k = 0.02, 0.0, 0.02, 0.0, 1
+    for work in [0.001, 0.05, 0.0, 0.033, 0.019, 0.2, 0.0]:  # tick durations
+        now = max(now, deadline) + work
+        missed, deadline = skip_missed(deadline, now, period)
+        k += missed
+        assert deadline >= now and deadline - now <= period + 1e-12  # next slot, not a burst
+        assert (deadline - start) / period == pytest.approx(round((deadline - start) / period))
+        deadline += period
+        k += 1
 
 
 async def test_failing_engine_tick_is_counted_not_fatal():

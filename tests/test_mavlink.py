@@ -252,6 +252,34 @@ async def test_takeoff_follow_jump_led_land(autopilot, caplog):
         await stop(f)
 
 
+async def test_a_late_jump_phase_holds_the_hop_height(monkeypatch):
+    """A busy loop wakes jump() late from its up phase: the feed-forward ends on time anyway,
+    so the vehicle holds the hop's height instead of climbing on (was 0.27 m for 0.08 m)."""
+    f = await start("ardupilot")
+    r, v = f.robot, f.vehicle
+    try:
+        await r.takeoff(1.0)
+        await r.hover()
+        await wait_until(lambda: abs(v.velocity[2]) < 0.01, 5.0, "settled")
+        z0 = vehicle_enu(v)[2]
+        real = asyncio.sleep
+
+        async def late(delay, *a, **k):  # the up phase's sleep returns 0.4 s late
+            return await real(delay + 0.4 if delay == r.options.jump_up_s else delay, *a, **k)
+
+        monkeypatch.setattr(asyncio, "sleep", late)
+        zs = []
+        jump = asyncio.create_task(r.jump())
+        while not jump.done():
+            zs.append(vehicle_enu(v)[2])
+            await real(0.01)
+        await jump
+        monkeypatch.undo()
+        assert 0.04 <= max(zs) - z0 <= 0.12, max(zs) - z0
+    finally:
+        await stop(f)
+
+
 @pytest.mark.parametrize(
     "autopilot,result", [("ardupilot", "MAV_RESULT_FAILED"), ("px4", "MAV_RESULT_DENIED")]
 )
@@ -296,30 +324,33 @@ async def test_ardupilot_takeoff_above_fence_refused():
     "autopilot,failsafe_modes", [("ardupilot", ("LAND",)), ("px4", ("RTL", "LAND"))]
 )
 async def test_link_loss_is_a_state_then_failsafe_and_reconnect(autopilot, failsafe_modes):
-    f = await start(autopilot, gcs_timeout=1.0)
+    # The GCS heartbeat is 1 Hz, so the vehicle's GCS timeout must be well above 1 s (ArduPilot's
+    # FS_GCS_TIMEOUT defaults to 5 s, PX4's COM_DL_LOSS_T to 10 s) or it fires while connected.
+    f = await start(autopilot, gcs_timeout=2.5)
     r, v = f.robot, f.vehicle
     try:
         await r.takeoff(1.0)
+        assert not v.failsafe
         r.send_setpoint(Setpoint(0.0, (0.5, 0.0, 1.0)))
         await asyncio.sleep(0.3)
         v.go_silent()
-        await wait_until(lambda: LinkState.STALE in f.sink.link_states(), 1.0, "stale")
-        await wait_until(lambda: r.link_state == LinkState.DISCONNECTED, 2.0, "disconnected")
+        await wait_until(lambda: LinkState.STALE in f.sink.link_states(), 10.0, "stale")
+        await wait_until(lambda: r.link_state == LinkState.DISCONNECTED, 10.0, "disconnected")
         sent = r.stats["setpoints_sent"]
-        await wait_until(lambda: v.failsafe == "gcs loss", 2.0, "vehicle GCS failsafe")
+        await wait_until(lambda: v.failsafe == "gcs loss", 10.0, "vehicle GCS failsafe")
         assert r.stats["setpoints_sent"] == sent  # nothing streamed to a dead link
         assert v.mode in failsafe_modes
         with pytest.raises(DeviceError, match="not connected"):
             await r.land()
         v.go_silent(False)
-        await wait_until(lambda: r.link_state == LinkState.CONNECTED, 3.0, "reconnected")
+        await wait_until(lambda: r.link_state == LinkState.CONNECTED, 10.0, "reconnected")
         assert r.stats["reconnects"] >= 1
         await wait_until(
-            lambda: r.flight_state in (FlightState.LANDING, FlightState.LANDED), 2.0, "landing seen"
+            lambda: r.flight_state in (FlightState.LANDING, FlightState.LANDED), 10.0, "landing"
         )
         assert r.mode in failsafe_modes
         await wait_until(
-            lambda: r.flight_state == FlightState.LANDED, 3.0, "landed by the failsafe"
+            lambda: r.flight_state == FlightState.LANDED, 15.0, "landed by the failsafe"
         )
         r.send_setpoint(Setpoint(0.0, (3.0, 3.0, 2.0)))  # old control is gone after the loss
         assert r.stats["setpoints_ignored"] >= 1

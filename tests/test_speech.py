@@ -123,6 +123,22 @@ def test_you_selects_the_pointed_robot_and_lights_it():
     assert w.engine.snapshot(w.t)["voice"]["selected"] == {"participant": ["cf2"]}
 
 
+def test_pointing_must_be_fresh_when_the_words_were_spoken():
+    """A recognizer's text arrives after the speech, and a busy loop may run it before newer
+    samples: pointing fresh at the time of speaking counts, pointing older than that does not."""
+    w = _hovering_world()
+    late = w.t + 0.3  # the command runs 0.3 s after the last sample the engine saw
+    with pytest.raises(CommandError, match="no fresh pointing"):
+        w.engine.command("say", {"text": "You!"}, late)
+    reply = w.engine.command("say", {"text": "You!", "spoken_s_ago": 0.3}, late)
+    assert reply["selected"] == ["cf2"]
+    with pytest.raises(CommandError, match="no fresh pointing"):  # spoken before the last sample
+        w.engine.command("say", {"text": "You!", "spoken_s_ago": 0.1}, w.t + 1.0)
+    for bad in (-0.1, 2.5, "0.3", True, None):
+        with pytest.raises(CommandError, match="spoken_s_ago: seconds since the words"):
+            w.engine.command("say", {"text": "You!", "spoken_s_ago": bad}, w.t)
+
+
 def test_you_and_another_n_takes_the_nearest_and_refuses_too_many():
     w = _hovering_world()
     assert _say(w, "You and another 1!")["selected"] == ["cf2", "cf3"]  # cf3 is 1.2 m away, cf1 1.7

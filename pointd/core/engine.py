@@ -424,8 +424,15 @@ class Engine:
 
     def _cmd_say(self, fx: Effects, args: dict, t: float) -> dict:
         u = self._arg_user(args)
+        ago = args.get("spoken_s_ago", 0.0)
+        if isinstance(ago, bool) or not isinstance(ago, int | float) or not 0 <= ago <= MAX_AGO_S:
+            raise CommandError(
+                f"spoken_s_ago: seconds since the words were spoken, 0 to {MAX_AGO_S:g}; "
+                f"got {ago!r}"
+            )
         try:
-            return {"user": u.name, **self.extras.say(self.core, fx, u.name, args.get("text"), t)}
+            said = self.extras.say(self.core, fx, u.name, args.get("text"), t, float(ago))
+            return {"user": u.name, **said}
         except ValueError as exc:  # not understood, or refused: the message says which
             raise CommandError(str(exc)) from None
 
@@ -504,6 +511,10 @@ class Engine:
         out, self._events = self._events, []
         return out
 
+
+#: How far back (s) a spoken command may say its words were spoken (`say`'s `spoken_s_ago`):
+#: a recognizer's endpointing and decoding take a few hundred ms.
+MAX_AGO_S = 2.0
 
 #: A robot higher than this (m, in its own frame) counts as airborne for `reset`.
 RESET_MAX_HEIGHT_M = 0.2

@@ -34,10 +34,13 @@ class Modalities:
         self.markers = MarkersFlow(config.markers)
         self._fx = Effects()  # what inputs between ticks caused (a things button press)
 
-    def say(self, core: Interaction, fx: Effects, user: str, text: object, t: float) -> dict:
-        """Parse and carry out an utterance; raises speech.NotUnderstood or voice.Refused."""
+    def say(
+        self, core: Interaction, fx: Effects, user: str, text: object, t: float, ago: float = 0.0
+    ) -> dict:
+        """Parse and carry out an utterance spoken `ago` s before `t`; raises
+        speech.NotUnderstood or voice.Refused."""
         utt = parse(text)  # type: ignore[arg-type]  (parse refuses non-strings itself)
-        return self.voice.execute(core, fx, user, utt, t)
+        return self.voice.execute(core, fx, user, utt, t, ago)
 
     def on_button(self, core: Interaction, user: str, pressed: bool, button: int, t: float) -> bool:
         """True if a modality took this button event (the flows then never see it).

@@ -55,10 +55,18 @@ class VoiceFlow:
 
     # ----------------------------------------------------------------- commands
 
-    def execute(self, core: Interaction, fx: Effects, user: str, utt: Utterance, t: float) -> dict:
-        """Carry out `utt` for `user` now; returns the reply, raises Refused."""
+    def execute(
+        self, core: Interaction, fx: Effects, user: str, utt: Utterance, t: float, ago: float = 0.0
+    ) -> dict:
+        """Carry out `utt`, spoken `ago` s before `t`, for `user` now; returns the reply, raises
+        Refused.
+
+        The pointing must be fresh when the words were spoken, not when the command runs: a
+        recognizer hands its text over a few hundred ms after the speech, and a busy loop may
+        run the command before the samples queued meanwhile.
+        """
         u = core.users[user]
-        if core.is_stale(u, t) or u.ray is None:
+        if core.is_stale(u, t - ago) or u.ray is None:
             raise Refused(f"{utt.text!r}: no fresh pointing from {user}'s wearable")
         handler = getattr(self, f"_{utt.verb}")
         reply = handler(core, fx, user, utt, t)

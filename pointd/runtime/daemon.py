@@ -193,6 +193,18 @@ class _ImuSink:
         self._sup._input("imu_battery", self._name, battery, self._sup.engine.on_imu_battery)
 
 
+def skip_missed(deadline: float, now: float, period: float) -> tuple[int, float]:
+    """(slots missed, next deadline) for a tick loop that is due at `deadline` at `now`.
+
+    Why: a late tick skips the slots it missed instead of bunching catch-up ticks, and the
+    next deadline stays on the grid (deadline + whole periods), so the schedule never drifts.
+    """
+    if now <= deadline:
+        return 0, deadline
+    missed = int((now - deadline) / period) + 1
+    return missed, deadline + missed * period
+
+
 class _RobotSink:
     """Forwards one robot's telemetry to the engine under the robot's name."""
 
@@ -648,12 +660,9 @@ class Supervisor:
                     offset += shift
                     deadline += shift
                 collector.after_tick(deadline - loop.time())
-                now = loop.time()
-                if now > deadline:  # overrun: skip the missed slots, keep the phase
-                    missed = int((now - deadline) / self.period) + 1
-                    self.overruns += missed
-                    k += missed
-                    deadline += missed * self.period
+                missed, deadline = skip_missed(deadline, loop.time(), self.period)
+                self.overruns += missed
+                k += missed
                 await asyncio.sleep(max(0.0, deadline - loop.time()))
         finally:
             collector.close()

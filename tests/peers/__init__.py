@@ -12,11 +12,20 @@ from collections.abc import Callable
 
 from pointd.core.types import Battery, FlightState, LinkState, LinkStatus, Pose
 
+#: The shortest deadline wait_until gives a condition (s).
+MIN_WAIT_S = 10.0
+
 
 async def wait_until(
     predicate: Callable[[], object], timeout: float = 5.0, what: str = "condition"
 ) -> None:
-    """Poll `predicate()` every 10 ms; AssertionError naming `what` on timeout."""
+    """Poll `predicate()` every 10 ms; AssertionError naming `what` on timeout.
+
+    The deadline is at least MIN_WAIT_S whatever `timeout` says: it is how long to wait before
+    calling something broken on a busy machine, never a timing assertion (a test that checks a
+    latency measures it and asserts on the number).
+    """
+    timeout = max(timeout, MIN_WAIT_S)
     deadline = asyncio.get_running_loop().time() + timeout
     while not predicate():
         if asyncio.get_running_loop().time() > deadline:
