@@ -20,7 +20,8 @@ from pathlib import Path
 import pytest
 
 from pointd.client import Client
-from tests.test_bus_schema import free_port, sim_config, wait_for
+from tests.test_bus_schema import free_port, sim_config
+from tests.test_bus_schema import wait_for as _wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 CHROMIUM = "/usr/bin/chromium"
@@ -40,8 +41,25 @@ if not (os.access(CHROMIUM, os.X_OK) and os.access(DRIVER, os.X_OK)):
         "chromium-driver (.ci/run does)",
         allow_module_level=True,
     )
+from selenium.common.exceptions import (  # noqa: E402
+    NoSuchElementException,
+    StaleElementReferenceException,
+)
 from selenium.webdriver.chrome.service import Service  # noqa: E402
 from selenium.webdriver.common.by import By  # noqa: E402
+
+
+def wait_for(predicate, timeout: float, what: str) -> None:
+    """wait_for on the page: an element not there yet, or replaced by a page load between
+    finding it and reading it, counts as "not yet"."""
+
+    def ready() -> object:
+        try:
+            return predicate()
+        except (NoSuchElementException, StaleElementReferenceException):
+            return False
+
+    _wait_for(ready, timeout, what)
 
 
 def start(argv: list[str], env: dict, log: Path) -> subprocess.Popen:
