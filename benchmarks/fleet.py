@@ -1,4 +1,4 @@
-"""Fleet benchmark: N daemons x M robots through a Zenoh router on loopback, in one process.
+"""Fleet benchmark: N daemons x M robots through a Zenoh router on loopback.
 
 Each daemon serves M simulated robots and has U simulated people; person k of daemon i flies
 robot k of daemon i+1 (a robot of another daemon), so every setpoint crosses the router. It
@@ -14,26 +14,37 @@ measures
     from the fault to the robot daemon's hold, per robot (p50/max, ms).
 Targets: p99 < 10 ms; 3 daemons x 10 robots within one core; every race one owner; hold < 0.5 s.
 
+By default everything runs in one process, so all daemons share one event loop and one GIL: a
+daemon's setpoint waits behind the other daemons' ticks, which is most of the tail. With
+`--processes` each daemon (with its robots and simulated people) runs in an OS process of its
+own and the router in another, as on a field team's laptops; it measures the streaming part
+(latency with its split, CPU of all processes together from /proc, per daemon with the worst
+next to the median) and leaves races and partitions to the in-process mode. Sender and
+receiver stamps are both CLOCK_MONOTONIC, which is one clock for every process of a machine.
+
 Usage: python -m benchmarks.fleet [--daemons 3] [--robots 10] [--users 3] [--seconds 10]
-       [--races 1000] [--partitions 5] [--quick] [--out results/fleet.json]
+       [--races 1000] [--partitions 5] [--quick] [--processes] [--out results/fleet.json]
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import logging
 import math
 import os
 import platform
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from pointd.runtime.devices import DeviceError
-from pointd.sim.fleet import FleetRig, remote_robot, sim_robot, sim_user
+from pointd.sim.fleet import FleetRig, free_port, remote_robot, router_config, sim_robot, sim_user
 
 FRAME = (2.0, 0.0, 0.0, 0.0)  # every robot's {R} 2 m in front of its person
 
@@ -101,34 +112,46 @@ class Fleet:
 
     async def start(self) -> None:
         for i in range(self.n):
-            m = await self.rig.start(self.config(i))
-            self.hook(m)
-            self.members.append(m)
+            await self.start_one(i)
+
+    async def start_one(self, i: int):
+        m = await self.rig.start(self.config(i))
+        self.hook(m)
+        self.members.append(m)
+        return m
 
     def server_of(self, i: int):
         return self.rig.members[f"d{(i + 1) % self.n}"]
 
     async def engage_all(self) -> None:
         for i, m in enumerate(self.members):
-            for k in range(self.u):
-                r = f"r{k}"
-                await _until(lambda m=m, r=r: m.sup.engine.core.robots[r].pose is not None, 15, f"d{i}/{r} telemetry")
-                if m.sup.engine.core.robots[r].mode.value == "landed":
-                    await m.sup.serve("takeoff", {"robot": r})
+            await self.take_off(i, m)
         for i, m in enumerate(self.members):
             srv = self.server_of(i)
-            for k in range(self.u):
-                r, user = f"r{k}", f"u{i}_{k}"
-                if m.fleet.remotes[r].lease is not None and m.sup.engine.core.users[user].robot == r:
-                    continue
-                self.engagements += 1
-                tr = m.sup.engine.core.robots[r]
-                await _until(lambda tr=tr: tr.mode.value == "autonomous", 20,
-                             f"d{i}/{r} airborne (mode {tr.mode}, flight {tr.flight}, link {tr.link}, "
-                             f"pose age {m.sup.clock() - tr.pose.t:.2f} s, state {m.fleet.remotes[r].state})")  # fmt: skip
-                await _until(lambda m=m, user=user: not m.sup.engine.core.is_stale(m.sup.engine.core.users[user], m.sup.clock()), 5, "IMU")
-                await m.sup.serve("engage", {"user": user, "robot": r})
-                await _until(lambda srv=srv, k=k: f"cf{k}" in srv.fleet.server.leases, 5, f"lease cf{k}")
+            await self.engage(i, m, lambda k, srv=srv: f"cf{k}" in srv.fleet.server.leases)
+
+    async def take_off(self, i: int, m) -> None:
+        """Take daemon i's remote robots off (the robots of daemon i+1 its people fly)."""
+        for k in range(self.u):
+            r = f"r{k}"
+            await _until(lambda m=m, r=r: m.sup.engine.core.robots[r].pose is not None, 15, f"d{i}/{r} telemetry")
+            if m.sup.engine.core.robots[r].mode.value == "landed":
+                await m.sup.serve("takeoff", {"robot": r})
+
+    async def engage(self, i: int, m, leased) -> None:
+        """Engage each person of daemon i on its remote robot; `leased(k)`: the lease of cf{k} is granted."""
+        for k in range(self.u):
+            r, user = f"r{k}", f"u{i}_{k}"
+            if m.fleet.remotes[r].lease is not None and m.sup.engine.core.users[user].robot == r:
+                continue
+            self.engagements += 1
+            tr = m.sup.engine.core.robots[r]
+            await _until(lambda tr=tr: tr.mode.value == "autonomous", 20,
+                         f"d{i}/{r} airborne (mode {tr.mode}, flight {tr.flight}, link {tr.link}, "
+                         f"pose age {m.sup.clock() - tr.pose.t:.2f} s, state {m.fleet.remotes[r].state})")  # fmt: skip
+            await _until(lambda m=m, user=user: not m.sup.engine.core.is_stale(m.sup.engine.core.users[user], m.sup.clock()), 5, "IMU")
+            await m.sup.serve("engage", {"user": user, "robot": r})
+            await _until(lambda k=k: leased(k), 5, f"lease cf{k}")
 
     async def wiggle(self, stop: asyncio.Event) -> None:
         """Keep every person pointing around (a still arm would start the landing countdown)."""
@@ -258,6 +281,178 @@ async def main(args: argparse.Namespace) -> dict:
     return out
 
 
+# -- one process per daemon ------------------------------------------------------------------
+
+
+def _cpu_s(pid: int) -> float:
+    """CPU seconds (user + system, all threads) of a process so far, from /proc/<pid>/stat."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+async def _line() -> str:
+    return (await asyncio.to_thread(sys.stdin.readline)).strip()
+
+
+def _say(**msg: object) -> None:
+    print(json.dumps(msg), flush=True)
+
+
+async def router_main(endpoint: str) -> None:
+    """`--role router`: the fleet's Zenoh router alone, until stdin closes."""
+    router = await asyncio.to_thread(zenoh.open, router_config(endpoint))
+    _say(ready="router")
+    await asyncio.to_thread(sys.stdin.read)
+    await asyncio.to_thread(router.close)
+
+
+async def daemon_main(args: argparse.Namespace) -> None:
+    """`--role daemon --index i`: daemon d<i> with its robots and people; the parent steps it
+    through engage / record / stop over stdin and reads one JSON line after each."""
+    logging.basicConfig(level=logging.ERROR)
+    rig = FleetRig()
+    rig.endpoint = args.endpoint  # the router process's
+    fleet = Fleet(rig, args.daemons, args.robots, args.users)
+    i = args.index
+    m = await fleet.start_one(i)
+    _say(ready=m.node)
+    stop = asyncio.Event()
+    wig = None
+    try:
+        while (cmd := await _line()) not in ("", "quit"):
+            if cmd == "engage":
+                await fleet.take_off(i, m)
+                await fleet.engage(i, m, lambda k: m.fleet.remotes[f"r{k}"].lease is not None)
+                if wig is None:
+                    wig = asyncio.create_task(fleet.wiggle(stop))
+                _say(engaged=m.node, engagements=fleet.engagements)
+            elif cmd == "record":
+                fleet.lat, fleet.wire, fleet.queue = [], [], []
+                fleet.recording = True
+                c0, w0 = time.process_time(), time.monotonic()
+            elif cmd == "stop":
+                fleet.recording = False
+                cpu = (time.process_time() - c0) / (time.monotonic() - w0)
+                _say(node=m.node, lat=fleet.lat, wire=fleet.wire, queue=fleet.queue, cpu_cores=cpu,
+                     streams=len(m.fleet.server.leases), rejected=m.fleet.server.rejected)  # fmt: skip
+    finally:
+        stop.set()
+        if wig is not None:
+            await wig
+        await rig.close()
+
+
+class _Child:
+    """A benchmark process the parent steps through JSON lines."""
+
+    def __init__(self, proc: asyncio.subprocess.Process, what: str) -> None:
+        self.proc, self.what = proc, what
+
+    async def read(self, timeout: float) -> dict:
+        try:
+            line = await asyncio.wait_for(self.proc.stdout.readline(), timeout)
+        except TimeoutError:
+            raise RuntimeError(f"{self.what}: no answer within {timeout} s") from None
+        if not line:
+            err = (await self.proc.stderr.read()).decode(errors="replace").strip().splitlines()
+            raise RuntimeError(f"{self.what} exited ({err[-1] if err else 'no message'})")
+        return json.loads(line)
+
+    def send(self, cmd: str) -> None:
+        self.proc.stdin.write(cmd.encode() + b"\n")
+
+    async def end(self) -> None:
+        if self.proc.returncode is None:
+            with contextlib.suppress(BrokenPipeError, ConnectionResetError):
+                self.proc.stdin.write(b"quit\n")
+                self.proc.stdin.close()
+            try:
+                await asyncio.wait_for(self.proc.wait(), 20)
+            except TimeoutError:
+                self.proc.kill()
+                await self.proc.wait()
+
+
+async def _spawn(what: str, *argv: str) -> _Child:
+    root = Path(__file__).resolve().parents[1]
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "benchmarks.fleet", *argv, cwd=root,
+        stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE, limit=1 << 26,
+    )  # fmt: skip
+    return _Child(proc, what)
+
+
+async def processes_main(args: argparse.Namespace) -> dict:
+    """The router and each daemon in a process of its own; this process only steps them."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out: dict = {"mode": "processes", "daemons": args.daemons, "robots_per_daemon": args.robots,
+                 "users_per_daemon": args.users, "seconds": args.seconds, "host": platform.node(), "cpus": os.cpu_count()}  # fmt: skip
+    common = ["--endpoint", endpoint, "--daemons", str(args.daemons), "--robots", str(args.robots), "--users", str(args.users)]
+    children: list[_Child] = []
+    try:
+        router = await _spawn("router", "--role", "router", *common)
+        children.append(router)
+        await router.read(30)
+        daemons = [await _spawn(f"daemon d{i}", "--role", "daemon", "--index", str(i), *common) for i in range(args.daemons)]
+        children += daemons
+        for d in daemons:
+            await d.read(60)
+        for d in daemons:
+            d.send("engage")
+        for d in daemons:
+            await d.read(120)
+        await asyncio.sleep(1.0)
+        pids = [c.proc.pid for c in children]
+        for d in daemons:
+            d.send("record")
+        c0, w0 = sum(_cpu_s(p) for p in pids), time.monotonic()
+        router_c0 = _cpu_s(router.proc.pid)
+        await asyncio.sleep(args.seconds)
+        wall = time.monotonic() - w0
+        cpu = (sum(_cpu_s(p) for p in pids) - c0) / wall
+        router_cpu = (_cpu_s(router.proc.pid) - router_c0) / wall
+        for d in daemons:
+            d.send("stop")
+        per = [await d.read(60) for d in daemons]
+    finally:
+        for c in reversed(children):
+            await c.end()
+    lat = [x for r in per for x in r["lat"]]
+    out["sample_to_setpoint"] = _pct(lat)
+    out["sample_to_zenoh_callback"] = _pct([x for r in per for x in r["wire"]])
+    out["loop_queue"] = _pct([x for r in per for x in r["queue"]])
+    out["setpoints_per_s"] = len(lat) / args.seconds
+    out["cpu_cores"] = cpu
+    out["router_cpu_cores"] = router_cpu
+    out["streams"] = sum(r["streams"] for r in per)
+    out["streams_engaged"] = args.daemons * args.users
+    out["per_daemon"] = {r["node"]: {"sample_to_setpoint": _pct(r["lat"]), "sample_to_zenoh_callback": _pct(r["wire"]),
+                                     "loop_queue": _pct(r["queue"]), "cpu_cores": r["cpu_cores"], "streams": r["streams"],
+                                     "rejected": r["rejected"]} for r in per}  # fmt: skip
+    pd = out["per_daemon"]
+    worst = max(pd, key=lambda n: pd[n]["sample_to_setpoint"].get("p99_ms", math.inf))
+    p99s = [v["sample_to_setpoint"].get("p99_ms", math.inf) for v in pd.values()]
+    cpus = [v["cpu_cores"] for v in pd.values()]
+    out["daemon_p99_ms"] = {"median": float(np.median(p99s)), "worst": max(p99s), "worst_daemon": worst}
+    out["daemon_cpu_cores"] = {"median": float(np.median(cpus)), "worst": max(cpus)}
+    s, w, q = out["sample_to_setpoint"], out["sample_to_zenoh_callback"], out["loop_queue"]
+    print(f"{args.daemons} daemons x {args.robots} robots in {args.daemons} processes + a router process, "
+          f"{out['streams']}/{out['streams_engaged']} cross-daemon streams: sample-to-setpoint p50 {s['p50_ms']:.2f} ms, "
+          f"p99 {s['p99_ms']:.2f} ms, max {s['max_ms']:.2f} ms ({s['n']} setpoints); "
+          f"CPU {cpu:.2f} cores all processes (router {router_cpu:.2f})")  # fmt: skip
+    print(f"  of which sample -> Zenoh callback p50 {w['p50_ms']:.2f} / p99 {w['p99_ms']:.2f} ms, "
+          f"waiting for the robot daemon's loop p50 {q['p50_ms']:.2f} / p99 {q['p99_ms']:.2f} ms")  # fmt: skip
+    dp, dc = out["daemon_p99_ms"], out["daemon_cpu_cores"]
+    print(f"  per robot daemon: p99 median {dp['median']:.2f} ms, worst {dp['worst']:.2f} ms ({worst}); "
+          f"CPU median {dc['median']:.2f}, worst {dc['worst']:.2f} cores")  # fmt: skip
+    out["targets"] = {
+        "p99_below_10_ms": s.get("p99_ms", math.inf) < 10.0,
+        "within_one_core": cpu < 1.0,
+        "every_stream_engaged": out["streams"] == out["streams_engaged"],
+    }
+    return out
+
+
 def cli() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--daemons", type=int, default=3)
@@ -267,15 +462,29 @@ def cli() -> None:
     p.add_argument("--races", type=int, default=1000)
     p.add_argument("--partitions", type=int, default=5)
     p.add_argument("--quick", action="store_true", help="3 s, 200 races, 2 partitions")
-    p.add_argument("--out", default="results/fleet.json")
+    p.add_argument("--processes", action="store_true", help="each daemon and the router in an OS process of its own (streaming only)")
+    p.add_argument("--out", default=None, help="JSON results (default results/fleet.json, with --processes results/fleet_processes.json)")
+    p.add_argument("--role", choices=("router", "daemon"), help=argparse.SUPPRESS)
+    p.add_argument("--index", type=int, default=0, help=argparse.SUPPRESS)
+    p.add_argument("--endpoint", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.robots <= args.users:
         p.error("--robots must exceed --users (the races use a robot nobody flies)")
+    if args.daemons < 2:
+        p.error("--daemons must be at least 2 (people fly the next daemon's robots)")
+    if args.role == "router":
+        return asyncio.run(router_main(args.endpoint))
+    if args.role == "daemon":
+        return asyncio.run(daemon_main(args))
     if args.quick:
         args.seconds, args.races, args.partitions = 3.0, 200, 2
-    out = asyncio.run(main(args))
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2))
+    try:
+        out = asyncio.run(processes_main(args) if args.processes else main(args))
+    except RuntimeError as exc:
+        sys.exit(f"fleet benchmark failed: {exc}")
+    path = Path(args.out or ("results/fleet_processes.json" if args.processes else "results/fleet.json"))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=2))
     print("targets: " + ", ".join(f"{k} {'yes' if v else 'NO'}" for k, v in out["targets"].items()))
 
 
