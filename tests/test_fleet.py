@@ -323,3 +323,61 @@ async def test_keep_out_around_a_person_of_a_third_daemon():
         assert lab.fleet.server.gates["cf1"].clipped > 0
         assert closest > keep_out - 0.1, (closest, keep_out)
         assert bob.fleet.remotes["c1"].people  # crew reports bob for cf1
+
+
+async def test_pointctl_watch_fleet_redraws_as_leases_change():
+    """A real pointctl process watches the fleet: cf1 free, then owned by ops/alice after the
+    engage, then free again after the release; a daemon that stops vanishes with its robots."""
+    import os
+    import signal
+    import sys
+    from pathlib import Path
+
+    async with FleetRig() as rig:
+        lab, field, ops = await three(rig)
+        root = Path(__file__).resolve().parents[1]
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-c", "from pointd.cli.pointctl import main; main()", "--connect", rig.endpoint, "watch", "--fleet", "--rate", "20",
+            cwd=root, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+        )  # fmt: skip
+        frames: list[list[str]] = []
+
+        async def frame_where(pred, what: str) -> list[str]:
+            deadline = time.monotonic() + 20
+            lines: list[str] = []
+            while time.monotonic() < deadline:
+                line = (await asyncio.wait_for(proc.stdout.readline(), 20)).decode()
+                assert line, (await proc.stderr.read()).decode()
+                if line.strip():
+                    lines.append(line.rstrip("\n"))
+                    continue
+                frames.append(lines)  # a blank line ends a frame when stdout is not a terminal
+                if pred(lines):
+                    return lines
+                lines = []
+            raise AssertionError(f"no frame with {what}: {frames[-3:]}")
+
+        def robot(lines: list[str], name: str) -> str:
+            return next((ln for ln in lines if ln.startswith(f"robot {name}: ")), "")
+
+        try:
+            first = await frame_where(lambda ls: robot(ls, "lab/cf1").endswith("owner free"), "cf1 free")
+            assert first[0] == "fleet: 3 daemons, 2 robots", first
+            assert any(ln.startswith("daemon ops: users alice") and "remote r1=lab/cf1, r2=field/bb1" in ln for ln in first), first
+            await fly(ops, "r1", lab, "cf1")
+            await engage(ops, "r1", lab, "cf1")
+            owned = await frame_where(lambda ls: robot(ls, "lab/cf1").endswith("owner ops/alice"), "cf1 owned by ops/alice")
+            assert robot(owned, "lab/cf1").startswith("robot lab/cf1: autonomous (flying)"), owned
+            assert any(ln.startswith("event lab/cf1: granted") and "holder ops/alice" in ln for ln in owned), owned
+            await ops.sup.serve("release", {"user": "alice"})
+            freed = await frame_where(lambda ls: robot(ls, "lab/cf1").endswith("owner free"), "cf1 free again")
+            assert any(ln.startswith("event lab/cf1: released") for ln in freed), freed
+            await rig.stop("field")
+            gone = await frame_where(lambda ls: ls[0] == "fleet: 2 daemons, 1 robots", "field gone")
+            assert not robot(gone, "field/bb1") and not any(ln.startswith("daemon field") for ln in gone), gone
+        finally:
+            if proc.returncode is None:
+                os.kill(proc.pid, signal.SIGINT)
+            rc = await asyncio.wait_for(proc.wait(), 20)
+        assert rc == 0, rc
+        assert b"Traceback" not in await proc.stderr.read()

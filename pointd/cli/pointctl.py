@@ -534,7 +534,7 @@ def status(ctx: Ctx, as_json: bool, fleet: bool) -> None:
 
 def fleet_status(ctx: Ctx, as_json: bool) -> int:
     """`status --fleet`: one line per daemon and per robot, with its owner (pointd.runtime.fleet)."""
-    from pointd.runtime.fleet import collect_fleet
+    from pointd.runtime.fleet import collect_fleet, render_fleet
 
     try:
         with session(ctx) as s:
@@ -547,29 +547,19 @@ def fleet_status(ctx: Ctx, as_json: bool) -> int:
     if as_json:
         click.echo(json.dumps(seen, indent=2, sort_keys=True))
         return EXIT_OK
-    for node in seen["alive"]:
-        info = seen["nodes"].get(node, {})
-        users = ", ".join(
-            f"{u} ({v.get('state')}{' -> ' + v['engaged_robot'] if v.get('engaged_robot') else ''})"
-            for u, v in sorted(info.get("users", {}).items())
-        )
-        remotes = ", ".join(f"{n}={uri}" for n, uri in sorted(info.get("remotes", {}).items()))
-        click.echo(f"daemon {node}: users {users or 'none'}; robots {', '.join(info.get('robots', [])) or 'none'}"
-                   + (f"; remote {remotes}" if remotes else ""))  # fmt: skip
-    for name, st in sorted(seen["robots"].items()):
-        o = st.get("owner")
-        owner = "free" if not o else f"{o.get('node')}/{o.get('user')}"
-        click.echo(f"robot {name}: {st.get('mode')} ({st.get('flight')}), link {_link(st.get('link'))}, "
-                   f"battery {_battery(st.get('battery'))}, owner {owner}")  # fmt: skip
+    click.echo("\n".join(render_fleet(seen)))
     return EXIT_OK
 
 
 @cli.command()
 @click.option("--count", default=0, type=int, help="Stop after N updates (0: until Ctrl-C).")
 @click.option("--rate", default=5.0, show_default=True, type=float, help="Redraws per second.")
+@click.option("--fleet", is_flag=True, help="Every daemon, user, robot and owner of the fleet, redrawn as it changes (--connect the router).")
 @click.pass_obj
-def watch(ctx: Ctx, count: int, rate: float) -> None:
+def watch(ctx: Ctx, count: int, rate: float, fleet: bool) -> None:
     """Live view of users, robots and localization (signed state only)."""
+    if fleet:
+        sys.exit(fleet_watch(ctx, count, rate))
     tty = sys.stdout.isatty()
     seen = 0
     last_draw = -1e9
@@ -607,6 +597,25 @@ def watch(ctx: Ctx, count: int, rate: float) -> None:
         sys.exit(_fail(exc))
     except KeyboardInterrupt:
         pass
+
+
+def fleet_watch(ctx: Ctx, count: int, rate: float) -> int:
+    """`watch --fleet`: pointd.runtime.fleet.watch_fleet's frames until Ctrl-C or --count."""
+    from pointd.runtime.fleet import NoFleet, watch_fleet
+
+    tty = sys.stdout.isatty()
+    try:
+        with session(ctx) as s:
+            for text in watch_fleet(s, rate=rate, count=count, first_within=max(ctx.timeout, 2.0)):
+                click.echo(("\x1b[H\x1b[2J" if tty else "") + text + ("" if tty else "\n"))
+    except (NotRunning, Unknown) as exc:
+        return _fail(exc)
+    except NoFleet as exc:
+        click.echo(f"{exc} at {ctx.connect}", err=True)
+        return EXIT_NOT_RUNNING
+    except KeyboardInterrupt:
+        pass
+    return EXIT_OK
 
 
 def _verifier(s: zenoh.Session, node: str, ctx: Ctx) -> Verifier:

@@ -37,8 +37,10 @@ import json
 import logging
 import math
 import secrets
+import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections import deque
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -60,7 +62,7 @@ from pointd.core.types import (
 )
 from pointd.runtime.devices import DeviceError, DeviceTimeout, Robot, RobotSink
 from pointd.runtime.security import tls_section
-from pointd.runtime.wire import dumps, zenoh_config
+from pointd.runtime.wire import MAX_STATE_DEPTH, PayloadError, dumps, loads_object, zenoh_config
 
 log = logging.getLogger(__name__)
 
@@ -1001,33 +1003,171 @@ def fleet_access_control(
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
+class NoFleet(LookupError):
+    """No fleet daemon's liveliness token is visible through this session."""
+
+
+FLEET_MSG_BYTES = 256 * 1024
+"""A node summary or robot state larger than this is dropped (a robot state is < 1 kB)."""
+
+
+class FleetView:
+    """The fleet as it describes itself, kept current from Zenoh (Zenoh's threads write, any
+    thread reads `snapshot()`): daemons alive (liveliness tokens, with history, so tokens
+    declared before this view count), their 1 Hz summaries, every robot's latest state and the
+    last lease events. A daemon whose token goes away is dropped with its robots. Payloads are
+    untrusted: size- and depth-checked like `pointctl watch`'s state, dropped (and counted)
+    when malformed. For `pointctl status/watch --fleet` and dashboards."""
+
+    def __init__(self, session: zenoh.Session, events: int = 6) -> None:
+        self._lock = threading.Lock()
+        self.alive: set[str] = set()
+        self.nodes: dict[str, dict] = {}
+        self.robots: dict[str, dict] = {}
+        self.events: deque[dict] = deque(maxlen=events)
+        self.dropped = 0
+        self._subs = [
+            session.liveliness().declare_subscriber(fleet_key("*", "alive"), self._on_alive, history=True),
+            session.declare_subscriber(fleet_key("*", "node"), self._on_node),
+            session.declare_subscriber(fleet_key("*", "robots", "*", "state"), self._on_robot),
+            session.declare_subscriber(fleet_key("*", "events"), self._on_event),
+        ]
+
+    def _msg(self, smp: zenoh.Sample) -> dict | None:
+        try:
+            return loads_object(smp.payload.to_bytes(), max_bytes=FLEET_MSG_BYTES, max_depth=MAX_STATE_DEPTH)
+        except PayloadError:
+            with self._lock:
+                self.dropped += 1
+            return None
+
+    def _on_alive(self, smp: zenoh.Sample) -> None:
+        node = str(smp.key_expr).split("/")[1]
+        with self._lock:
+            if smp.kind == zenoh.SampleKind.DELETE:
+                self.alive.discard(node)
+                self.nodes.pop(node, None)
+                for name in [n for n, st in self.robots.items() if st.get("node") == node]:
+                    del self.robots[name]
+            else:
+                self.alive.add(node)
+
+    def _on_node(self, smp: zenoh.Sample) -> None:
+        msg = self._msg(smp)
+        if msg is not None and msg.get("node") == str(smp.key_expr).split("/")[1]:
+            with self._lock:
+                self.nodes[msg["node"]] = msg
+
+    def _on_robot(self, smp: zenoh.Sample) -> None:
+        msg = self._msg(smp)
+        parts = str(smp.key_expr).split("/")
+        if msg is not None and (msg.get("node"), msg.get("robot")) == (parts[1], parts[4]):
+            with self._lock:
+                self.robots[f"{parts[1]}/{parts[4]}"] = msg
+
+    def _on_event(self, smp: zenoh.Sample) -> None:
+        msg = self._msg(smp)
+        if msg is not None and isinstance(msg.get("kind"), str):
+            with self._lock:
+                self.events.append(msg)
+
+    def complete(self) -> bool:
+        """Every live daemon has sent its summary and every robot it serves its state."""
+        with self._lock:
+            served = {f"{n}/{r}" for n, info in self.nodes.items() for r in info.get("robots", []) if isinstance(r, str)}
+            return bool(self.alive) and self.alive <= set(self.nodes) and served <= set(self.robots)
+
+    def snapshot(self) -> dict:
+        """{"alive": [...], "nodes": {...}, "robots": {...}, "events": [...], "dropped": n} (copies)."""
+        with self._lock:
+            return {"alive": sorted(self.alive), "nodes": dict(self.nodes), "robots": dict(self.robots),
+                    "events": list(self.events), "dropped": self.dropped}  # fmt: skip
+
+    def close(self) -> None:
+        for sub in self._subs:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        self._subs = []
+
+
 def collect_fleet(session: zenoh.Session, wait_s: float = 1.2) -> dict:
     """What the fleet says about itself within `wait_s` (blocking): daemons alive, their
     summaries and every robot's latest state. For `pointctl status --fleet` and dashboards."""
-    nodes: dict[str, dict] = {}
-    robots: dict[str, dict] = {}
-    alive = set()
-    for reply in session.liveliness().get(fleet_key("*", "alive"), timeout=min(wait_s, 1.0)):
-        if reply.ok is not None:
-            alive.add(str(reply.ok.key_expr).split("/")[1])
+    view = FleetView(session)
+    try:
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline and not view.complete():
+            time.sleep(0.05)
+        snap = view.snapshot()
+    finally:
+        view.close()
+    return {k: snap[k] for k in ("alive", "nodes", "robots")}
 
-    def on_node(smp: zenoh.Sample) -> None:
-        msg = _loads(smp.payload)
-        if isinstance(msg.get("node"), str):
-            nodes[msg["node"]] = msg
 
-    def on_robot(smp: zenoh.Sample) -> None:
-        msg = _loads(smp.payload)
-        if isinstance(msg.get("node"), str) and isinstance(msg.get("robot"), str):
-            robots[f"{msg['node']}/{msg['robot']}"] = msg
+def _txt(v: Any, n: int = 40) -> str:
+    text = str(v)
+    return text if len(text) <= n else text[: n - 3] + "..."
 
-    subs = [
-        session.declare_subscriber(fleet_key("*", "node"), on_node),
-        session.declare_subscriber(fleet_key("*", "robots", "*", "state"), on_robot),
-    ]
-    deadline = time.monotonic() + wait_s
-    while time.monotonic() < deadline and not (alive and alive <= set(nodes) and len(robots) >= sum(len(n.get("robots", [])) for n in nodes.values())):
-        time.sleep(0.05)
-    for sub in subs:
-        sub.undeclare()
-    return {"alive": sorted(alive), "nodes": nodes, "robots": robots}
+
+def _dict(v: Any) -> dict:
+    return v if isinstance(v, dict) else {}
+
+
+def render_fleet(seen: Mapping[str, Any], *, events: bool = False) -> list[str]:
+    """`pointctl status --fleet` / `watch --fleet`: one line per daemon (its users and what they
+    fly, its robots, the remote robots it uses) and per robot (mode, flight, link, battery,
+    owner); with `events`, the last lease events. Any field may be missing or of a wrong type
+    (it shows as ? or -)."""
+    lines = []
+    for node in seen.get("alive", []):
+        info = _dict(seen.get("nodes", {}).get(node))
+        users = ", ".join(
+            f"{_txt(u)} ({_txt(_dict(v).get('state'))}{' -> ' + _txt(_dict(v)['engaged_robot']) if _dict(v).get('engaged_robot') else ''})"
+            for u, v in sorted(_dict(info.get("users")).items())
+        )
+        robots = info.get("robots") if isinstance(info.get("robots"), list) else []
+        remotes = ", ".join(f"{_txt(n)}={_txt(uri)}" for n, uri in sorted(_dict(info.get("remotes")).items()))
+        lines.append(f"daemon {_txt(node)}: users {users or 'none'}; robots {', '.join(_txt(r) for r in robots) or 'none'}"
+                     + (f"; remote {remotes}" if remotes else ""))  # fmt: skip
+    for name, st in sorted(seen.get("robots", {}).items()):
+        st = _dict(st)
+        o = st.get("owner")
+        owner = "free" if not o else f"{_txt(_dict(o).get('node'))}/{_txt(_dict(o).get('user'))}"
+        link = _dict(st.get("link")).get("state", "?") if st.get("link") is not None else "-"
+        frac = _dict(st.get("battery")).get("fraction")
+        battery = f"{frac:.0%}" if isinstance(frac, int | float) and not isinstance(frac, bool) and 0 <= frac <= 1 else "-"
+        lines.append(f"robot {_txt(name)}: {_txt(st.get('mode'))} ({_txt(st.get('flight'))}), link {_txt(link)}, "
+                     f"battery {battery}, owner {owner}")  # fmt: skip
+    if events:
+        for ev in seen.get("events", []):
+            data = _dict(ev.get("data"))
+            detail = ", ".join(f"{k} {_txt(v)}" for k, v in sorted(data.items()) if k != "robot")
+            lines.append(f"event {_txt(ev.get('node'))}/{_txt(data.get('robot'))}: {_txt(ev.get('kind'))} ({detail})")
+        if seen.get("dropped"):
+            lines.append(f"({seen['dropped']} fleet messages dropped: too large or malformed)")
+    return lines
+
+
+def watch_fleet(session: zenoh.Session, *, rate: float = 5.0, count: int = 0, first_within: float = 2.0) -> Iterator[str]:
+    """`pointctl watch --fleet`: the fleet's text (render_fleet with its lease events) each time
+    it changes, at most `rate` times a second, `count` times (0: until closed). The first is
+    drawn once every live daemon has described itself (or after `first_within` s); NoFleet if
+    no daemon is alive by then."""
+    view = FleetView(session)
+    try:
+        t0, last, shown, drawn = time.monotonic(), None, 0, -math.inf
+        while count == 0 or shown < count:
+            time.sleep(min(0.05, 1.0 / rate))
+            now = time.monotonic()
+            if shown == 0 and not view.complete() and now - t0 < first_within:
+                continue
+            snap = view.snapshot()
+            if shown == 0 and not snap["alive"]:
+                raise NoFleet(f"no fleet daemon's liveliness token seen within {first_within} s")
+            text = "\n".join([f"fleet: {len(snap['alive'])} daemons, {len(snap['robots'])} robots", *render_fleet(snap, events=True)])
+            if text == last or now - drawn < 1.0 / rate:
+                continue
+            last, drawn, shown = text, now, shown + 1
+            yield text
+    finally:
+        view.close()
