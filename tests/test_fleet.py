@@ -260,6 +260,7 @@ def test_fleet_config_errors_name_the_key_and_the_default_has_no_fleet():
         ({"connect": ["tcp/127.0.0.1:1"], "hold_after_s": 0.9}, "fleet.hold_after_s: must be a number in [0.05, 0.45]"),
         ({"connect": ["tcp/127.0.0.1:1"], "tls_cert": "a.pem"}, "fleet.tls_cert: a certificate needs its key"),
         ({"connect": ["tcp/127.0.0.1:1"], "colour": 1}, "fleet.colour: unknown key"),
+        ({"connect": ["tcp/127.0.0.1:1"], "discover": "yes"}, "fleet.discover: must be true or false, got 'yes'"),
     ]:
         with pytest.raises(ConfigError) as err:
             parse_config({**base, "fleet": fleet})
@@ -381,3 +382,26 @@ async def test_pointctl_watch_fleet_redraws_as_leases_change():
             rc = await asyncio.wait_for(proc.wait(), 20)
         assert rc == 0, rc
         assert b"Traceback" not in await proc.stderr.read()
+
+
+async def test_discovery_adds_every_robot_of_the_fleet_and_forgets_one_that_leaves():
+    """ops configures no robot, only `discover = true`: lab's cf1 and field's bb1 appear as
+    lab.cf1 and field.bb1 and fly through ops like configured remote robots; when field stops,
+    field.bb1 is forgotten; when it comes back, found again. lab (discover off) adds nothing."""
+    async with FleetRig() as rig:
+        lab = await rig.start(rig.config("lab", robots=[sim_robot("cf1")]))
+        await rig.start(rig.config("field", robots=[sim_robot("bb1")]))
+        ops = await rig.start(rig.config("ops", users=[sim_user("alice")], fleet={"discover": True}))
+        robots = ops.sup.engine.core.robots
+        await wait_until(lambda: {"lab.cf1", "field.bb1"} <= set(robots), 10, "both robots discovered at ops")
+        assert set(lab.sup.engine.core.robots) == {"cf1"}
+        assert ops.fleet.remotes["lab.cf1"].node == "lab" and ops.fleet.remotes["lab.cf1"].robot == "cf1"
+        await fly(ops, "lab.cf1", lab, "cf1")
+        await wait_until(lambda: "lab.cf1" in ops.fleet.server.summary()["remotes"], 5, "listed in ops's summary")
+        await rig.stop("field")
+        await wait_until(lambda: "field.bb1" not in robots, 10, "field.bb1 forgotten")
+        assert "field.bb1" not in ops.sup.robots and "field.bb1" not in ops.fleet.remotes
+        assert [e["robot"] for e in ops.fleet.events if e["kind"] == "forgotten"] == ["field.bb1"]
+        await rig.start(rig.config("field", robots=[sim_robot("bb1")]))
+        await wait_until(lambda: "field.bb1" in robots and robots["field.bb1"].pose is not None, 15, "field.bb1 found again")
+        assert robots["lab.cf1"].mode.value == "autonomous"  # the other one flew on meanwhile

@@ -40,6 +40,7 @@ from pointd.core.interaction import (
     UserTrack,
 )
 from pointd.core.modalities import Modalities
+from pointd.core.safety import SafetyLimits
 from pointd.core.settings import (  # noqa: F401  (re-exported: the engine's config types)
     LINK_LOSS_POLICIES,
     BatteryLimits,
@@ -109,6 +110,28 @@ class Engine:
         self._pending: list[Action] = []
         self._events: list[Event] = []
         self._last_t = 0.0
+
+    def add_robot(self, spec: RobotSpec) -> None:
+        """A robot that joined after start (a fleet robot found by discovery); its `frame`, if
+        known, is every user's T_hr. ValueError if the name is taken."""
+        if spec.name in self.core.robots or spec.name in self.core.users:
+            raise ValueError(f"robot {spec.name!r}: the name is taken")
+        s = self.config.safety
+        track = RobotTrack(spec, SafetyLimits(s.geofence_min, s.geofence_max, s.keep_out_radius, s.max_speed))
+        if spec.frame is not None:
+            for u in self.core.users:
+                track.frames[u] = tuple(float(v) for v in spec.frame)
+        self.core.robots[spec.name] = track
+
+    def remove_robot(self, name: str) -> None:
+        """Forget a robot nobody is engaged with (one that left the fleet); ValueError if owned."""
+        track = self.core.robots.get(name)
+        if track is None:
+            return
+        for u in self.core.users.values():
+            if track.owner is not None or u.robot == name or (u.localizer is not None and name in u.localizer.names):
+                raise ValueError(f"robot {name!r} is engaged or being localized: release it first")
+        del self.core.robots[name]
 
     # ------------------------------------------------------------------ inputs
 

@@ -48,7 +48,7 @@ from pointd.core.actions import (
     UserLed,
     Vibrate,
 )
-from pointd.core.engine import CommandError, Engine, Event
+from pointd.core.engine import CommandError, Engine, Event, RobotSpec
 from pointd.core.interaction import AIRBORNE, RobotMode
 from pointd.core.types import Battery, ButtonEvent, FlightState, LinkState, LinkStatus, Pose, Sample
 from pointd.runtime.config import Config, build_imus, build_robots
@@ -480,7 +480,7 @@ class Supervisor:
             "overruns": self.overruns,
             "tick_errors": self.tick_errors,
             "users": list(self.config.user_names),
-            "robots": list(self.config.robot_names),
+            "robots": list(self.robots),
         }
 
     # -- device tasks ---------------------------------------------------------------------
@@ -519,6 +519,24 @@ class Supervisor:
                 name=f"robot:{name}",
             )
             self._device_tasks.append(task)
+
+    def add_robot(self, spec: RobotSpec, robot: Robot) -> None:
+        """Start driving a robot that joined while running (fleet discovery): the engine
+        tracks it from now on and its device runs under the same supervision as the others."""
+        self.engine.add_robot(spec)
+        self.robots[spec.name] = robot
+        task = asyncio.create_task(
+            self._supervise("robot", spec.name, robot, _RobotSink(self, spec.name)), name=f"robot:{spec.name}"
+        )
+        self._device_tasks.append(task)
+
+    def remove_robot(self, name: str) -> None:
+        """Stop driving a robot that left (nobody engaged with it: ValueError otherwise)."""
+        self.engine.remove_robot(name)
+        self.robots.pop(name, None)
+        for task in [t for t in self._device_tasks if t.get_name() == f"robot:{name}"]:
+            task.cancel()
+            self._device_tasks.remove(task)
 
     # -- actions --------------------------------------------------------------------------
 

@@ -50,6 +50,7 @@ from pointd.core.actions import Hover, Jump, RobotLed
 from pointd.core.engine import CommandError
 from pointd.core.fleetgate import IDENTITY, FleetGate, GateLimits, person_in_r
 from pointd.core.interaction import SELECTABLE, Effects, RobotMode
+from pointd.core.settings import RobotSpec
 from pointd.core.types import (
     Battery,
     FlightState,
@@ -68,7 +69,7 @@ log = logging.getLogger(__name__)
 
 FLEET_KEYS = {
     "connect", "listen", "mode", "state_hz", "hold_after_s", "operators", "role",
-    "tls_ca", "tls_cert", "tls_key", "query_timeout_s",
+    "tls_ca", "tls_cert", "tls_key", "query_timeout_s", "discover",
 }  # fmt: skip
 ROLES = ("daemon", "operator")
 VERBS = ("acquire", "release", "takeover", "takeoff", "land", "hover", "jump", "led", "estop")
@@ -101,6 +102,7 @@ class FleetConfig:
     tls_cert: str | None = None
     tls_key: str | None = None
     query_timeout_s: float = 1.0
+    discover: bool = False
 
     @classmethod
     def from_table(cls, table: Mapping[str, Any]) -> FleetConfig:
@@ -124,6 +126,9 @@ class FleetConfig:
             if not isinstance(v, int | float) or isinstance(v, bool) or not lo <= v <= hi:
                 raise ValueError(f"{k}: must be a number in [{lo}, {hi}], got {v!r}")
             out[k] = float(v)
+        discover = table.get("discover", False)
+        if not isinstance(discover, bool):
+            raise ValueError(f"discover: must be true or false, got {discover!r}")
         role = table.get("role", "daemon")
         if role not in ROLES:
             raise ValueError(f"role: must be one of {', '.join(ROLES)}, got {role!r}")
@@ -133,7 +138,7 @@ class FleetConfig:
                 raise ValueError(f"{k}: must be a file path")
         if (tls["tls_cert"] is None) != (tls["tls_key"] is None):
             raise ValueError("tls_cert: a certificate needs its key (tls_key) and the key its certificate")
-        return cls(mode=mode, role=role, **out, **tls)
+        return cls(mode=mode, role=role, discover=discover, **out, **tls)
 
     def zenoh(self) -> zenoh.Config:
         """The fleet session's Zenoh config: endpoints, scouting off, mTLS when configured."""
@@ -745,6 +750,8 @@ class FleetNode:
         self._pending: set[asyncio.Task] = set()
         self._releasing: set[str] = set()
         self._people_at: dict[str, float] = {}
+        self.discovered: set[str] = set()  # remote robots added by discovery, not configured
+        self._gone: dict[str, float] = {}  # discovered robots whose token went away: forget when free
 
     @classmethod
     def from_config(cls, config: Any) -> FleetNode | None:
@@ -774,6 +781,11 @@ class FleetNode:
         self._entities.append(s.liveliness().declare_subscriber(fleet_key("*", "alive"), self._on_alive))
         self._entities.append(s.declare_subscriber(fleet_key("*", "events"), self._on_event))
         self._entities.append(s.liveliness().declare_token(fleet_key(self.node, "alive")))
+        for name in local:  # what discovery (here or elsewhere) finds
+            self._entities.append(s.liveliness().declare_token(fleet_key(self.node, "robots", name, "alive")))
+        if self.config.discover:
+            key = fleet_key("*", "robots", "*", "alive")
+            self._entities.append(s.liveliness().declare_subscriber(key, self._on_robot_alive, history=True))
         self._events_key = fleet_key(self.node, "events")
         log.info("fleet: %s joined (%d robots served, %d remote)", self.node, len(local), len(self.remotes))
 
@@ -866,6 +878,50 @@ class FleetNode:
             if self.server is not None:
                 self.post(self.server.holder_gone, node)
 
+    def _on_robot_alive(self, smp: zenoh.Sample) -> None:
+        parts = str(smp.key_expr).split("/")
+        self.post(self._robot_seen, parts[1], parts[4], smp.kind != zenoh.SampleKind.DELETE)
+
+    def _robot_seen(self, node: str, robot: str, present: bool) -> None:
+        """Discovery: another daemon's robot token appeared (use the robot here as
+        `<node>.<robot>`) or went away (forget it once nobody here is engaged with it; until
+        then its fleet link is stale, so the engine holds and releases it as for any lost link)."""
+        if node == self.node or self.sup is None:
+            return
+        if not self.sup.running and self.loop is not None:  # devices not started yet: after them
+            self.loop.call_later(0.1, self._robot_seen, node, robot, present)
+            return
+        name = f"{node}.{robot}"
+        if any((rr.node, rr.robot) == (node, robot) for n, rr in self.remotes.items() if n not in self.discovered):
+            return  # configured by hand
+        if not present:
+            if name in self.discovered:
+                self._gone[name] = time.monotonic()
+            return
+        self._gone.pop(name, None)
+        if name in self.remotes:
+            return
+        if name in self.sup.robots or name in self.sup.engine.core.users:
+            self.emit_local("discovery_skipped", robot=f"{node}/{robot}", reason=f"the name {name} is taken here")
+            return
+        rr = RemoteRobot(name, node, robot)
+        rr.attach(self)
+        self.sup.add_robot(RobotSpec(name=name, kind="remote"), rr)
+        self.remotes[name] = rr
+        self.discovered.add(name)
+        self.emit_local("discovered", robot=name, uri=f"{node}/{robot}")
+
+    def _forget_gone(self) -> None:
+        for name in list(self._gone):
+            try:
+                self.sup.remove_robot(name)
+            except ValueError:
+                continue  # engaged or localizing here: the stale link releases it first
+            del self._gone[name]
+            self.remotes.pop(name, None)
+            self.discovered.discard(name)
+            self.emit_local("forgotten", robot=name, reason="its daemon no longer announces it")
+
     def _on_event(self, smp: zenoh.Sample) -> None:
         msg = _loads(smp.payload)
         if msg.get("kind") in ("taken_over", "revoked"):
@@ -896,6 +952,8 @@ class FleetNode:
         now = time.monotonic()
         if self.server is not None:
             self.server.tick(now)
+        if self._gone:
+            self._forget_gone()
         for name, rr in self.remotes.items():
             owner = self.owner_of(name)
             if rr.lost is not None:
@@ -976,7 +1034,7 @@ def fleet_access_control(
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     read = ["pointd/*/fleet/robots/*/state", "pointd/*/fleet/events", "pointd/*/fleet/node"]
-    alive = ["pointd/*/fleet/alive"]
+    alive = ["pointd/*/fleet/alive", "pointd/*/fleet/robots/*/alive"]
     for d in daemons:
         mine = f"pointd/{d}/fleet"
         ids = [f"{d}-{i}" for i in range(8)]
@@ -985,7 +1043,7 @@ def fleet_access_control(
             _allow(ids[1], "ingress", ["declare_subscriber"], [*read, f"{mine}/robots/*/setpoint", f"{mine}/robots/*/people/**"]),
             _allow(ids[2], "ingress", ["declare_queryable", "reply"], [f"{mine}/robots/*/ctl/*"]),
             _allow(ids[3], "ingress", ["query"], [f"pointd/*/fleet/robots/*/ctl/{v}" for v in VERBS if v != "takeover" or d in operators]),
-            _allow(ids[4], "ingress", ["liveliness_token"], [f"{mine}/alive"]),
+            _allow(ids[4], "ingress", ["liveliness_token"], [f"{mine}/alive", f"{mine}/robots/*/alive"]),
             _allow(ids[5], "ingress", ["declare_liveliness_subscriber", "liveliness_query"], alive),
             _allow(ids[6], "egress", ["put"], [*read, f"{mine}/robots/*/setpoint", f"{mine}/robots/*/people/**"]),
             _allow(ids[7], "egress", ["query", "reply", "liveliness_token", *_DECLARE], ["pointd/*/fleet/**"]),
