@@ -7,7 +7,8 @@ A daemon with a `[fleet]` table joins the fleet through a Zenoh router (or peers
   `FleetGate` (geofence, keep-out around every person it knows of, speed), a watchdog holds the
   robot when the holder's setpoints stop and then applies the daemon's `on_link_loss` policy;
 * uses robots of other daemons as local ones (`RemoteRobot`, `kind = "remote"`,
-  `uri = "<node>/<robot>"`): the engine cannot tell them apart from a driver.
+  `uri = "<node>/<robot>"`, or every robot of the fleet with `discover = true`): the engine
+  cannot tell them apart from a driver.
 
 Keys (`pointd/<node>/fleet/...`, node = the robot's daemon):
   robots/<robot>/state      JSON, `state_hz`: pose, flight, link, battery, mode, owner, epoch
@@ -18,6 +19,7 @@ Keys (`pointd/<node>/fleet/...`, node = the robot's daemon):
   node                      1 Hz: the daemon's users (and what they fly), robots, remote robots
   events                    lease events: granted, released, revoked, taken_over, hold
   alive                     liveliness token of the daemon's fleet session
+  robots/<robot>/alive      liveliness token per served robot: what `discover = true` finds
 
 Leases: a robot's daemon answers every ctl query for that robot on its one event loop, so
 lease decisions are serial and there is at most one holder; the reply carries a random token
