@@ -405,3 +405,31 @@ async def test_discovery_adds_every_robot_of_the_fleet_and_forgets_one_that_leav
         await rig.start(rig.config("field", robots=[sim_robot("bb1")]))
         await wait_until(lambda: "field.bb1" in robots and robots["field.bb1"].pose is not None, 15, "field.bb1 found again")
         assert robots["lab.cf1"].mode.value == "autonomous"  # the other one flew on meanwhile
+
+
+async def test_a_discovered_robot_whose_daemon_dies_while_engaged_holds_then_is_forgotten():
+    """alice at ops flies the discovered lab.cf1; lab is killed: ops releases alice (the fleet
+    link goes stale) and only then forgets lab.cf1, with no error in its tick."""
+    async with FleetRig() as rig:
+        lab = await rig.start(rig.config("lab", robots=[sim_robot("cf1")]))
+        ops = await rig.start(rig.config("ops", users=[sim_user("alice", target=(2.0, 0.5, 1.0))], fleet={"discover": True}))
+        robots = ops.sup.engine.core.robots
+        await wait_until(lambda: "lab.cf1" in robots and robots["lab.cf1"].pose is not None, 10, "lab.cf1 discovered")
+        await fly(ops, "lab.cf1", lab, "cf1")
+        robots["lab.cf1"].frames["alice"] = CF1_FRAME  # what localizing would find (yaw 0)
+        await wait_until(lambda: not ops.sup.engine.core.is_stale(ops.sup.engine.core.users["alice"], ops.sup.clock()), 5, "fresh IMU")
+        await ops.sup.serve("engage", {"user": "alice", "robot": "lab.cf1"})
+        await wait_until(lambda: "cf1" in lab.fleet.server.leases, 5, "lease of cf1")
+        alice = ops.sup.engine.core.users["alice"]
+        seen_engaged_when_gone = []
+
+        def watch(*_: object) -> None:
+            if "lab.cf1" in ops.fleet._gone:
+                seen_engaged_when_gone.append(alice.robot)
+
+        ops.sup.on_tick = watch
+        await rig.kill("lab")
+        await wait_until(lambda: "lab.cf1" not in robots, 10, "lab.cf1 forgotten")
+        assert alice.robot is None and "lab.cf1" not in ops.sup.robots
+        assert "lab.cf1" in seen_engaged_when_gone  # it was still engaged when its token went: kept until released
+        assert ops.sup.tick_errors == 0
