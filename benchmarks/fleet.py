@@ -19,7 +19,8 @@ daemon's setpoint waits behind the other daemons' ticks, which is most of the ta
 `--processes` each daemon (with its robots and simulated people) runs in an OS process of its
 own and the router in another, as on a field team's laptops; it measures the streaming part
 (latency with its split, CPU of all processes together from /proc, per daemon with the worst
-next to the median) and leaves races and partitions to the in-process mode. Sender and
+next to the median), then the time to hold after a real SIGKILL of a user daemon's process and
+then of the router's; races and repeated partitions stay with the in-process mode. Sender and
 receiver stamps are both CLOCK_MONOTONIC, which is one clock for every process of a machine.
 
 Usage: python -m benchmarks.fleet [--daemons 3] [--robots 10] [--users 3] [--seconds 10]
@@ -335,6 +336,17 @@ async def daemon_main(args: argparse.Namespace) -> None:
                 cpu = (time.process_time() - c0) / (time.monotonic() - w0)
                 _say(node=m.node, lat=fleet.lat, wire=fleet.wire, queue=fleet.queue, cpu_cores=cpu,
                      streams=len(m.fleet.server.leases), rejected=m.fleet.server.rejected)  # fmt: skip
+            elif cmd.startswith("arm "):  # a fault of this node (* any) comes: its streams now
+                who = cmd.split()[1]
+                armed = [r for r, lease in m.fleet.server.leases.items() if who in ("*", lease.node)]
+                _say(armed=armed)
+            elif cmd.startswith("holds "):  # the fault happened at this monotonic time
+                t0 = float(cmd.split()[1])
+                srv = m.fleet.server
+                with contextlib.suppress(RuntimeError):
+                    await _until(lambda srv=srv, t0=t0, armed=armed: all(srv.last_hold.get(r, 0.0) > t0 for r in armed), 3, "holds")
+                _say(holds={r: srv.last_hold[r] - t0 for r in armed if srv.last_hold.get(r, 0.0) > t0},
+                     missing=[r for r in armed if srv.last_hold.get(r, 0.0) <= t0])  # fmt: skip
     finally:
         stop.set()
         if wig is not None:
@@ -382,6 +394,21 @@ async def _spawn(what: str, *argv: str) -> _Child:
     return _Child(proc, what)
 
 
+async def _fault(daemons: list[_Child], fault, node: str = "*") -> dict:
+    """SIGKILL a process (`fault`); how long until each robot that `node` (* anyone) streamed
+    to holds, per robot."""
+    for d in daemons:
+        d.send(f"arm {node}")
+    armed = sum([len((await d.read(30))["armed"]) for d in daemons])
+    t0 = time.monotonic()
+    fault()
+    for d in daemons:
+        d.send(f"holds {t0!r}")
+    replies = [await d.read(30) for d in daemons]
+    holds = [h for r in replies for h in r["holds"].values()]
+    return {**_pct(holds), "armed": armed, "missing": [m for r in replies for m in r["missing"]]}
+
+
 async def processes_main(args: argparse.Namespace) -> dict:
     """The router and each daemon in a process of its own; this process only steps them."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -414,6 +441,8 @@ async def processes_main(args: argparse.Namespace) -> dict:
         for d in daemons:
             d.send("stop")
         per = [await d.read(60) for d in daemons]
+        out["hold_after_kill"] = await _fault(daemons[1:], lambda: daemons[0].proc.kill(), "d0")
+        out["hold_after_router_kill"] = await _fault(daemons[1:], lambda: router.proc.kill())
     finally:
         for c in reversed(children):
             await c.end()
@@ -445,10 +474,15 @@ async def processes_main(args: argparse.Namespace) -> dict:
     dp, dc = out["daemon_p99_ms"], out["daemon_cpu_cores"]
     print(f"  per robot daemon: p99 median {dp['median']:.2f} ms, worst {dp['worst']:.2f} ms ({worst}); "
           f"CPU median {dc['median']:.2f}, worst {dc['worst']:.2f} cores")  # fmt: skip
+    for what, h in (("SIGKILL of user daemon d0", out["hold_after_kill"]), ("SIGKILL of the router", out["hold_after_router_kill"])):
+        print(f"hold after {what}: p50 {h.get('p50_ms', math.nan):.0f} ms, max {h.get('max_ms', math.nan):.0f} ms "
+              f"({h['n']}/{h['armed']} robots held within 3 s)")  # fmt: skip
+    holds = [out["hold_after_kill"], out["hold_after_router_kill"]]
     out["targets"] = {
         "p99_below_10_ms": s.get("p99_ms", math.inf) < 10.0,
         "within_one_core": cpu < 1.0,
         "every_stream_engaged": out["streams"] == out["streams_engaged"],
+        "hold_below_500_ms": all(h["n"] == h["armed"] > 0 and h["max_ms"] < 500.0 for h in holds),
     }
     return out
 
