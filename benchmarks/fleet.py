@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from pointd.core.interaction import SELECTABLE
 from pointd.runtime.devices import DeviceError
 from pointd.sim.fleet import FleetRig, free_port, remote_robot, router_config, sim_robot, sim_user
 
@@ -147,7 +148,7 @@ class Fleet:
                 continue
             self.engagements += 1
             tr = m.sup.engine.core.robots[r]
-            await _until(lambda tr=tr: tr.mode.value == "autonomous", 20,
+            await _until(lambda tr=tr: tr.mode in SELECTABLE, 20,  # hovering on its own, or held after a lost engagement
                          f"d{i}/{r} airborne (mode {tr.mode}, flight {tr.flight}, link {tr.link}, "
                          f"pose age {m.sup.clock() - tr.pose.t:.2f} s, state {m.fleet.remotes[r].state})")  # fmt: skip
             await _until(lambda m=m, user=user: not m.sup.engine.core.is_stale(m.sup.engine.core.users[user], m.sup.clock()), 5, "IMU")
