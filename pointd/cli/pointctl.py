@@ -558,6 +558,8 @@ def fleet_status(ctx: Ctx, as_json: bool) -> int:
 @click.pass_obj
 def watch(ctx: Ctx, count: int, rate: float, fleet: bool) -> None:
     """Live view of users, robots and localization (signed state only)."""
+    if rate <= 0:
+        raise click.UsageError("--rate must be positive")
     if fleet:
         sys.exit(fleet_watch(ctx, count, rate))
     tty = sys.stdout.isatty()
