@@ -213,3 +213,21 @@ def test_engine_is_deterministic():
         return [(e.t, e.kind) for e in out] + [tuple(np.round(w.robot_h("cf1"), 12))]
 
     assert run() == run()
+
+
+def test_robots_added_and_removed_while_running():
+    """A robot that joins later (fleet discovery) is tracked with its frame for every user; a
+    taken name is refused; an engaged robot cannot be removed, a free one can."""
+    w = engaged_world()
+    eng = w.engine
+    eng.add_robot(RobotSpec("lab.cf2", frame=(1.0, 2.0, 0.0, 0.5)))
+    assert eng.core.robots["lab.cf2"].frames == {"alice": (1.0, 2.0, 0.0, 0.5)}
+    for taken in ("lab.cf2", "cf1", "alice"):
+        with pytest.raises(ValueError, match="the name is taken"):
+            eng.add_robot(RobotSpec(taken))
+    with pytest.raises(ValueError, match="engaged"):
+        eng.remove_robot("cf1")
+    eng.remove_robot("lab.cf2")
+    eng.remove_robot("never-there")
+    assert set(eng.core.robots) == {"cf1"}
+    assert w.state()["users"]["alice"]["state"] == "following"
