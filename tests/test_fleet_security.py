@@ -136,3 +136,29 @@ async def test_only_an_operator_certificate_may_take_over(secure, pki):
     assert lab.fleet.server.leases["cf1"].token == granted["lease"]
     again = await ops.fleet.query(f"{key}/takeover", {"node": "ops", "user": "carol"})
     assert lab.fleet.server.leases["cf1"].holder == "ops/carol" and again["lease"] != granted["lease"]
+
+
+async def test_discovery_through_the_acl_finds_only_robots_their_own_daemon_announces(secure, pki):
+    """ops restarted with `discover = true` finds lab's cf1 and field's bb1 through mTLS and the
+    ACL; a token field declares in lab's name is dropped by the router, so nobody adds it; the
+    dashboard's fleet view (pointctl status --fleet) sees every daemon and robot."""
+    from pointd.runtime.fleet import collect_fleet
+
+    rig, lab, field, ops = secure
+    spoof = field.fleet.session.liveliness().declare_token(fleet_key("lab", "robots", "ghost", "alive"))
+    try:
+        await rig.stop("ops")
+        ops = await rig.start(rig.config("ops", users=[sim_user("alice")], fleet={**tls(pki, "ops"), "discover": True}))
+        robots = ops.sup.engine.core.robots
+        await wait_until(lambda: {"lab.cf1", "field.bb1"} <= set(robots), 15, "discovered through the ACL")
+        await asyncio.sleep(0.5)
+        assert "lab.ghost" not in robots
+        dash = await asyncio.to_thread(dashboard, rig, pki)
+        try:
+            seen = await asyncio.to_thread(collect_fleet, dash, 5.0)
+        finally:
+            await asyncio.to_thread(dash.close)
+        assert seen["alive"] == ["field", "lab", "ops"] and set(seen["robots"]) == {"lab/cf1", "field/bb1"}
+        assert set(seen["nodes"]["ops"]["remotes"]) == {"lab.cf1", "field.bb1"}
+    finally:
+        spoof.undeclare()
