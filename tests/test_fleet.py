@@ -384,6 +384,19 @@ async def test_pointctl_watch_fleet_redraws_as_leases_change():
         assert b"Traceback" not in await proc.stderr.read()
 
 
+async def test_pointctl_watch_fleet_without_daemons_says_so_in_one_line():
+    from click.testing import CliRunner
+
+    from pointd.cli.pointctl import cli
+
+    async with FleetRig() as rig:  # a router, no daemon
+        res = await asyncio.to_thread(CliRunner().invoke, cli, ["--connect", rig.endpoint, "--timeout", "1", "watch", "--fleet"])
+    assert res.exit_code == 3, res.output
+    assert res.output.strip().splitlines() == [f"no fleet daemon's liveliness token seen within 2.0 s at {rig.endpoint}"]
+    res = await asyncio.to_thread(CliRunner().invoke, cli, ["--connect", rig.endpoint, "watch", "--fleet", "--rate", "0"])
+    assert res.exit_code == 2 and "--rate must be positive" in res.output
+
+
 async def test_discovery_adds_every_robot_of_the_fleet_and_forgets_one_that_leaves():
     """ops configures no robot, only `discover = true`: lab's cf1 and field's bb1 appear as
     lab.cf1 and field.bb1 and fly through ops like configured remote robots; when field stops,
