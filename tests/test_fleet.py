@@ -260,6 +260,7 @@ def test_fleet_config_errors_name_the_key_and_the_default_has_no_fleet():
         ({"connect": ["tcp/127.0.0.1:1"], "hold_after_s": 0.9}, "fleet.hold_after_s: must be a number in [0.05, 0.45]"),
         ({"connect": ["tcp/127.0.0.1:1"], "tls_cert": "a.pem"}, "fleet.tls_cert: a certificate needs its key"),
         ({"connect": ["tcp/127.0.0.1:1"], "colour": 1}, "fleet.colour: unknown key"),
+        ({"connect": ["tcp/127.0.0.1:1"], "discover": "yes"}, "fleet.discover: must be true or false, got 'yes'"),
     ]:
         with pytest.raises(ConfigError) as err:
             parse_config({**base, "fleet": fleet})
@@ -323,3 +324,125 @@ async def test_keep_out_around_a_person_of_a_third_daemon():
         assert lab.fleet.server.gates["cf1"].clipped > 0
         assert closest > keep_out - 0.1, (closest, keep_out)
         assert bob.fleet.remotes["c1"].people  # crew reports bob for cf1
+
+
+async def test_pointctl_watch_fleet_redraws_as_leases_change():
+    """A real pointctl process watches the fleet: cf1 free, then owned by ops/alice after the
+    engage, then free again after the release; a daemon that stops vanishes with its robots."""
+    import os
+    import signal
+    import sys
+    from pathlib import Path
+
+    async with FleetRig() as rig:
+        lab, field, ops = await three(rig)
+        root = Path(__file__).resolve().parents[1]
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-c", "from pointd.cli.pointctl import main; main()", "--connect", rig.endpoint, "watch", "--fleet", "--rate", "20",
+            cwd=root, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+        )  # fmt: skip
+        frames: list[list[str]] = []
+
+        async def frame_where(pred, what: str) -> list[str]:
+            deadline = time.monotonic() + 20
+            lines: list[str] = []
+            while time.monotonic() < deadline:
+                line = (await asyncio.wait_for(proc.stdout.readline(), 20)).decode()
+                assert line, (await proc.stderr.read()).decode()
+                if line.strip():
+                    lines.append(line.rstrip("\n"))
+                    continue
+                frames.append(lines)  # a blank line ends a frame when stdout is not a terminal
+                if pred(lines):
+                    return lines
+                lines = []
+            raise AssertionError(f"no frame with {what}: {frames[-3:]}")
+
+        def robot(lines: list[str], name: str) -> str:
+            return next((ln for ln in lines if ln.startswith(f"robot {name}: ")), "")
+
+        try:
+            first = await frame_where(lambda ls: robot(ls, "lab/cf1").endswith("owner free"), "cf1 free")
+            assert first[0] == "fleet: 3 daemons, 2 robots", first
+            assert any(ln.startswith("daemon ops: users alice") and "remote r1=lab/cf1, r2=field/bb1" in ln for ln in first), first
+            await fly(ops, "r1", lab, "cf1")
+            await engage(ops, "r1", lab, "cf1")
+            owned = await frame_where(lambda ls: robot(ls, "lab/cf1").endswith("owner ops/alice"), "cf1 owned by ops/alice")
+            assert robot(owned, "lab/cf1").startswith("robot lab/cf1: autonomous (flying)"), owned
+            assert any(ln.startswith("event lab/cf1: granted") and "holder ops/alice" in ln for ln in owned), owned
+            await ops.sup.serve("release", {"user": "alice"})
+            freed = await frame_where(lambda ls: robot(ls, "lab/cf1").endswith("owner free"), "cf1 free again")
+            assert any(ln.startswith("event lab/cf1: released") for ln in freed), freed
+            await rig.stop("field")
+            gone = await frame_where(lambda ls: ls[0] == "fleet: 2 daemons, 1 robots", "field gone")
+            assert not robot(gone, "field/bb1") and not any(ln.startswith("daemon field") for ln in gone), gone
+        finally:
+            if proc.returncode is None:
+                os.kill(proc.pid, signal.SIGINT)
+            rc = await asyncio.wait_for(proc.wait(), 20)
+        assert rc == 0, rc
+        assert b"Traceback" not in await proc.stderr.read()
+
+
+async def test_pointctl_watch_fleet_without_daemons_says_so_in_one_line():
+    from click.testing import CliRunner
+
+    from pointd.cli.pointctl import cli
+
+    async with FleetRig() as rig:  # a router, no daemon
+        res = await asyncio.to_thread(CliRunner().invoke, cli, ["--connect", rig.endpoint, "--timeout", "1", "watch", "--fleet"])
+    assert res.exit_code == 3, res.output
+    assert res.output.strip().splitlines() == [f"no fleet daemon's liveliness token seen within 2.0 s at {rig.endpoint}"]
+    res = await asyncio.to_thread(CliRunner().invoke, cli, ["--connect", rig.endpoint, "watch", "--fleet", "--rate", "0"])
+    assert res.exit_code == 2 and "--rate must be positive" in res.output
+
+
+async def test_discovery_adds_every_robot_of_the_fleet_and_forgets_one_that_leaves():
+    """ops configures no robot, only `discover = true`: lab's cf1 and field's bb1 appear as
+    lab.cf1 and field.bb1 and fly through ops like configured remote robots; when field stops,
+    field.bb1 is forgotten; when it comes back, found again. lab (discover off) adds nothing."""
+    async with FleetRig() as rig:
+        lab = await rig.start(rig.config("lab", robots=[sim_robot("cf1")]))
+        await rig.start(rig.config("field", robots=[sim_robot("bb1")]))
+        ops = await rig.start(rig.config("ops", users=[sim_user("alice")], fleet={"discover": True}))
+        robots = ops.sup.engine.core.robots
+        await wait_until(lambda: {"lab.cf1", "field.bb1"} <= set(robots), 10, "both robots discovered at ops")
+        assert set(lab.sup.engine.core.robots) == {"cf1"}
+        assert ops.fleet.remotes["lab.cf1"].node == "lab" and ops.fleet.remotes["lab.cf1"].robot == "cf1"
+        await fly(ops, "lab.cf1", lab, "cf1")
+        await wait_until(lambda: "lab.cf1" in ops.fleet.server.summary()["remotes"], 5, "listed in ops's summary")
+        await rig.stop("field")
+        await wait_until(lambda: "field.bb1" not in robots, 10, "field.bb1 forgotten")
+        assert "field.bb1" not in ops.sup.robots and "field.bb1" not in ops.fleet.remotes
+        assert [e["robot"] for e in ops.fleet.events if e["kind"] == "forgotten"] == ["field.bb1"]
+        await rig.start(rig.config("field", robots=[sim_robot("bb1")]))
+        await wait_until(lambda: "field.bb1" in robots and robots["field.bb1"].pose is not None, 15, "field.bb1 found again")
+        assert robots["lab.cf1"].mode.value == "autonomous"  # the other one flew on meanwhile
+
+
+async def test_a_discovered_robot_whose_daemon_dies_while_engaged_holds_then_is_forgotten():
+    """alice at ops flies the discovered lab.cf1; lab is killed: ops releases alice (the fleet
+    link goes stale) and only then forgets lab.cf1, with no error in its tick."""
+    async with FleetRig() as rig:
+        lab = await rig.start(rig.config("lab", robots=[sim_robot("cf1")]))
+        ops = await rig.start(rig.config("ops", users=[sim_user("alice", target=(2.0, 0.5, 1.0))], fleet={"discover": True}))
+        robots = ops.sup.engine.core.robots
+        await wait_until(lambda: "lab.cf1" in robots and robots["lab.cf1"].pose is not None, 10, "lab.cf1 discovered")
+        await fly(ops, "lab.cf1", lab, "cf1")
+        robots["lab.cf1"].frames["alice"] = CF1_FRAME  # what localizing would find (yaw 0)
+        await wait_until(lambda: not ops.sup.engine.core.is_stale(ops.sup.engine.core.users["alice"], ops.sup.clock()), 5, "fresh IMU")
+        await ops.sup.serve("engage", {"user": "alice", "robot": "lab.cf1"})
+        await wait_until(lambda: "cf1" in lab.fleet.server.leases, 5, "lease of cf1")
+        alice = ops.sup.engine.core.users["alice"]
+        seen_engaged_when_gone = []
+
+        def watch(*_: object) -> None:
+            if "lab.cf1" in ops.fleet._gone:
+                seen_engaged_when_gone.append(alice.robot)
+
+        ops.sup.on_tick = watch
+        await rig.kill("lab")
+        await wait_until(lambda: "lab.cf1" not in robots, 10, "lab.cf1 forgotten")
+        assert alice.robot is None and "lab.cf1" not in ops.sup.robots
+        assert "lab.cf1" in seen_engaged_when_gone  # it was still engaged when its token went: kept until released
+        assert ops.sup.tick_errors == 0

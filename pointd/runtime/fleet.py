@@ -7,7 +7,8 @@ A daemon with a `[fleet]` table joins the fleet through a Zenoh router (or peers
   `FleetGate` (geofence, keep-out around every person it knows of, speed), a watchdog holds the
   robot when the holder's setpoints stop and then applies the daemon's `on_link_loss` policy;
 * uses robots of other daemons as local ones (`RemoteRobot`, `kind = "remote"`,
-  `uri = "<node>/<robot>"`): the engine cannot tell them apart from a driver.
+  `uri = "<node>/<robot>"`, or every robot of the fleet with `discover = true`): the engine
+  cannot tell them apart from a driver.
 
 Keys (`pointd/<node>/fleet/...`, node = the robot's daemon):
   robots/<robot>/state      JSON, `state_hz`: pose, flight, link, battery, mode, owner, epoch
@@ -18,6 +19,7 @@ Keys (`pointd/<node>/fleet/...`, node = the robot's daemon):
   node                      1 Hz: the daemon's users (and what they fly), robots, remote robots
   events                    lease events: granted, released, revoked, taken_over, hold
   alive                     liveliness token of the daemon's fleet session
+  robots/<robot>/alive      liveliness token per served robot: what `discover = true` finds
 
 Leases: a robot's daemon answers every ctl query for that robot on its one event loop, so
 lease decisions are serial and there is at most one holder; the reply carries a random token
@@ -37,8 +39,10 @@ import json
 import logging
 import math
 import secrets
+import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections import deque
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -48,6 +52,7 @@ from pointd.core.actions import Hover, Jump, RobotLed
 from pointd.core.engine import CommandError
 from pointd.core.fleetgate import IDENTITY, FleetGate, GateLimits, person_in_r
 from pointd.core.interaction import SELECTABLE, Effects, RobotMode
+from pointd.core.settings import RobotSpec
 from pointd.core.types import (
     Battery,
     FlightState,
@@ -60,13 +65,13 @@ from pointd.core.types import (
 )
 from pointd.runtime.devices import DeviceError, DeviceTimeout, Robot, RobotSink
 from pointd.runtime.security import tls_section
-from pointd.runtime.wire import dumps, zenoh_config
+from pointd.runtime.wire import MAX_STATE_DEPTH, PayloadError, dumps, loads_object, zenoh_config
 
 log = logging.getLogger(__name__)
 
 FLEET_KEYS = {
     "connect", "listen", "mode", "state_hz", "hold_after_s", "operators", "role",
-    "tls_ca", "tls_cert", "tls_key", "query_timeout_s",
+    "tls_ca", "tls_cert", "tls_key", "query_timeout_s", "discover",
 }  # fmt: skip
 ROLES = ("daemon", "operator")
 VERBS = ("acquire", "release", "takeover", "takeoff", "land", "hover", "jump", "led", "estop")
@@ -99,6 +104,7 @@ class FleetConfig:
     tls_cert: str | None = None
     tls_key: str | None = None
     query_timeout_s: float = 1.0
+    discover: bool = False
 
     @classmethod
     def from_table(cls, table: Mapping[str, Any]) -> FleetConfig:
@@ -122,6 +128,9 @@ class FleetConfig:
             if not isinstance(v, int | float) or isinstance(v, bool) or not lo <= v <= hi:
                 raise ValueError(f"{k}: must be a number in [{lo}, {hi}], got {v!r}")
             out[k] = float(v)
+        discover = table.get("discover", False)
+        if not isinstance(discover, bool):
+            raise ValueError(f"discover: must be true or false, got {discover!r}")
         role = table.get("role", "daemon")
         if role not in ROLES:
             raise ValueError(f"role: must be one of {', '.join(ROLES)}, got {role!r}")
@@ -131,7 +140,7 @@ class FleetConfig:
                 raise ValueError(f"{k}: must be a file path")
         if (tls["tls_cert"] is None) != (tls["tls_key"] is None):
             raise ValueError("tls_cert: a certificate needs its key (tls_key) and the key its certificate")
-        return cls(mode=mode, role=role, **out, **tls)
+        return cls(mode=mode, role=role, discover=discover, **out, **tls)
 
     def zenoh(self) -> zenoh.Config:
         """The fleet session's Zenoh config: endpoints, scouting off, mTLS when configured."""
@@ -743,6 +752,8 @@ class FleetNode:
         self._pending: set[asyncio.Task] = set()
         self._releasing: set[str] = set()
         self._people_at: dict[str, float] = {}
+        self.discovered: set[str] = set()  # remote robots added by discovery, not configured
+        self._gone: dict[str, float] = {}  # discovered robots whose token went away: forget when free
 
     @classmethod
     def from_config(cls, config: Any) -> FleetNode | None:
@@ -772,6 +783,11 @@ class FleetNode:
         self._entities.append(s.liveliness().declare_subscriber(fleet_key("*", "alive"), self._on_alive))
         self._entities.append(s.declare_subscriber(fleet_key("*", "events"), self._on_event))
         self._entities.append(s.liveliness().declare_token(fleet_key(self.node, "alive")))
+        for name in local:  # what discovery (here or elsewhere) finds
+            self._entities.append(s.liveliness().declare_token(fleet_key(self.node, "robots", name, "alive")))
+        if self.config.discover:
+            key = fleet_key("*", "robots", "*", "alive")
+            self._entities.append(s.liveliness().declare_subscriber(key, self._on_robot_alive, history=True))
         self._events_key = fleet_key(self.node, "events")
         log.info("fleet: %s joined (%d robots served, %d remote)", self.node, len(local), len(self.remotes))
 
@@ -864,6 +880,50 @@ class FleetNode:
             if self.server is not None:
                 self.post(self.server.holder_gone, node)
 
+    def _on_robot_alive(self, smp: zenoh.Sample) -> None:
+        parts = str(smp.key_expr).split("/")
+        self.post(self._robot_seen, parts[1], parts[4], smp.kind != zenoh.SampleKind.DELETE)
+
+    def _robot_seen(self, node: str, robot: str, present: bool) -> None:
+        """Discovery: another daemon's robot token appeared (use the robot here as
+        `<node>.<robot>`) or went away (forget it once nobody here is engaged with it; until
+        then its fleet link is stale, so the engine holds and releases it as for any lost link)."""
+        if node == self.node or self.sup is None:
+            return
+        if not self.sup.running and self.loop is not None:  # devices not started yet: after them
+            self.loop.call_later(0.1, self._robot_seen, node, robot, present)
+            return
+        name = f"{node}.{robot}"
+        if any((rr.node, rr.robot) == (node, robot) for n, rr in self.remotes.items() if n not in self.discovered):
+            return  # configured by hand
+        if not present:
+            if name in self.discovered:
+                self._gone[name] = time.monotonic()
+            return
+        self._gone.pop(name, None)
+        if name in self.remotes:
+            return
+        if name in self.sup.robots or name in self.sup.engine.core.users:
+            self.emit_local("discovery_skipped", robot=f"{node}/{robot}", reason=f"the name {name} is taken here")
+            return
+        rr = RemoteRobot(name, node, robot)
+        rr.attach(self)
+        self.sup.add_robot(RobotSpec(name=name, kind="remote"), rr)
+        self.remotes[name] = rr
+        self.discovered.add(name)
+        self.emit_local("discovered", robot=name, uri=f"{node}/{robot}")
+
+    def _forget_gone(self) -> None:
+        for name in list(self._gone):
+            try:
+                self.sup.remove_robot(name)
+            except ValueError:
+                continue  # engaged or localizing here: the stale link releases it first
+            del self._gone[name]
+            self.remotes.pop(name, None)
+            self.discovered.discard(name)
+            self.emit_local("forgotten", robot=name, reason="its daemon no longer announces it")
+
     def _on_event(self, smp: zenoh.Sample) -> None:
         msg = _loads(smp.payload)
         if msg.get("kind") in ("taken_over", "revoked"):
@@ -894,6 +954,8 @@ class FleetNode:
         now = time.monotonic()
         if self.server is not None:
             self.server.tick(now)
+        if self._gone:
+            self._forget_gone()
         for name, rr in self.remotes.items():
             owner = self.owner_of(name)
             if rr.lost is not None:
@@ -974,7 +1036,7 @@ def fleet_access_control(
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     read = ["pointd/*/fleet/robots/*/state", "pointd/*/fleet/events", "pointd/*/fleet/node"]
-    alive = ["pointd/*/fleet/alive"]
+    alive = ["pointd/*/fleet/alive", "pointd/*/fleet/robots/*/alive"]
     for d in daemons:
         mine = f"pointd/{d}/fleet"
         ids = [f"{d}-{i}" for i in range(8)]
@@ -983,7 +1045,7 @@ def fleet_access_control(
             _allow(ids[1], "ingress", ["declare_subscriber"], [*read, f"{mine}/robots/*/setpoint", f"{mine}/robots/*/people/**"]),
             _allow(ids[2], "ingress", ["declare_queryable", "reply"], [f"{mine}/robots/*/ctl/*"]),
             _allow(ids[3], "ingress", ["query"], [f"pointd/*/fleet/robots/*/ctl/{v}" for v in VERBS if v != "takeover" or d in operators]),
-            _allow(ids[4], "ingress", ["liveliness_token"], [f"{mine}/alive"]),
+            _allow(ids[4], "ingress", ["liveliness_token"], [f"{mine}/alive", f"{mine}/robots/*/alive"]),
             _allow(ids[5], "ingress", ["declare_liveliness_subscriber", "liveliness_query"], alive),
             _allow(ids[6], "egress", ["put"], [*read, f"{mine}/robots/*/setpoint", f"{mine}/robots/*/people/**"]),
             _allow(ids[7], "egress", ["query", "reply", "liveliness_token", *_DECLARE], ["pointd/*/fleet/**"]),
@@ -1001,33 +1063,171 @@ def fleet_access_control(
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
+class NoFleet(LookupError):
+    """No fleet daemon's liveliness token is visible through this session."""
+
+
+FLEET_MSG_BYTES = 256 * 1024
+"""A node summary or robot state larger than this is dropped (a robot state is < 1 kB)."""
+
+
+class FleetView:
+    """The fleet as it describes itself, kept current from Zenoh (Zenoh's threads write, any
+    thread reads `snapshot()`): daemons alive (liveliness tokens, with history, so tokens
+    declared before this view count), their 1 Hz summaries, every robot's latest state and the
+    last lease events. A daemon whose token goes away is dropped with its robots. Payloads are
+    untrusted: size- and depth-checked like `pointctl watch`'s state, dropped (and counted)
+    when malformed. For `pointctl status/watch --fleet` and dashboards."""
+
+    def __init__(self, session: zenoh.Session, events: int = 6) -> None:
+        self._lock = threading.Lock()
+        self.alive: set[str] = set()
+        self.nodes: dict[str, dict] = {}
+        self.robots: dict[str, dict] = {}
+        self.events: deque[dict] = deque(maxlen=events)
+        self.dropped = 0
+        self._subs = [
+            session.liveliness().declare_subscriber(fleet_key("*", "alive"), self._on_alive, history=True),
+            session.declare_subscriber(fleet_key("*", "node"), self._on_node),
+            session.declare_subscriber(fleet_key("*", "robots", "*", "state"), self._on_robot),
+            session.declare_subscriber(fleet_key("*", "events"), self._on_event),
+        ]
+
+    def _msg(self, smp: zenoh.Sample) -> dict | None:
+        try:
+            return loads_object(smp.payload.to_bytes(), max_bytes=FLEET_MSG_BYTES, max_depth=MAX_STATE_DEPTH)
+        except PayloadError:
+            with self._lock:
+                self.dropped += 1
+            return None
+
+    def _on_alive(self, smp: zenoh.Sample) -> None:
+        node = str(smp.key_expr).split("/")[1]
+        with self._lock:
+            if smp.kind == zenoh.SampleKind.DELETE:
+                self.alive.discard(node)
+                self.nodes.pop(node, None)
+                for name in [n for n, st in self.robots.items() if st.get("node") == node]:
+                    del self.robots[name]
+            else:
+                self.alive.add(node)
+
+    def _on_node(self, smp: zenoh.Sample) -> None:
+        msg = self._msg(smp)
+        if msg is not None and msg.get("node") == str(smp.key_expr).split("/")[1]:
+            with self._lock:
+                self.nodes[msg["node"]] = msg
+
+    def _on_robot(self, smp: zenoh.Sample) -> None:
+        msg = self._msg(smp)
+        parts = str(smp.key_expr).split("/")
+        if msg is not None and (msg.get("node"), msg.get("robot")) == (parts[1], parts[4]):
+            with self._lock:
+                self.robots[f"{parts[1]}/{parts[4]}"] = msg
+
+    def _on_event(self, smp: zenoh.Sample) -> None:
+        msg = self._msg(smp)
+        if msg is not None and isinstance(msg.get("kind"), str):
+            with self._lock:
+                self.events.append(msg)
+
+    def complete(self) -> bool:
+        """Every live daemon has sent its summary and every robot it serves its state."""
+        with self._lock:
+            served = {f"{n}/{r}" for n, info in self.nodes.items() for r in info.get("robots", []) if isinstance(r, str)}
+            return bool(self.alive) and self.alive <= set(self.nodes) and served <= set(self.robots)
+
+    def snapshot(self) -> dict:
+        """{"alive": [...], "nodes": {...}, "robots": {...}, "events": [...], "dropped": n} (copies)."""
+        with self._lock:
+            return {"alive": sorted(self.alive), "nodes": dict(self.nodes), "robots": dict(self.robots),
+                    "events": list(self.events), "dropped": self.dropped}  # fmt: skip
+
+    def close(self) -> None:
+        for sub in self._subs:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        self._subs = []
+
+
 def collect_fleet(session: zenoh.Session, wait_s: float = 1.2) -> dict:
     """What the fleet says about itself within `wait_s` (blocking): daemons alive, their
     summaries and every robot's latest state. For `pointctl status --fleet` and dashboards."""
-    nodes: dict[str, dict] = {}
-    robots: dict[str, dict] = {}
-    alive = set()
-    for reply in session.liveliness().get(fleet_key("*", "alive"), timeout=min(wait_s, 1.0)):
-        if reply.ok is not None:
-            alive.add(str(reply.ok.key_expr).split("/")[1])
+    view = FleetView(session)
+    try:
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline and not view.complete():
+            time.sleep(0.05)
+        snap = view.snapshot()
+    finally:
+        view.close()
+    return {k: snap[k] for k in ("alive", "nodes", "robots")}
 
-    def on_node(smp: zenoh.Sample) -> None:
-        msg = _loads(smp.payload)
-        if isinstance(msg.get("node"), str):
-            nodes[msg["node"]] = msg
 
-    def on_robot(smp: zenoh.Sample) -> None:
-        msg = _loads(smp.payload)
-        if isinstance(msg.get("node"), str) and isinstance(msg.get("robot"), str):
-            robots[f"{msg['node']}/{msg['robot']}"] = msg
+def _txt(v: Any, n: int = 40) -> str:
+    text = str(v)
+    return text if len(text) <= n else text[: n - 3] + "..."
 
-    subs = [
-        session.declare_subscriber(fleet_key("*", "node"), on_node),
-        session.declare_subscriber(fleet_key("*", "robots", "*", "state"), on_robot),
-    ]
-    deadline = time.monotonic() + wait_s
-    while time.monotonic() < deadline and not (alive and alive <= set(nodes) and len(robots) >= sum(len(n.get("robots", [])) for n in nodes.values())):
-        time.sleep(0.05)
-    for sub in subs:
-        sub.undeclare()
-    return {"alive": sorted(alive), "nodes": nodes, "robots": robots}
+
+def _dict(v: Any) -> dict:
+    return v if isinstance(v, dict) else {}
+
+
+def render_fleet(seen: Mapping[str, Any], *, events: bool = False) -> list[str]:
+    """`pointctl status --fleet` / `watch --fleet`: one line per daemon (its users and what they
+    fly, its robots, the remote robots it uses) and per robot (mode, flight, link, battery,
+    owner); with `events`, the last lease events. Any field may be missing or of a wrong type
+    (it shows as ? or -)."""
+    lines = []
+    for node in seen.get("alive", []):
+        info = _dict(seen.get("nodes", {}).get(node))
+        users = ", ".join(
+            f"{_txt(u)} ({_txt(_dict(v).get('state'))}{' -> ' + _txt(_dict(v)['engaged_robot']) if _dict(v).get('engaged_robot') else ''})"
+            for u, v in sorted(_dict(info.get("users")).items())
+        )
+        robots = info.get("robots") if isinstance(info.get("robots"), list) else []
+        remotes = ", ".join(f"{_txt(n)}={_txt(uri)}" for n, uri in sorted(_dict(info.get("remotes")).items()))
+        lines.append(f"daemon {_txt(node)}: users {users or 'none'}; robots {', '.join(_txt(r) for r in robots) or 'none'}"
+                     + (f"; remote {remotes}" if remotes else ""))  # fmt: skip
+    for name, st in sorted(seen.get("robots", {}).items()):
+        st = _dict(st)
+        o = st.get("owner")
+        owner = "free" if not o else f"{_txt(_dict(o).get('node'))}/{_txt(_dict(o).get('user'))}"
+        link = _dict(st.get("link")).get("state", "?") if st.get("link") is not None else "-"
+        frac = _dict(st.get("battery")).get("fraction")
+        battery = f"{frac:.0%}" if isinstance(frac, int | float) and not isinstance(frac, bool) and 0 <= frac <= 1 else "-"
+        lines.append(f"robot {_txt(name)}: {_txt(st.get('mode'))} ({_txt(st.get('flight'))}), link {_txt(link)}, "
+                     f"battery {battery}, owner {owner}")  # fmt: skip
+    if events:
+        for ev in seen.get("events", []):
+            data = _dict(ev.get("data"))
+            detail = ", ".join(f"{k} {_txt(v)}" for k, v in sorted(data.items()) if k != "robot")
+            lines.append(f"event {_txt(ev.get('node'))}/{_txt(data.get('robot'))}: {_txt(ev.get('kind'))} ({detail})")
+        if seen.get("dropped"):
+            lines.append(f"({seen['dropped']} fleet messages dropped: too large or malformed)")
+    return lines
+
+
+def watch_fleet(session: zenoh.Session, *, rate: float = 5.0, count: int = 0, first_within: float = 2.0) -> Iterator[str]:
+    """`pointctl watch --fleet`: the fleet's text (render_fleet with its lease events) each time
+    it changes, at most `rate` times a second, `count` times (0: until closed). The first is
+    drawn once every live daemon has described itself (or after `first_within` s); NoFleet if
+    no daemon is alive by then."""
+    view = FleetView(session)
+    try:
+        t0, last, shown, drawn = time.monotonic(), None, 0, -math.inf
+        while count == 0 or shown < count:
+            time.sleep(min(0.05, 1.0 / rate))
+            now = time.monotonic()
+            if shown == 0 and not view.complete() and now - t0 < first_within:
+                continue
+            snap = view.snapshot()
+            if shown == 0 and not snap["alive"]:
+                raise NoFleet(f"no fleet daemon's liveliness token seen within {first_within} s")
+            text = "\n".join([f"fleet: {len(snap['alive'])} daemons, {len(snap['robots'])} robots", *render_fleet(snap, events=True)])
+            if text == last or now - drawn < 1.0 / rate:
+                continue
+            last, drawn, shown = text, now, shown + 1
+            yield text
+    finally:
+        view.close()
