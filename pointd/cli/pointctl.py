@@ -1,5 +1,8 @@
 """pointctl: control a running pointd over Zenoh (client mode) and systemd.
 
+It parses arguments, calls `pointd.client` (the session, login, node lookup, commands with
+their deadlines, signature checks: all of the transport) and prints.
+
 With no arguments it reaches the daemon on this machine through its local command socket
 ($POINTD_SOCKET, $RUNTIME_DIRECTORY, /run/pointd, then $XDG_RUNTIME_DIR/pointd; see
 pointd.runtime.security.socket_candidates); it never falls back to loopback TCP on its own, since
@@ -26,6 +29,7 @@ import importlib.metadata
 import json
 import logging
 import math
+import queue
 import shutil
 import subprocess
 import sys
@@ -36,33 +40,14 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import click
-import zenoh
 
+from pointd.client import Client, ClientError, NoAnswer, SeveralNodes, Subscription
 from pointd.runtime.config import DEFAULT_ENDPOINT
-from pointd.runtime.security import client_config, default_endpoint, probe
-from pointd.runtime.wire import (
-    MAX_STATE_BYTES,
-    MAX_STATE_DEPTH,
-    CommandMeta,
-    PayloadError,
-    Verifier,
-    dumps,
-    key,
-    loads_object,
-)
 
 log = logging.getLogger(__name__)
 
 EXIT_OK, EXIT_REFUSED, EXIT_NOT_RUNNING, EXIT_UNKNOWN = 0, 1, 3, 4
 TIMEOUT_S = 1.0
-
-
-class NotRunning(Exception):
-    """No daemon is reachable (nothing listens, or no liveliness token)."""
-
-
-class Unknown(Exception):
-    """A daemon may be there but did not answer in time, or refused us the session."""
 
 
 @dataclass
@@ -75,8 +60,6 @@ class Ctx:
     unit: str
     zenoh_config: str | None = None
     login: dict[str, str | None] = field(default_factory=dict)
-    why: str = "--connect"
-    problem: str | None = None
     started: float = field(default_factory=time.monotonic)
 
     def left(self, floor: float = 0.05) -> float:
@@ -85,182 +68,81 @@ class Ctx:
 
 
 @contextmanager
-def session(ctx: Ctx) -> Iterator[zenoh.Session]:
-    """A client-mode Zenoh session to the context's endpoint, opened within --timeout.
-
-    NotRunning if nothing listens there; Unknown if the socket or the login is refused or the
-    listener does not complete the handshake in time (a stopped daemon).
-    """
-    if ctx.connect is None:
-        if ctx.problem is not None and ctx.problem.startswith("permission denied"):
-            raise Unknown(ctx.problem)
-        raise NotRunning(ctx.problem or "no endpoint")
-    endpoint = ctx.connect
-    state, detail = probe(endpoint, ctx.left())
-    if state == "absent":
-        raise NotRunning(f"no pointd at {endpoint} ({detail})")
-    if state == "denied":
-        raise Unknown(f"{detail}: ask to be added to the daemon's socket_group")
-    if state == "unknown":
-        raise Unknown(f"{endpoint}: {detail}")
-    try:
-        zcfg = client_config(endpoint, base_file=ctx.zenoh_config, **ctx.login)
-        zcfg.insert_json5("transport/unicast/open_timeout", json.dumps(int(ctx.left() * 1000)))
-    except (ValueError, zenoh.ZError) as exc:
-        raise Unknown(f"bad client settings for {endpoint}: {exc}") from None
-    began = time.monotonic()
-    try:
-        s = zenoh.open(zcfg)
-    except zenoh.ZError as exc:
-        took = time.monotonic() - began
-        reason = str(exc).split("!")[0].split(" at /")[0]
-        if took >= 0.8 * ctx.timeout:
-            raise Unknown(
-                f"{endpoint} accepts connections but did not open a session within"
-                f" {ctx.timeout} s (a stopped or overloaded daemon?)"
-            ) from None
-        raise Unknown(
-            f"{endpoint} refused the session ({reason}): check the TLS certificate (--ca,"
-            " --cert, --key) or the login (--user, --password)"
-        ) from None
-    try:
-        yield s
-    finally:
-        s.close()
-
-
-def find_nodes(s: zenoh.Session, timeout: float) -> list[str]:
-    """Names of the daemons whose liveliness token is visible."""
-    nodes = []
-    for reply in s.liveliness().get("pointd/*/alive", timeout=timeout):
-        if reply.ok is not None:
-            parts = str(reply.ok.key_expr).split("/")
-            if len(parts) == 3:
-                nodes.append(parts[1])
-    return sorted(set(nodes))
-
-
-def resolve_node(s: zenoh.Session, ctx: Ctx) -> str:
-    """The node to talk to: --node, or the only one alive; NotRunning if none."""
-    nodes = find_nodes(s, ctx.left())
-    if ctx.node is not None:
-        if ctx.node not in nodes:
-            raise NotRunning(f"pointd node {ctx.node!r} is not running (alive: {nodes or 'none'})")
-        return ctx.node
-    if not nodes:
-        raise NotRunning(f"no pointd is running behind {ctx.connect}")
-    if len(nodes) > 1:
-        raise click.UsageError(f"several daemons are running ({', '.join(nodes)}): pass --node")
-    return nodes[0]
-
-
-def decode_reply(reply: zenoh.Reply) -> dict:
-    """A reply as {"ok": ..., ...}, whatever the replier sent (bounded, never raises)."""
-    sample = reply.ok if reply.ok is not None else reply.err
-    try:
-        body = loads_object(
-            sample.payload.to_bytes(),
-            max_bytes=MAX_STATE_BYTES,
-            max_depth=MAX_STATE_DEPTH,
-            what="reply",
-        )
-    except PayloadError as exc:
-        return {"ok": False, "error": f"undecodable reply: {exc}"}
-    if reply.ok is None:
-        body["ok"] = False
-    elif not isinstance(body.get("ok"), bool):
-        return {"ok": False, "error": "reply without an ok field"}
-    return body
-
-
-def call(s: zenoh.Session, node: str, name: str, args: dict, timeout: float) -> dict:
-    """Send one command; returns the decoded reply ({"ok": ..., ...}); Unknown on timeout."""
-    meta = CommandMeta.here(timeout).encode()
-    for reply in s.get(
-        key(node, "cmd", name), payload=dumps(args), attachment=meta, timeout=timeout
-    ):
-        return decode_reply(reply)
-    raise Unknown(
-        f"pointd {node} did not answer {name!r} within {timeout} s"
-        " (access control drops commands from users who may not send them)"
+def client(ctx: Ctx, verify: bool | None = None) -> Iterator[Client]:
+    """A pointd.client session to --connect (default: the local command socket), opened
+    within what is left of --timeout; every ClientError says what failed (exit_code)."""
+    c = Client(
+        ctx.connect,
+        node=ctx.node,
+        zenoh_config=ctx.zenoh_config,
+        timeout_s=ctx.timeout,
+        open_timeout_s=ctx.left(),
+        verify=verify,
+        why="--connect / POINTD_CONNECT" if ctx.connect else None,
+        **ctx.login,
     )
+    try:
+        yield c
+    except SeveralNodes as exc:
+        raise click.UsageError(
+            f"several daemons are running ({', '.join(exc.nodes)}): pass --node"
+        ) from None
+    finally:
+        c.close()
 
 
-def _fail(exc: Exception) -> int:
-    if isinstance(exc, NotRunning):
-        click.echo(f"pointd: not running: {exc}", err=True)
-        return EXIT_NOT_RUNNING
-    click.echo(f"pointd: unknown: {exc}", err=True)
-    return EXIT_UNKNOWN
+def _fail(exc: ClientError) -> int:
+    click.echo(f"pointd: {exc.status}: {exc}", err=True)
+    return exc.exit_code
 
 
 def run_command(ctx: Ctx, name: str, args: dict, *, as_json: bool = False) -> int:
     """Connect, resolve the node, send `name`, print the outcome; returns the exit code."""
     try:
-        with session(ctx) as s:
-            node = resolve_node(s, ctx)
-            reply = call(s, node, name, args, ctx.left())
-    except (NotRunning, Unknown) as exc:
+        with client(ctx) as c:
+            node = c.node(ctx.left())
+            reply = c.command(name, args, deadline_s=ctx.left(), node=node)
+            via = f"{c.endpoint} ({c.why})"
+    except ClientError as exc:
         if as_json:
             click.echo(json.dumps({"ok": False, "error": str(exc)}, indent=2))
         return _fail(exc)
     if as_json:
-        click.echo(json.dumps(reply, indent=2, sort_keys=True))
-    elif not reply.get("ok"):
-        click.echo(f"{name}: refused: {reply.get('error', 'no reason given')}", err=True)
+        click.echo(json.dumps(reply.raw, indent=2, sort_keys=True))
+    elif not reply.ok:
+        click.echo(f"{name}: refused: {reply.error}", err=True)
     else:
-        click.echo(format_result(name, reply.get("result")))
+        click.echo(format_result(name, reply.result))
         if name == "status":
-            click.echo(f"  via:    {ctx.connect} ({ctx.why})")
-    return EXIT_OK if reply.get("ok") else EXIT_REFUSED
+            click.echo(f"  via:    {via}")
+    return EXIT_OK if reply.ok else EXIT_REFUSED
 
 
 def estop_all(ctx: Ctx, robot: str | None, *, as_json: bool = False) -> int:
-    """Emergency-stop every daemon reachable (or --node): one query to `pointd/*/cmd/estop`.
+    """Emergency-stop every daemon reachable (or --node): one query to `pointd/*/cmd/estop`
+    (Client.command_every), so a forged or unknown node cannot block it.
 
-    The query goes to every queryable whatever the liveliness tokens say, so a forged or
-    unknown node cannot block it. Each daemon's reply is printed; a node that is alive but did
-    not answer is reported too. Exit 0 only when every robot of every daemon was stopped.
+    Each daemon's reply is printed; a node that is alive but did not answer is reported too.
+    Exit 0 only when every robot of every daemon was stopped.
     """
     args = {} if robot is None else {"robot": robot}
-    results: dict[str, dict] = {}
     try:
-        with session(ctx) as s:
-            target = key(ctx.node or "*", "cmd", "estop")
-            meta = CommandMeta.here(ctx.left()).encode()
-            for reply in s.get(
-                target,
-                payload=dumps(args),
-                attachment=meta,
-                target=zenoh.QueryTarget.ALL,
-                consolidation=zenoh.ConsolidationMode.NONE,
-                timeout=ctx.left(),
-            ):
-                sample = reply.ok if reply.ok is not None else reply.err
-                body = decode_reply(reply)
-                node = _node_of(getattr(sample, "key_expr", None)) or body.get("node")
-                node = node if isinstance(node, str) else None
-                results.setdefault(node or f"?{len(results)}", body)
-            try:
-                alive = find_nodes(s, ctx.left(0.3))
-            except zenoh.ZError:
-                alive = []
-    except (NotRunning, Unknown) as exc:
+        with client(ctx) as c:
+            results, silent = c.command_every("estop", args, deadline_s=ctx.left(), node=ctx.node)
+            endpoint = c.endpoint
+    except ClientError as exc:
         return _fail(exc)
-    silent = [n for n in alive if n not in results and (ctx.node is None or n == ctx.node)]
     if as_json:
-        out = {"replies": results, "no_answer": silent}
+        out = {"replies": {n: r.raw for n, r in results.items()}, "no_answer": silent}
         click.echo(json.dumps(out, indent=2, sort_keys=True))
-    for node, body in sorted(results.items()):
+    for node, reply in sorted(results.items()):
         if as_json:
             break
-        if body.get("ok"):
-            click.echo(f"estop {node}: ok {_estop_detail(body.get('result'))}".rstrip())
+        detail = _estop_detail(reply.result)
+        if reply.ok:
+            click.echo(f"estop {node}: ok {detail}".rstrip())
         else:
-            detail = _estop_detail(body.get("result"))
-            click.echo(
-                f"estop {node}: FAILED: {body.get('error', '?')} {detail}".rstrip(), err=True
-            )
+            click.echo(f"estop {node}: FAILED: {reply.error or '?'} {detail}".rstrip(), err=True)
     for node in silent:
         if not as_json:
             click.echo(
@@ -270,17 +152,12 @@ def estop_all(ctx: Ctx, robot: str | None, *, as_json: bool = False) -> int:
             )
     if not results:
         if not silent:
-            click.echo(f"pointd: not running: no pointd answered behind {ctx.connect}", err=True)
+            click.echo(f"pointd: not running: no pointd answered behind {endpoint}", err=True)
             return EXIT_NOT_RUNNING
         return EXIT_UNKNOWN
-    if silent or not all(b.get("ok") for b in results.values()):
+    if silent or not all(r.ok for r in results.values()):
         return EXIT_REFUSED
     return EXIT_OK
-
-
-def _node_of(key_expr: object) -> str | None:
-    parts = str(key_expr).split("/") if key_expr is not None else []
-    return parts[1] if len(parts) >= 2 and parts[0] == "pointd" else None
 
 
 def _estop_detail(result: Any) -> str:
@@ -503,20 +380,13 @@ def cli(
     login = {"ca": ca, "cert": cert, "key": key, "user": login_user, "password": password}
     if timeout <= 0:
         raise click.UsageError("--timeout must be positive")
-    if connect:
-        chosen, why, problem = connect, "--connect / POINTD_CONNECT", None
-    else:
-        found = default_endpoint()
-        chosen, why, problem = found.endpoint, found.why, found.problem
     ctx.obj = Ctx(
-        connect=chosen,
+        connect=connect or None,
         node=node,
         timeout=timeout,
         unit=unit,
         zenoh_config=zenoh_config,
         login={k: v for k, v in login.items() if v is not None},
-        why=why,
-        problem=problem,
     )
 
 
@@ -534,15 +404,14 @@ def status(ctx: Ctx, as_json: bool, fleet: bool) -> None:
 
 def fleet_status(ctx: Ctx, as_json: bool) -> int:
     """`status --fleet`: one line per daemon and per robot, with its owner (pointd.runtime.fleet)."""
-    from pointd.runtime.fleet import collect_fleet
-
     try:
-        with session(ctx) as s:
-            seen = collect_fleet(s, min(ctx.left(), 1.5))
-    except (NotRunning, Unknown) as exc:
+        with client(ctx) as c:
+            seen = c.fleet(min(ctx.left(), 1.5))
+            endpoint = c.endpoint
+    except ClientError as exc:
         return _fail(exc)
     if not seen["alive"]:
-        click.echo(f"no fleet daemon answers at {ctx.connect}", err=True)
+        click.echo(f"no fleet daemon answers at {endpoint}", err=True)
         return EXIT_NOT_RUNNING
     if as_json:
         click.echo(json.dumps(seen, indent=2, sort_keys=True))
@@ -571,70 +440,46 @@ def fleet_status(ctx: Ctx, as_json: bool) -> int:
 def watch(ctx: Ctx, count: int, rate: float) -> None:
     """Live view of users, robots and localization (signed state only)."""
     tty = sys.stdout.isatty()
-    seen = 0
-    last_draw = -1e9
+    states: queue.Queue[dict] = queue.Queue()
     try:
-        with session(ctx) as s:
-            node = resolve_node(s, ctx)
-            verifier = _verifier(s, node, ctx)
-            last_good = time.monotonic()
-            sub = s.declare_subscriber(key(node, "state"))
-            deadline = time.monotonic() + max(ctx.timeout, 2.0)
-            while count == 0 or seen < count:
-                sample = sub.try_recv()
-                if sample is None:
-                    if seen == 0 and time.monotonic() > deadline:
-                        raise Unknown(f"no state from {node} within {max(ctx.timeout, 2.0)} s")
-                    time.sleep(0.02)
-                    continue
-                state = _check_state(sample, verifier)
-                if state is None:
-                    if time.monotonic() - last_good > 2.0:  # restarted: a new key
-                        dropped = verifier.dropped
-                        verifier = _verifier(s, node, ctx)
-                        verifier.dropped = dropped
-                        last_good = time.monotonic()
-                    continue
-                last_good = time.monotonic()
-                now = time.monotonic()
-                if now - last_draw < 1.0 / rate:
-                    continue
-                last_draw = now
-                dropped = sum(verifier.dropped.values())
-                click.echo(("\x1b[H\x1b[2J" if tty else "") + render_state(state, dropped))
-                seen += 1
-    except (NotRunning, Unknown) as exc:
+        with client(ctx, verify=True) as c:
+            node = c.node(ctx.left())
+            with c.on_raw("state", lambda _node, msg: states.put(msg), node=node) as sub:
+                _draw(states, sub, node, max(ctx.timeout, 2.0), count, rate, tty)
+    except ClientError as exc:
         sys.exit(_fail(exc))
     except KeyboardInterrupt:
         pass
 
 
-def _verifier(s: zenoh.Session, node: str, ctx: Ctx) -> Verifier:
-    """The checker for `node`'s samples, with the public key from its status reply."""
-    reply = call(s, node, "status", {}, ctx.left(0.5))
-    pub = _d(_d(_d(reply.get("result")).get("daemon")).get("bus")).get("public_key")
-    if not reply.get("ok") or not isinstance(pub, str):
-        raise Unknown(f"pointd {node} gave no signing key in its status reply: {reply}")
-    try:
-        return Verifier(pub)
-    except ValueError:
-        raise Unknown(f"pointd {node} gave an unusable signing key {pub!r}") from None
+def _draw(
+    states: queue.Queue[dict],
+    sub: Subscription,
+    node: str,
+    wait: float,
+    count: int,
+    rate: float,
+    tty: bool,
+) -> None:
+    """Redraw the newest signed state at most `rate` times a second, `count` times (0: ever).
 
-
-def _check_state(sample: zenoh.Sample, verifier: Verifier) -> dict | None:
-    """The sample's state if signed by the daemon and well-formed, else None (counted)."""
-    att = sample.attachment
-    if len(sample.payload) > MAX_STATE_BYTES:
-        verifier.dropped["too large"] = verifier.dropped.get("too large", 0) + 1
-        return None
-    data = sample.payload.to_bytes()
-    if not verifier.verify(str(sample.key_expr), data, None if att is None else att.to_bytes()):
-        return None
-    try:
-        return loads_object(data, max_bytes=MAX_STATE_BYTES, max_depth=MAX_STATE_DEPTH)
-    except PayloadError:
-        verifier.dropped["malformed"] = verifier.dropped.get("malformed", 0) + 1
-        return None
+    The count of samples `sub` dropped (unsigned, forged, replayed, malformed) is shown."""
+    seen = 0
+    last_draw = -1e9
+    deadline = time.monotonic() + wait
+    while count == 0 or seen < count:
+        try:
+            state = states.get(timeout=0.1)
+        except queue.Empty:
+            if seen == 0 and time.monotonic() > deadline:
+                raise NoAnswer(f"no state from {node} within {wait} s") from None
+            continue
+        now = time.monotonic()
+        if now - last_draw < 1.0 / rate:
+            continue
+        last_draw = now
+        click.echo(("\x1b[H\x1b[2J" if tty else "") + render_state(state, sum(sub.dropped.values())))
+        seen += 1
 
 
 def _simple(name: str, doc: str, *params: click.Parameter) -> None:
@@ -754,12 +599,12 @@ def start(ctx: Ctx) -> None:
 def _daemon_info(ctx: Ctx) -> tuple[str, dict] | None:
     """(node, daemon status) of the daemon reachable now, or None."""
     try:
-        with session(ctx) as s:
-            node = resolve_node(s, ctx)
-            reply = call(s, node, "status", {}, ctx.left())
-    except (NotRunning, Unknown, click.UsageError):
+        with client(ctx) as c:
+            node = c.node(ctx.left())
+            reply = c.command("status", deadline_s=ctx.left(), node=node)
+    except (ClientError, click.UsageError):
         return None
-    return (node, _d(_d(reply.get("result")).get("daemon"))) if reply.get("ok") else None
+    return (node, _d(_d(reply.result).get("daemon"))) if reply.ok else None
 
 
 @cli.command()
@@ -804,13 +649,14 @@ def logs(ctx: Ctx, follow: bool, lines: int) -> None:
     node = info[0]
     after = 0
     try:
-        with session(ctx) as s:
+        with client(ctx) as c:
             while True:
-                reply = call(s, node, "logs", {"lines": lines, "after": after}, ctx.timeout)
-                if not reply.get("ok"):
-                    click.echo(f"logs: refused: {reply.get('error')}", err=True)
+                args = {"lines": lines, "after": after}
+                reply = c.command("logs", args, deadline_s=ctx.timeout, node=node)
+                if not reply.ok:
+                    click.echo(f"logs: refused: {reply.error}", err=True)
                     sys.exit(EXIT_REFUSED)
-                result = _d(reply.get("result"))
+                result = _d(reply.result)
                 for entry in result.get("lines") or []:
                     click.echo(_short(entry, 2000))
                 if isinstance(result.get("last"), int):
@@ -818,7 +664,7 @@ def logs(ctx: Ctx, follow: bool, lines: int) -> None:
                 if not follow:
                     break
                 time.sleep(0.5)
-    except (NotRunning, Unknown) as exc:
+    except ClientError as exc:
         sys.exit(_fail(exc))
     except KeyboardInterrupt:
         pass

@@ -7,10 +7,14 @@
 
 `Client` opens a Zenoh client-mode session the way the security config says (the local socket,
 TLS with a client certificate, and/or a username and password: pointd.runtime.security); it
-decodes state and events into the typed records of `pointd.client.types` and checks each
-message's schema major version. `AsyncClient` wraps the same calls for asyncio. A command
-returns the reply the daemon sent (`Reply.ok` is the daemon's, never assumed); no reply by the
-deadline raises `NoAnswer`, nothing listening raises `NotRunning`.
+decodes state and events into the typed records of `pointd.client.types`, checks each
+message's schema major version and each sample's signature. `AsyncClient` wraps the same calls
+for asyncio. A command returns the reply the daemon sent (`Reply.ok` is the daemon's, never
+assumed); `command_every` sends one (an estop) to every daemon at once. Errors are
+`ClientError`s with a one-line message and a systemctl-like `status`/`exit_code`: nothing
+listening or no daemon alive is `NotRunning` (3), no reply by the deadline `NoAnswer`, a socket,
+certificate or login refused `Refused`, several daemons and none picked `SeveralNodes` (4).
+pointctl is built on it.
 """
 
 from pointd.client.session import (
@@ -19,6 +23,8 @@ from pointd.client.session import (
     ClientError,
     NoAnswer,
     NotRunning,
+    Refused,
+    SeveralNodes,
     Subscription,
 )
 from pointd.client.types import Event, Localization, Reply, RobotState, State, UserState
@@ -31,8 +37,10 @@ __all__ = [
     "Localization",
     "NoAnswer",
     "NotRunning",
+    "Refused",
     "Reply",
     "RobotState",
+    "SeveralNodes",
     "State",
     "Subscription",
     "UserState",

@@ -197,7 +197,12 @@ class Event:
 
 @dataclass(frozen=True)
 class Reply:
-    """The daemon's answer to a command: `ok` and `result`, or `ok = False` and `error`."""
+    """The daemon's answer to a command: `ok` and `result`, or `ok = False` and `error`.
+
+    A refusal may carry a `result` too (an estop's per-robot answers, what was done before
+    the failure). `raw` is the reply as received with `ok` as decided here (false for a Zenoh
+    error reply), or `{"ok": false, "error"}` for a refusal the client made up.
+    """
 
     command: str
     ok: bool
@@ -206,10 +211,20 @@ class Reply:
     raw: dict = field(repr=False)
 
     @classmethod
-    def from_json(cls, command: str, msg: Any) -> Reply:
-        """Decode a reply; one that is not ours (no schema version) becomes a refusal."""
+    def from_json(cls, command: str, msg: Any, *, error_reply: bool = False) -> Reply:
+        """Decode a reply; one that is not ours (no schema version, no `ok`) is a refusal.
+
+        `error_reply`: it came as a Zenoh error reply, which is never a success.
+        """
         m = check_version(msg)
-        ok = m.get("ok") is True
-        result = m.get("result") if ok and isinstance(m.get("result"), dict) else None
+        if not isinstance(m.get("ok"), bool):
+            return cls.refusal(command, "reply without an ok field")
+        ok = m["ok"] and not error_reply
+        result = m.get("result") if isinstance(m.get("result"), dict) else None
         error = None if ok else str(m.get("error") or "no reason given")
-        return cls(command=command, ok=ok, result=result, error=error, raw=m)
+        return cls(command=command, ok=ok, result=result, error=error, raw={**m, "ok": ok})
+
+    @classmethod
+    def refusal(cls, command: str, error: str) -> Reply:
+        """A refusal made up by the client (an unreadable reply): never a success."""
+        return cls(command=command, ok=False, result=None, error=error, raw={"ok": False, "error": error})

@@ -274,6 +274,7 @@ class Verifier:
 
     def __init__(self, public_hex: str) -> None:
         self._key = Ed25519PublicKey.from_public_bytes(bytes.fromhex(public_hex))
+        self.public_hex = public_hex
         self._last: dict[str, int] = {}
         self.dropped: dict[str, int] = {}
 
