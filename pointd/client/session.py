@@ -271,7 +271,7 @@ class Client:
             if time.monotonic() - began >= 0.8 * took_max:
                 raise NoAnswer(
                     f"{endpoint} accepts connections but did not open a session within"
-                    f" {took_max:g} s (a stopped or overloaded daemon?)"
+                    f" {took_max:.1f} s (a stopped or overloaded daemon?)"
                 ) from None
             reason = str(exc).split("!")[0].split(" at /")[0]
             raise Refused(
