@@ -562,3 +562,24 @@ def test_pointctl_never_falls_back_to_tcp_on_its_own(tmp_path, monkeypatch):
     assert r.exit_code == 3, r.output
     assert "no command socket" in r.output and "--connect" in r.output
     assert "tcp/" not in r.output.split("--connect")[0]  # no endpoint was tried
+
+
+def test_the_client_tells_a_refused_login_from_a_missing_daemon(start, pki):
+    """pointd.client (which pointctl runs on): a certificate of another CA or a wrong password
+    is Refused (exit 4, "unknown": a daemon is there), a right one commands, nothing at the
+    port is NotRunning (3)."""
+    from pointd.client import Client, NotRunning, Refused
+
+    creds = str(pki.folder / "credentials.txt")
+    d = start(credentials=creds, network_commands=True, operators=("alice",),
+              operator_cns=("operator-1",))  # fmt: skip
+    good = {**pki.leaf("operator"), "user": "alice", "password": "s3cret"}
+    with Client(d.tls, timeout_s=2.0, open_timeout_s=5.0, **good) as c:
+        assert c.command("land", deadline_s=5.0).ok and d.calls == ["land"]
+    for bad in ({**good, "password": "wrong"}, {**good, **pki.leaf("impostor"), "ca": pki.ca()}):
+        with pytest.raises(Refused, match="refused the session") as err:
+            Client(d.tls, open_timeout_s=5.0, **bad)
+        assert err.value.exit_code == 4 and err.value.status == "unknown"
+    with pytest.raises(NotRunning, match="no pointd reachable") as err:
+        Client(f"tls/127.0.0.1:{free_port()}", **good)
+    assert err.value.exit_code == 3
