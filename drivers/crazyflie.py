@@ -40,6 +40,22 @@ log line, however often the retries fail; cflib's tracebacks are cut down to the
 The Crazyflie's world frame is already {R} (x, y, z up, yaw about z, CCW); the
 firmware reports yaw in degrees, converted to radians here.
 
+External pose (`[robots.pose]`, pointd.runtime.poses): `send_external_pose` hands each
+motion-capture pose to the firmware's localization service (CRTP port 6,
+crazyflie-firmware src/modules/src/crtp_localization_service.c), which feeds the Kalman
+estimator (stabilizer.estimator = 2) with the std-devs locSrv.extPosStdDev (0.01 m) and
+locSrv.extQuatStdDev (4.5e-3). A pose with the full attitude goes as cflib's
+`Localization.send_extpose` (generic channel 1, type EXT_POSE = 8, x y z qx qy qz qw as
+float32); a pose with only a yaw goes as `send_extpos` (channel 0 EXT_POSITION, x y z):
+a quaternion made from the yaw alone would tell the estimator, with a 4.5e-3 std-dev, that
+the vehicle is level while it tilts. Both are in {R} (the mocap frame), as the pose log is.
+The sends run on the worker thread between setpoints, at most `external_pose_rate_hz`
+(cflib's mocap examples send ~100 Hz; the estimator takes each as it comes, with no time
+stamp), and a pose older than `external_pose_stale_s` when its turn comes is dropped, as is
+one a newer pose replaced before the worker got to it. `stats` counts them
+(external_poses_in / sent / stale / rate_limited / superseded / no_link / nonfinite /
+dropped).
+
 `[[robots]]` keys (kind = "crazyflie"):
     name, kind, uri            required; uri is a cflib URI (radio://0/80/2M/E7E7E7E7E7, udp://...)
     frame                      the runtime's user-robot transform (read by pointd.runtime.config, not here)
@@ -57,6 +73,8 @@ firmware reports yaw in degrees, converted to radians here.
     command_timeout_s = 1.0    wait for a supervisor / parameter answer
     backoff_initial_s = 0.5, backoff_max_s = 5.0
     toc_cache = ""             directory for cflib's TOC cache (empty: no cache)
+    external_pose_rate_hz = 100  most external (mocap) poses sent per second
+    external_pose_stale_s = 0.05 an external pose older than this (s) is not sent
 """
 
 from __future__ import annotations
@@ -74,6 +92,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Any
 
+from pointd.core.extpose import ExternalPoseGate
 from pointd.core.types import (
     Battery,
     FlightState,
@@ -190,6 +209,8 @@ class CrazyflieOptions:
     backoff_initial_s: float = 0.5
     backoff_max_s: float = 5.0
     toc_cache: str = ""
+    external_pose_rate_hz: float = 100.0
+    external_pose_stale_s: float = 0.05
 
 
 # ---------------------------------------------------------------------- pure helpers
@@ -478,6 +499,11 @@ class CrazyflieRobot:
             0,
         )
         self.malformed_reasons: dict[str, int] = {}
+        self._ext_gate = ExternalPoseGate(
+            self.options.external_pose_rate_hz, self.options.external_pose_stale_s
+        )
+        self._ext_lock = threading.Lock()  # the pending pose and the gate's counters
+        self._ext_pending: Pose | None = None
 
     # ------------------------------------------------------------ public state
     @property
@@ -489,6 +515,8 @@ class CrazyflieRobot:
         out["max_setpoint_gap_ms"] = (w.max_gap_s * 1000.0) if w else 0.0
         out["latency_ms"] = self._latency_ms if self._latency_ms is not None else math.nan
         out["clock_offset_s"] = self._clock.offset if self._clock.offset is not None else math.nan
+        with self._ext_lock:
+            out.update(self._ext_gate.stats())
         return out
 
     @property
@@ -1060,6 +1088,66 @@ class CrazyflieRobot:
             start = pose.position if pose else setpoint.position
             yaw = math.degrees(pose.yaw) if pose else 0.0
             w.post(lambda: w.start_stream(start, yaw))
+
+    def send_external_pose(self, pose: Pose) -> None:
+        """Queue one motion-capture pose for the firmware's estimator; never blocks.
+
+        Latest wins: the worker thread sends it (EXT_POSE with the pose's quaternion, or
+        EXT_POSITION when it has only a yaw; see the module docstring) unless it is stale by
+        then, rate-limited, or the link is down; each case is counted in `stats`.
+        """
+        now = time.monotonic()
+        w = self._worker
+        with self._ext_lock:
+            gate = self._ext_gate
+            if (
+                not self._connected
+                or w is None
+                or self._link not in (LinkState.CONNECTED, LinkState.STALE)
+            ):
+                gate.counts["in"] += 1
+                gate.counts["no_link"] += 1
+                return
+            if not all(math.isfinite(v) for v in (*pose.position, pose.t)):
+                gate.counts["in"] += 1
+                gate.counts["nonfinite"] += 1
+                return
+            if not gate.admit(pose.t, now):
+                return
+            queued = self._ext_pending is not None
+            if queued:
+                gate.counts["superseded"] += 1
+            self._ext_pending = pose
+        if not queued:
+            w.post(self._send_external_pending)
+
+    def _send_external_pending(self) -> None:
+        """Worker thread: send the latest queued external pose, if still fresh."""
+        with self._ext_lock:
+            pose, self._ext_pending = self._ext_pending, None
+            cf = self._cf
+            if pose is None:
+                return
+            if cf is None or not self._connected:
+                self._ext_gate.counts["no_link"] += 1
+                return
+            if self._ext_gate.is_stale(pose.t, time.monotonic()):
+                self._ext_gate.counts["stale"] += 1
+                return
+        q = getattr(pose, "orientation", None)
+        try:
+            if q is not None:
+                w, x, y, z = q
+                cf.loc.send_extpose(list(pose.position), [x, y, z, w])  # cflib: qx, qy, qz, qw
+            else:
+                cf.loc.send_extpos(list(pose.position))
+        except Exception as exc:  # a link closing under the send; the link state reports it
+            logger.debug("%s: external pose not sent: %s", self.name, exc)
+            sent = "no_link"
+        else:
+            sent = "sent"
+        with self._ext_lock:
+            self._ext_gate.counts[sent] += 1
 
     @property
     def following(self) -> bool:

@@ -68,6 +68,24 @@ Frames: the pose and setpoints are in the robot frame {R} (x east, y north,
 z up, yaw counter-clockwise from x); MAVLink's local frame is NED. The one
 conversion is `ned_to_enu` / `enu_to_ned` (and the yaw pair) below.
 
+External pose (`[robots.pose]`, pointd.runtime.poses): `send_external_pose` sends each
+motion-capture pose as VISION_POSITION_ESTIMATE (#102), the message both autopilots take
+for external navigation: ArduPilot's GCS_Common.cpp handle_vision_position_estimate ->
+AP_VisualOdom (VISO_TYPE = 1 MAVLink; EKF3 fuses it with EK3_SRC1_POSXY / POSZ / YAW = 6
+ExternalNav), PX4's mavlink_receiver.cpp handle_message_vision_position_estimate ->
+vehicle_visual_odometry (EKF2 fuses it per EKF2_EV_CTRL). (Both also take ATT_POS_MOCAP,
+which has no reset counter.) Position NED (`enu_to_ned`), attitude as NED/FRD Euler
+angles (`attitude_enu_to_ned`: from the pose's quaternion when the source gave one, else
+level, roll = pitch = 0, at the pose's yaw),
+usec = the pose's arrival on the host's monotonic clock (time since its boot; ArduPilot
+corrects the offset with its jitter filter, PX4 with TIMESYNC when synced, else it stamps
+arrival), covariance[0] = NaN (unknown, as the message definition says: the autopilot uses
+its own noise parameters), reset_counter 0. At most `external_pose_rate_hz` (the message is
+about 50 bytes on the wire after MAVLink 2's trailing-zero truncation; a mocap system's
+100-200 Hz would cost the link more than the setpoints) and none older than
+`external_pose_stale_s`; `stats` counts external_poses_in / sent / stale / rate_limited /
+no_link / nonfinite / dropped. Not in the link budget of `plan_link` yet.
+
 Config (a ``[[robots]]`` table; unknown keys raise ValueError naming the key):
   frame                          the runtime's T_hr (read by pointd.runtime.config, ignored here)
   name, kind ("mavlink"), uri    pymavlink-style: ``udpout:HOST:PORT`` (send to
@@ -98,6 +116,8 @@ Config (a ``[[robots]]`` table; unknown keys raise ValueError naming the key):
   reconnect_max_s = 5.0          reconnect backoff ceiling.
   radio_air_kbps = 64            a SiK radio's AIR_SPEED (SiK's default); used once
                                  RADIO_STATUS shows a SiK radio. Halve it with ECC on.
+  external_pose_rate_hz = 30     most VISION_POSITION_ESTIMATE per second ([robots.pose]).
+  external_pose_stale_s = 0.1    an external pose older than this (s) is not sent.
 The vehicle has no LED: `set_led` is a no-op that logs once.
 """
 
@@ -118,6 +138,7 @@ from typing import Any
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
+from pointd.core.extpose import ExternalPoseGate
 from pointd.core.types import (
     Battery,
     FlightState,
@@ -175,6 +196,29 @@ def yaw_ned_to_enu(yaw: float) -> float:
 
 
 yaw_enu_to_ned = yaw_ned_to_enu
+
+
+def attitude_enu_to_ned(
+    q: tuple[float, float, float, float] | None, yaw: float
+) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) of the body in NED, body FRD, from a unit quaternion (w, x, y, z) of
+    the body (x forward, y left, z up) in {R}; without one, a level body at `yaw` about z up.
+
+    R_ned = T R_enu B with T swapping x/y and negating z (ENU -> NED) and B = diag(1, -1, -1)
+    (FRD -> FLU); then the ZYX Euler angles MAVLink uses."""
+    if q is None:
+        return (0.0, 0.0, yaw_enu_to_ned(yaw))
+    w, x, y, z = q
+    r = (
+        (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+        (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+        (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
+    )
+    t = (r[1], r[0], tuple(-v for v in r[2]))  # T @ R: rows swapped, z row negated
+    n = tuple((row[0], -row[1], -row[2]) for row in t)  # @ B: columns 1 and 2 negated
+    roll = math.atan2(n[2][1], n[2][2])
+    pitch = math.asin(max(-1.0, min(1.0, -n[2][0])))
+    return (roll, pitch, math.atan2(n[1][0], n[0][0]))
 
 
 def type_name(mav_type: int | None) -> str:
@@ -323,6 +367,8 @@ class MavlinkOptions:
     target_system: int = 0
     reconnect_max_s: float = 5.0
     radio_air_kbps: int = 64
+    external_pose_rate_hz: float = 30.0
+    external_pose_stale_s: float = 0.1
 
     @classmethod
     def from_config(cls, cfg: dict) -> MavlinkOptions:
@@ -600,6 +646,9 @@ class MavlinkRobot:
         self._stats["radio_status"] = 0
         self._requested_pose_hz: float | None = None
         self._session_tasks: list[asyncio.Task[None]] = []
+        self._ext_gate = ExternalPoseGate(
+            options.external_pose_rate_hz, options.external_pose_stale_s
+        )
 
     # ----------------------------------------------------------------- state
     def _reset_vehicle_state(self) -> None:
@@ -633,7 +682,7 @@ class MavlinkRobot:
     @property
     def stats(self) -> dict[str, int]:
         """Counters: received, malformed and badly signed frames, setpoints sent, ..."""
-        return dict(self._stats)
+        return {**self._stats, **self._ext_gate.stats()}
 
     @property
     def autopilot(self) -> str | None:
@@ -1423,6 +1472,30 @@ class MavlinkRobot:
         self._target = tuple(float(v) for v in setpoint.position)  # type: ignore[assignment]
         self._target_yaw = setpoint.yaw
 
+    def send_external_pose(self, pose: Pose) -> None:
+        """Send one motion-capture pose as VISION_POSITION_ESTIMATE (see the module
+        docstring); never blocks. Dropped, and counted in `stats`, when the link is down, the
+        pose is stale or non-finite, or the rate budget has no room."""
+        gate = self._ext_gate
+        if not self._connected.is_set() or self._writer.transport is None:
+            gate.counts["in"] += 1
+            gate.counts["no_link"] += 1
+            return
+        q = getattr(pose, "orientation", None)
+        if not all(math.isfinite(v) for v in (*pose.position, pose.yaw, pose.t, *(q or ()))):
+            gate.counts["in"] += 1
+            gate.counts["nonfinite"] += 1
+            return
+        if not gate.admit(pose.t, self._clock()):
+            return
+        n, e, d = enu_to_ned(pose.position)
+        roll, pitch, yaw = attitude_enu_to_ned(q, pose.yaw)
+        covariance = [math.nan] + [0.0] * 20  # unknown: the autopilot's own noise parameters
+        self._mav.vision_position_estimate_send(
+            max(0, int(pose.t * 1e6)), n, e, d, roll, pitch, yaw, covariance, 0
+        )
+        gate.counts["sent"] += 1
+
     async def hover(self) -> None:
         """Hold the current position (a new send_setpoint moves on again).
 
@@ -1510,6 +1583,7 @@ __all__ = [
     "MavlinkRobot",
     "ClockMap",
     "create_robot",
+    "attitude_enu_to_ned",
     "enu_to_ned",
     "ned_to_enu",
     "yaw_enu_to_ned",

@@ -53,6 +53,19 @@ MOCAP_SYSTEMS = ("vicon", "optitrack", "qualisys", "vrpn")
 POSE_KEYS = {"source", "host", "body", "stale_s", "connect"}
 
 
+@dataclass(frozen=True, slots=True)
+class ExternalPose(Pose):
+    """A Pose from an external source that also had the full attitude: `orientation` is the
+    unit quaternion (w, x, y, z) of the body in {R} (body x forward, y left, z up). Drivers
+    whose autopilot fuses attitude use it (send_external_pose); the engine gets the plain Pose."""
+
+    orientation: tuple[float, float, float, float] | None = None
+
+    def plain(self) -> Pose:
+        """The Pose without the orientation (what the engine and recorder see)."""
+        return Pose(self.t, self.position, self.yaw)
+
+
 class PoseMessageError(ValueError):
     """A pose message that is not one (the reason says why)."""
 
@@ -101,7 +114,8 @@ def parse_pose_message(payload: bytes, t: float) -> Pose:
     norm = math.sqrt(w * w + x * x + y * y + z * z)
     if not math.isfinite(norm) or abs(norm - 1.0) > 0.1:
         raise PoseMessageError("orientation: not a unit quaternion")
-    return Pose(t, position, yaw_of(w / norm, x / norm, y / norm, z / norm))
+    q = (w / norm, x / norm, y / norm, z / norm)
+    return ExternalPose(t, position, yaw_of(*q), q)
 
 
 class PoseFeed:
@@ -262,11 +276,15 @@ async def run_mocap_source(
             body = mc.rigidBodies.get(cfg.body)
             if body is None:
                 continue
-            q = body.rotation
+            r = body.rotation
             p = tuple(float(v) for v in body.position)
-            yaw = yaw_of(float(q.w), float(q.x), float(q.y), float(q.z))
-            if len(p) == 3 and all(math.isfinite(v) for v in p) and math.isfinite(yaw):
-                loop.call_soon_threadsafe(lambda p=p, yaw=yaw: feed.push(Pose(clock(), p, yaw)))
+            q = (float(r.w), float(r.x), float(r.y), float(r.z))
+            norm = math.sqrt(sum(v * v for v in q))
+            if len(p) == 3 and all(math.isfinite(v) for v in p) and math.isfinite(norm) and norm > 0.5:
+                q = tuple(v / norm for v in q)
+                loop.call_soon_threadsafe(
+                    lambda p=p, q=q: feed.push(ExternalPose(clock(), p, yaw_of(*q), q))
+                )
 
     thread = asyncio.ensure_future(asyncio.to_thread(reader))
     try:
@@ -322,7 +340,7 @@ class ExternalPoseRobot:
         """Run the driver and the pose source together; either failing restarts both."""
 
         def to_engine(pose: Pose) -> None:
-            sink.on_pose(pose)
+            sink.on_pose(pose.plain() if isinstance(pose, ExternalPose) else pose)
 
         self.feed.listeners.append(to_engine)
         try:

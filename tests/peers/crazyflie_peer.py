@@ -14,6 +14,8 @@ reads) and then behaves like the firmware where the driver depends on it:
   setpoints have priority, exactly like the firmware, until notify-setpoint-stop;
 - supervisor: state bitfield query, emergency stop (locks; also the deprecated localization-port
   stop), arming (supervisor port and the deprecated platform-port request);
+- localization service, external pose (motion capture): EXT_POSITION on channel 0 and
+  EXT_POSE (type 8) on the generic channel 1, decoded into `ext_poses` (see below);
 - the supervisor watchdog: 500 ms without low-level setpoints -> level out and hold,
   2 s -> motors cut and the vehicle locked until `reset()` (a reboot);
 - the supervisor state machine and its `supervisor.info` bits (see below);
@@ -37,6 +39,16 @@ The supervisor follows bitcraze/crazyflie-firmware `src/modules/src/supervisor.c
   Pre-flight checks passed; a tumbled vehicle (`tumbled = True`) or a deck fault (`deck_fault =
   True`, bit 11) fails the pre-flight checks.
 
+External pose: bitcraze/crazyflie-firmware src/modules/src/crtp_localization_service.c
+(`locSrvCrtpCB`: channel 0 EXT_POSITION -> `extPositionHandler`, channel 1 GENERIC_TYPE ->
+`genericLocHandle`, whose first byte is the type, EXT_POSE = 8 -> `extPoseHandler` reading
+from data[1]) and src/modules/interface/crtp_localization_service.h (`struct CrtpExtPosition`
+{float x, y, z} and `struct CrtpExtPose` {float x, y, z, qx, qy, qz, qw}, both packed, little
+endian: 12 and 28 bytes). The firmware does not check the length; here a short packet is
+counted (`ext_pose_short`) and not recorded. Each decoded one becomes an `ExtPoseRx` (arrival
+time, kind, position, quaternion (qx, qy, qz, qw) or None) in `ext_poses`, in the firmware's
+world frame, which is the frame the log block's stateEstimate is in.
+
 Faults on request: `silent = True` (sends nothing, ignores what arrives) and
 `send_malformed()`. Run standalone (`python -m tests.peers.crazyflie_peer --seconds 60`)
 (or `--until-stdin`, as the benchmark runs it); it prints its port, then JSON statistics at the end.
@@ -55,6 +67,7 @@ import threading
 import time
 import zlib
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 logger = logging.getLogger(__name__)
 
@@ -97,6 +110,22 @@ S_PREFLIGHT_FAIL, S_PREFLIGHT_OK, S_READY = "preflight_not_passed", "preflight_p
 S_FLYING, S_LANDED, S_LOCKED = "flying", "landed", "locked"
 MOTOR_STATES = frozenset({S_READY, S_FLYING, S_LANDED})  # supervisorAreMotorsAllowedToRun
 CAN_FLY_STATES = MOTOR_STATES  # supervisorCanFly
+
+
+# localization service (crtp_localization_service.c / .h)
+LOC_CH_EXT_POSITION, LOC_CH_GENERIC = 0, 1
+LOC_EXT_POSE = 8
+EXT_POSITION_STRUCT = struct.Struct("<3f")  # struct CrtpExtPosition
+EXT_POSE_STRUCT = struct.Struct("<7f")  # struct CrtpExtPose
+
+
+class ExtPoseRx(NamedTuple):
+    """One external pose the localization service received."""
+
+    t: float  # time.monotonic() at arrival
+    kind: str  # "position" (EXT_POSITION) or "pose" (EXT_POSE)
+    position: tuple[float, float, float]
+    quaternion: tuple[float, float, float, float] | None  # (qx, qy, qz, qw), as on the wire
 
 
 def toc_crc(entries: list[tuple[str, str, int]]) -> int:
@@ -219,12 +248,16 @@ class FakeCrazyflie:
                 "emergency_stops",
                 "stop_setpoints",
                 "echo",
+                "ext_position",
+                "ext_pose",
+                "ext_pose_short",
             ),
             0,
         )
         self.hl_log: list[tuple[float, str]] = []
         self.setpoint_times: list[float] = []
         self.record_setpoints = True
+        self.ext_poses: list[ExtPoseRx] = []
 
     # ------------------------------------------------------------------ control
     @property
@@ -657,7 +690,22 @@ class FakeCrazyflie:
             self._send(P_SUPERVISOR, 1, bytes([0x81, int(ok), int(self.armed)]))
 
     def _on_localization(self, ch: int, payload: bytes) -> None:
-        if ch == 1 and payload[0] == 3:  # deprecated emergency stop (crtp_localization_service.c)
+        now = time.monotonic()
+        if ch == LOC_CH_EXT_POSITION:
+            if len(payload) < EXT_POSITION_STRUCT.size:
+                self.counts["ext_pose_short"] += 1
+                return
+            x, y, z = EXT_POSITION_STRUCT.unpack_from(payload)
+            self.counts["ext_position"] += 1
+            self.ext_poses.append(ExtPoseRx(now, "position", (x, y, z), None))
+        elif ch == LOC_CH_GENERIC and payload and payload[0] == LOC_EXT_POSE:
+            if len(payload) < 1 + EXT_POSE_STRUCT.size:
+                self.counts["ext_pose_short"] += 1
+                return
+            x, y, z, qx, qy, qz, qw = EXT_POSE_STRUCT.unpack_from(payload, 1)
+            self.counts["ext_pose"] += 1
+            self.ext_poses.append(ExtPoseRx(now, "pose", (x, y, z), (qx, qy, qz, qw)))
+        elif ch == LOC_CH_GENERIC and payload and payload[0] == 3:  # deprecated emergency stop
             self._emergency_stop()
 
     def _emergency_stop(self) -> None:

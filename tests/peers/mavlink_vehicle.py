@@ -34,6 +34,16 @@ Behaviour:
   fromOffboardLossActParam); here Position mode without sticks holds position.
 - GCS-loss failsafe: no GCS heartbeat for `gcs_timeout` s while flying -> LAND
   (ArduPilot) or RTL (PX4: back over home, then land).
+- External navigation (motion capture): VISION_POSITION_ESTIMATE is decoded as both
+  autopilots do (ArduPilot/ardupilot libraries/GCS_MAVLink/GCS_Common.cpp
+  handle_vision_position_estimate -> handle_common_vision_position_estimate_data ->
+  AP_VisualOdom; PX4-Autopilot src/modules/mavlink/mavlink_receiver.cpp
+  handle_message_vision_position_estimate -> vehicle_visual_odometry): x, y, z in the local
+  NED frame, roll / pitch / yaw the body's (FRD) Euler angles, usec the sender's time,
+  covariance (21, upper-right triangle; NaN first: unknown) and reset_counter from the
+  MAVLink 2 extension fields. Each is recorded as a `VisionRx` in `vision` (the vehicle's
+  own estimate is not changed: a real one fuses it only when configured for it,
+  EK3_SRC1_POSXY = 6 / EKF2_EV_CTRL).
 - Signing: with a key, outgoing frames are signed and unsigned incoming ones
   are dropped (so unsigned commands are never acted on or acknowledged).
 - Faults: `go_silent()` cuts the link both ways; `send_malformed(n)` sends junk;
@@ -63,6 +73,7 @@ import socket
 import threading
 import time
 from collections import deque
+from typing import NamedTuple
 
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav2
@@ -298,6 +309,17 @@ class _Out:
         self.vehicle._tx(bytes(buf))
 
 
+class VisionRx(NamedTuple):
+    """One VISION_POSITION_ESTIMATE as the autopilot decodes it."""
+
+    t: float  # time.monotonic() at arrival
+    usec: int
+    position_ned: tuple[float, float, float]
+    rpy: tuple[float, float, float]  # roll, pitch, yaw (rad), NED / FRD
+    covariance: tuple[float, ...]
+    reset_counter: int
+
+
 class MavlinkVehicle:
     """An emulated ArduPilot or PX4 vehicle (a multicopter unless `vehicle` says otherwise)."""
 
@@ -411,6 +433,7 @@ class MavlinkVehicle:
         self.bad_frames = 0
         self.setpoints_received = 0
         self.failsafe = ""
+        self.vision: list[VisionRx] = []
 
     # ------------------------------------------------------------ lifecycle
     @property
@@ -608,6 +631,17 @@ class MavlinkVehicle:
                 self._radio_status(msg.txbuf)
             elif mtype == "SET_POSITION_TARGET_LOCAL_NED":
                 self._position_target(msg, now)
+            elif mtype == "VISION_POSITION_ESTIMATE":
+                self.vision.append(
+                    VisionRx(
+                        now,
+                        msg.usec,
+                        (msg.x, msg.y, msg.z),
+                        (msg.roll, msg.pitch, msg.yaw),
+                        tuple(msg.covariance),
+                        msg.reset_counter,
+                    )
+                )
             elif mtype == "TIMESYNC" and msg.tc1 == 0:
                 self._mav.timesync_send(time.monotonic_ns(), msg.ts1)
 
