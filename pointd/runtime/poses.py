@@ -17,12 +17,16 @@ with an optional "t" (the bridge's clock; ignored: the daemon stamps arrival wit
 monotonic clock, as it does for odometry) and "frame_id" (ignored). Metres, z up. Anything else
 is counted (`bad`) and dropped, never raised.
 
+An "orientation" is kept (`ExternalPose.orientation`, as is a mocap rigid body's) for the
+drivers that forward it; the engine gets a plain Pose.
+
 Frames are handled like odometry: the source's frame is the robot's frame {R}; localization
 (or a configured `frame`) finds T_hr for it. The vehicle must fly in that frame too: a driver
 that closes the position loop itself takes the feed as its feedback (the Bebop's
 `pose_source`), one whose autopilot estimates its own position receives every pose
-(`send_external_pose`: the Crazyflie's extpos, MAVLink's VISION_POSITION_ESTIMATE). A driver that
-can do neither is refused at start. Staleness: when the source stops, no pose reaches the
+(`send_external_pose`, rate-limited and stale poses dropped by the driver: the Crazyflie's
+CRTP EXT_POSE with the orientation, or EXT_POSITION without one; MAVLink's
+VISION_POSITION_ESTIMATE, NED). A driver that can do neither is refused at start. Staleness: when the source stops, no pose reaches the
 engine, so the robot goes stale and then LOST exactly as when odometry stops
 (`robot_stale_timeout_s`), and the feed stops giving a pose to the driver after `stale_s`.
 """
