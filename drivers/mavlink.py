@@ -84,7 +84,9 @@ its own noise parameters), reset_counter 0. At most `external_pose_rate_hz` (the
 about 50 bytes on the wire after MAVLink 2's trailing-zero truncation; a mocap system's
 100-200 Hz would cost the link more than the setpoints) and none older than
 `external_pose_stale_s`; `stats` counts external_poses_in / sent / stale / rate_limited /
-no_link / nonfinite / dropped. Not in the link budget of `plan_link` yet.
+no_link / nonfinite / dropped. From the first pose on, the link plan counts the message in
+the up direction (`plan_link`): on a budgeted link it gets at most half of what the setpoints
+could have had, and the setpoints the rest.
 
 Config (a ``[[robots]]`` table; unknown keys raise ValueError naming the key):
   frame                          the runtime's T_hr (read by pointd.runtime.config, ignored here)
@@ -168,6 +170,9 @@ COPTER_TYPES = frozenset(
 )
 SIK_SYSID, SIK_COMPID = 51, 68  # SiK's RADIO_SOURCE_SYSTEM '3', RADIO_SOURCE_COMPONENT 'D'
 MAVLINK2_OVERHEAD = 12  # 10-byte header and 2-byte CRC around the payload
+# VISION_POSITION_ESTIMATE as sent: usec, x..yaw and covariance[0] = NaN; MAVLink 2 drops the
+# trailing zeros (covariance[1:], reset_counter), so 36 of its 117 payload bytes go out.
+VISION_PAYLOAD_BYTES = 8 + 4 * 7
 SIGNATURE_BYTES = 13
 LINK_HEADROOM = 0.8  # plan streams to at most this share of the link
 MIN_STREAM_HZ = 5.0  # PX4 needs > 2 Hz of setpoints to stay in OFFBOARD
@@ -263,6 +268,7 @@ class LinkPlan:
     down_bytes_s: float
     budget_bytes_s: float | None
     source: str
+    vision_hz: float = 0.0
 
 
 def plan_link(
@@ -272,13 +278,18 @@ def plan_link(
     *,
     signed: bool = False,
     source: str = "",
+    vision_hz: float = 0.0,
 ) -> LinkPlan:
-    """The setpoint and pose rates (at most `loop_rate_hz`) that fit a per-direction budget.
+    """The setpoint, pose and external-pose rates (at most `loop_rate_hz` and `vision_hz`)
+    that fit a per-direction budget.
 
-    Up: setpoints plus the GCS HEARTBEAT and TIMESYNC at 1 Hz. Down: LOCAL_POSITION_NED and
-    ATTITUDE at the pose rate, SYS_STATUS and BATTERY_STATUS at the battery rate,
-    EXTENDED_SYS_STATE at least 5 Hz, HEARTBEAT and TIMESYNC at 1 Hz. Each direction gets
-    `LINK_HEADROOM` of the budget; neither rate goes below `MIN_STREAM_HZ`.
+    Up: setpoints plus the GCS HEARTBEAT and TIMESYNC at 1 Hz, plus VISION_POSITION_ESTIMATE
+    at `vision_hz` while a `[robots.pose]` source feeds the vehicle (given at most half of what
+    the setpoints could have, never below `MIN_STREAM_HZ`: the estimator needs it, and the
+    setpoints keep the rest). Down: LOCAL_POSITION_NED and ATTITUDE at the pose rate,
+    SYS_STATUS and BATTERY_STATUS at the battery rate, EXTENDED_SYS_STATE at least 5 Hz,
+    HEARTBEAT and TIMESYNC at 1 Hz. Each direction gets `LINK_HEADROOM` of the budget;
+    neither stream rate goes below `MIN_STREAM_HZ`.
     """
     ids = mav2
 
@@ -295,19 +306,25 @@ def plan_link(
         + max(battery_rate_hz, 5.0) * size(ids.MAVLINK_MSG_ID_EXTENDED_SYS_STATE)
     )
     down_per_hz = size(ids.MAVLINK_MSG_ID_LOCAL_POSITION_NED) + size(ids.MAVLINK_MSG_ID_ATTITUDE)
+    vision_bytes = MAVLINK2_OVERHEAD + VISION_PAYLOAD_BYTES + (SIGNATURE_BYTES if signed else 0)
     setpoint_hz = pose_hz = loop_rate_hz
     if budget_bytes_s is not None:
         room = LINK_HEADROOM * budget_bytes_s
-        setpoint_hz = min(loop_rate_hz, max(MIN_STREAM_HZ, (room - up_fixed) / up_per_hz))
+        if vision_hz > 0:
+            share = max(MIN_STREAM_HZ, 0.5 * (room - up_fixed) / vision_bytes)
+            vision_hz = float(math.floor(min(vision_hz, share)))
+        up_room = room - up_fixed - vision_hz * vision_bytes
+        setpoint_hz = min(loop_rate_hz, max(MIN_STREAM_HZ, up_room / up_per_hz))
         pose_hz = min(loop_rate_hz, max(MIN_STREAM_HZ, (room - down_fixed) / down_per_hz))
         setpoint_hz, pose_hz = math.floor(setpoint_hz), math.floor(pose_hz)
     return LinkPlan(
         float(setpoint_hz),
         float(pose_hz),
-        up_fixed + up_per_hz * setpoint_hz,
+        up_fixed + up_per_hz * setpoint_hz + vision_bytes * vision_hz,
         down_fixed + down_per_hz * pose_hz,
         budget_bytes_s,
         source,
+        float(vision_hz),
     )
 
 
@@ -607,6 +624,10 @@ class MavlinkRobot:
         self._writer = _Writer()
         self._mav = _MAVLink(self._writer, options.source_system, options.source_component)
         self._mav.robust_parsing = True
+        self._ext_gate = ExternalPoseGate(
+            options.external_pose_rate_hz, options.external_pose_stale_s
+        )
+        self._ext_active = False  # external poses flow: the link plan makes room for them
         if options.signing_key_file:
             key = load_signing_key(options.signing_key_file)
             sig = self._mav.signing
@@ -646,9 +667,6 @@ class MavlinkRobot:
         self._stats["radio_status"] = 0
         self._requested_pose_hz: float | None = None
         self._session_tasks: list[asyncio.Task[None]] = []
-        self._ext_gate = ExternalPoseGate(
-            options.external_pose_rate_hz, options.external_pose_stale_s
-        )
 
     # ----------------------------------------------------------------- state
     def _reset_vehicle_state(self) -> None:
@@ -740,6 +758,7 @@ class MavlinkRobot:
             budget,
             signed=self.options.signing_key_file is not None,
             source=source,
+            vision_hz=self.options.external_pose_rate_hz if self._ext_active else 0.0,
         )
 
     def _replan(self) -> None:
@@ -768,7 +787,7 @@ class MavlinkRobot:
         )
         log.warning(
             "%s: rates reduced to fit the link (%s, %.0f B/s each way, %.0f%% used): "
-            "setpoints %.0f Hz, pose %.0f Hz instead of %.0f Hz%s",
+            "setpoints %.0f Hz, pose %.0f Hz instead of %.0f Hz%s%s",
             self.name,
             plan.source,
             plan.budget_bytes_s or 0.0,
@@ -776,6 +795,7 @@ class MavlinkRobot:
             plan.setpoint_hz,
             plan.pose_hz,
             self.options.loop_rate_hz,
+            f"; external pose {plan.vision_hz:.0f} Hz" if plan.vision_hz else "",
             hint,
         )
 
@@ -1477,6 +1497,9 @@ class MavlinkRobot:
         docstring); never blocks. Dropped, and counted in `stats`, when the link is down, the
         pose is stale or non-finite, or the rate budget has no room."""
         gate = self._ext_gate
+        if not self._ext_active:  # plan the link for them from now on, connected or not
+            self._ext_active = True
+            self._replan()
         if not self._connected.is_set() or self._writer.transport is None:
             gate.counts["in"] += 1
             gate.counts["no_link"] += 1
@@ -1486,6 +1509,8 @@ class MavlinkRobot:
             gate.counts["in"] += 1
             gate.counts["nonfinite"] += 1
             return
+        if self._plan.vision_hz > 0:  # the link's share, at most external_pose_rate_hz
+            gate.period = 1.0 / self._plan.vision_hz
         if not gate.admit(pose.t, self._clock()):
             return
         n, e, d = enu_to_ned(pose.position)

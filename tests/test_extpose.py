@@ -16,9 +16,16 @@ import pytest
 import zenoh
 from hypothesis import given
 from hypothesis import strategies as st
+from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from drivers.crazyflie import create_robot as create_crazyflie
-from drivers.mavlink import attitude_enu_to_ned
+from drivers.mavlink import (
+    MAVLINK2_OVERHEAD,
+    VISION_PAYLOAD_BYTES,
+    attitude_enu_to_ned,
+    plan_link,
+)
+from drivers.mavlink import create_robot as create_mavlink
 from pointd.core.extpose import ExternalPoseGate
 from pointd.core.types import Pose
 from pointd.runtime.config import build_robots, parse_config
@@ -249,6 +256,33 @@ async def test_mavlink_sends_vision_position_estimate_in_ned(autopilot) -> None:
         assert rx.reset_counter == 0
     assert [rx.usec for rx in got] == sorted(rx.usec for rx in got)
     assert rate_hz([rx.t for rx in got]) == pytest.approx(rate_hz([t for t, _ in sent]), rel=0.15)
+
+
+def test_link_plan_makes_room_for_vision_position_estimate() -> None:
+    """The frame the driver sends is the size the plan counts (MAVLink 2 drops trailing
+    zeros); on a budgeted link the external pose gets at most half the setpoints' room and the
+    total stays within it; on an unlimited one nothing changes but the count."""
+    mav = mav2.MAVLink(None, 255, 190)
+    msg = mav.vision_position_estimate_encode(
+        123456789, 0.5, -1.5, -0.8, 0.01, -0.02, 1.2, [math.nan] + [0.0] * 20, 0
+    )
+    assert len(msg.pack(mav)) == MAVLINK2_OVERHEAD + VISION_PAYLOAD_BYTES
+    budget = 1920.0  # 19200 baud
+    without = plan_link(50.0, 2.0, budget)
+    with_vision = plan_link(50.0, 2.0, budget, vision_hz=30.0)
+    assert 5 <= with_vision.vision_hz <= 30
+    assert with_vision.setpoint_hz < without.setpoint_hz
+    assert with_vision.up_bytes_s <= 0.8 * budget
+    assert with_vision.vision_hz * len(msg.pack(mav)) <= 0.5 * 0.8 * budget
+    free = plan_link(50.0, 2.0, None, vision_hz=30.0)
+    assert (free.setpoint_hz, free.vision_hz) == (50.0, 30.0)
+    robot = create_mavlink({"name": "m", "kind": "mavlink", "uri": "/dev/ttyUSB0:19200"})
+    assert robot.link_plan.vision_hz == 0.0
+    robot.send_external_pose(Pose(time.monotonic(), (0.0, 0.0, 1.0), 0.0))  # not connected
+    assert robot.stats["external_poses_no_link"] == 1
+    assert robot.link_plan == plan_link(
+        50.0, 2.0, budget, source="serial 19200 baud", vision_hz=30.0
+    )
 
 
 async def test_mavlink_caps_the_rate() -> None:
