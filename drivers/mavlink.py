@@ -78,8 +78,8 @@ which has no reset counter.) Position NED (`enu_to_ned`), attitude as NED/FRD Eu
 angles (`attitude_enu_to_ned`: from the pose's quaternion when the source gave one, else
 level, roll = pitch = 0, at the pose's yaw),
 usec = the pose's arrival on the host's monotonic clock (time since its boot; ArduPilot
-corrects the offset with its jitter filter, PX4 with TIMESYNC when synced, else it stamps
-arrival), covariance[0] = NaN (unknown, as the message definition says: the autopilot uses
+corrects the offset with its jitter filter; PX4's Timesync maps it once synced on our
+answers to its TIMESYNC requests, which the driver gives, and stamps arrival until then), covariance[0] = NaN (unknown, as the message definition says: the autopilot uses
 its own noise parameters), reset_counter 0. At most `external_pose_rate_hz` (the message is
 about 50 bytes on the wire after MAVLink 2's trailing-zero truncation; a mocap system's
 100-200 Hz would cost the link more than the setpoints) and none older than
@@ -997,7 +997,13 @@ class MavlinkRobot:
             fut.set_result(msg.result)
 
     def _on_timesync(self, msg: Any, now: float) -> None:
-        if msg.tc1 != 0 and msg.ts1 > 0:
+        """A vehicle's request is answered with our monotonic clock (the clock of the
+        VISION_POSITION_ESTIMATE usec: PX4's Timesync maps those stamps only once it has
+        synced on such answers); a reply to ours measures the latency."""
+        if msg.tc1 == 0:
+            self._mav.timesync_send(time.monotonic_ns(), msg.ts1)
+            return
+        if msg.ts1 > 0:
             rtt_ns = time.monotonic_ns() - msg.ts1
             if 0 <= rtt_ns < 10_000_000_000:
                 self._latency_ms = rtt_ns / 2e6

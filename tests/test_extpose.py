@@ -258,6 +258,26 @@ async def test_mavlink_sends_vision_position_estimate_in_ned(autopilot) -> None:
     assert rate_hz([rx.t for rx in got]) == pytest.approx(rate_hz([t for t, _ in sent]), rel=0.15)
 
 
+async def test_mavlink_answers_timesync_so_px4_maps_the_pose_time() -> None:
+    """PX4 maps VISION_POSITION_ESTIMATE.usec onto its own clock only after syncing on answers
+    to its TIMESYNC requests: the driver answers, and the mapped usec is when the pose was
+    handed over, on the autopilot's clock (within the link's few milliseconds)."""
+    f = await start("px4")
+    try:
+        for _ in range(5):
+            f.vehicle.request_timesync()
+            await asyncio.sleep(0.05)
+        await wait_until(lambda: len(f.vehicle.timesync_samples) >= 3, 10.0, "TIMESYNC answers")
+        sent_at = f.vehicle.boot_ns() // 1000
+        f.robot.send_external_pose(Pose(time.monotonic(), (0.0, 0.0, 1.0), 0.0))
+        await wait_until(lambda: f.vehicle.vision, 10.0, "the pose")
+    finally:
+        await stop(f)
+    mapped = f.vehicle.sync_stamp_us(f.vehicle.vision[0].usec)
+    rtt_ns, _ = min(f.vehicle.timesync_samples)
+    assert abs(mapped - sent_at) <= 1000 + rtt_ns // 1000, (mapped - sent_at, rtt_ns)
+
+
 def test_link_plan_makes_room_for_vision_position_estimate() -> None:
     """The frame the driver sends is the size the plan counts (MAVLink 2 drops trailing
     zeros); on a budgeted link the external pose gets at most half the setpoints' room and the

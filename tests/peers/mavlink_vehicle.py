@@ -41,7 +41,8 @@ Behaviour:
   handle_message_vision_position_estimate -> vehicle_visual_odometry): x, y, z in the local
   NED frame, roll / pitch / yaw the body's (FRD) Euler angles, usec the sender's time,
   covariance (21, upper-right triangle; NaN first: unknown) and reset_counter from the
-  MAVLink 2 extension fields. Each is recorded as a `VisionRx` in `vision` (the vehicle's
+  MAVLink 2 extension fields; `request_timesync()` and `sync_stamp_us()` map the usec to the
+  autopilot's clock as PX4's Timesync does. Each is recorded as a `VisionRx` in `vision` (the vehicle's
   own estimate is not changed: a real one fuses it only when configured for it,
   EK3_SRC1_POSXY = 6 / EKF2_EV_CTRL).
 - Signing: with a key, outgoing frames are signed and unsigned incoming ones
@@ -434,6 +435,8 @@ class MavlinkVehicle:
         self.setpoints_received = 0
         self.failsafe = ""
         self.vision: list[VisionRx] = []
+        self._timesync_sent: set[int] = set()
+        self.timesync_samples: list[tuple[int, int]] = []  # (round trip ns, offset ns)
 
     # ------------------------------------------------------------ lifecycle
     @property
@@ -644,6 +647,34 @@ class MavlinkVehicle:
                 )
             elif mtype == "TIMESYNC" and msg.tc1 == 0:
                 self._mav.timesync_send(time.monotonic_ns(), msg.ts1)
+            elif mtype == "TIMESYNC" and msg.ts1 in self._timesync_sent:
+                self._timesync_reply(msg.tc1, msg.ts1)
+
+    def boot_ns(self) -> int:
+        """The autopilot's clock: nanoseconds since it booted (PX4's hrt_absolute_time)."""
+        return time.monotonic_ns() - int(self._t0 * 1e9)
+
+    def request_timesync(self) -> None:
+        """Send a TIMESYNC request (tc1 = 0, ts1 = our clock), as PX4's Timesync does."""
+        now = self.boot_ns()
+        with self._lock:
+            self._timesync_sent.add(now)
+            self._mav.timesync_send(0, now)
+
+    def _timesync_reply(self, tc1: int, ts1: int) -> None:
+        """PX4 src/lib/timesync/Timesync.cpp update(): offset = (ts1 + now - 2 tc1) / 2, the
+        autopilot's clock minus the sender's, and its round trip now - ts1."""
+        now = self.boot_ns()
+        self._timesync_sent.discard(ts1)
+        self.timesync_samples.append((now - ts1, (ts1 + now - 2 * tc1) // 2))
+
+    def sync_stamp_us(self, usec: int) -> int | None:
+        """A sender's usec on the autopilot's clock, from the least delayed TIMESYNC sample
+        (PX4's sync_stamp(); None before any sample, where PX4 would stamp arrival)."""
+        if not self.timesync_samples:
+            return None
+        _, offset_ns = min(self.timesync_samples)
+        return usec + offset_ns // 1000
 
     def _radio_status(self, txbuf: int) -> None:
         """Throttle the streams on the vehicle radio's free buffer, as each firmware does."""
