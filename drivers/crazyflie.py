@@ -44,7 +44,10 @@ External pose (`[robots.pose]`, pointd.runtime.poses): `send_external_pose` hand
 motion-capture pose to the firmware's localization service (CRTP port 6,
 crazyflie-firmware src/modules/src/crtp_localization_service.c), which feeds the Kalman
 estimator (stabilizer.estimator = 2) with the std-devs locSrv.extPosStdDev (0.01 m) and
-locSrv.extQuatStdDev (4.5e-3). A pose with the full attitude goes as cflib's
+locSrv.extQuatStdDev (4.5e-3); at the first pose of a connection the driver selects that
+estimator if another one runs (the complementary estimator, the firmware's default without a
+positioning deck, drops these measurements: estimator_complementary.c) and, on the ground,
+resets it (kalman.resetEstimation) so it starts at the mocap position. A pose with the full attitude goes as cflib's
 `Localization.send_extpose` (generic channel 1, type EXT_POSE = 8, x y z qx qy qz qw as
 float32); a pose with only a yaw goes as `send_extpos` (channel 0 EXT_POSITION, x y z):
 a quaternion made from the yaw alone would tell the estimator, with a 4.5e-3 std-dev, that
@@ -495,6 +498,8 @@ class CrazyflieRobot:
                 "link_losses",
                 "setpoints_ignored",
                 "setpoints_in",
+                "estimator_switched",
+                "kalman_resets",
             ),
             0,
         )
@@ -504,6 +509,8 @@ class CrazyflieRobot:
         )
         self._ext_lock = threading.Lock()  # the pending pose and the gate's counters
         self._ext_pending: Pose | None = None
+        self._ext_prepared = False  # this connection's estimator is set up for external poses
+        self._estimator_warned = False
 
     # ------------------------------------------------------------ public state
     @property
@@ -592,6 +599,7 @@ class CrazyflieRobot:
         self._connected = False
         self._log_sizes = {}
         self._clock = _ClockMap()
+        self._ext_prepared = False
         self._info = None
         self._pose = None
         self._flight = FlightState.UNKNOWN
@@ -1118,8 +1126,48 @@ class CrazyflieRobot:
             if queued:
                 gate.counts["superseded"] += 1
             self._ext_pending = pose
+            prepare = not self._ext_prepared
+            self._ext_prepared = True
+        if prepare:
+            w.post(self._prepare_estimator)
         if not queued:
             w.post(self._send_external_pending)
+
+    def _prepare_estimator(self) -> None:
+        """Worker thread, at the first external pose of a connection: the Kalman estimator
+        (stabilizer.estimator = 2; the complementary one, the firmware's default without a
+        positioning deck, drops position and pose measurements), then, on the ground, a
+        Kalman reset (kalman.resetEstimation 1 -> 0, as cflib's mocap examples do) so it
+        starts from the mocap position instead of the origin. Never in the air."""
+        cf = self._cf
+        if cf is None:
+            return
+        toc = cf.param.toc
+        try:
+            if toc.get_element_by_complete_name("stabilizer.estimator") is None:
+                if not self._estimator_warned:
+                    self._estimator_warned = True
+                    logger.warning(
+                        "%s: no stabilizer.estimator parameter; external poses are used only "
+                        "if the firmware runs the Kalman estimator",
+                        self.name,
+                    )
+            elif str(cf.param.get_value("stabilizer.estimator")) != "2":
+                logger.info("%s: switching to the Kalman estimator for external poses", self.name)
+                cf.param.set_value("stabilizer.estimator", 2)
+                self._stats["estimator_switched"] += 1
+            if self._flight is FlightState.UNKNOWN:  # no pose yet: flying or not? ask again
+                with self._ext_lock:
+                    self._ext_prepared = False
+                return
+            landed = self._flight is FlightState.LANDED
+            if landed and toc.get_element_by_complete_name("kalman.resetEstimation") is not None:
+                cf.param.set_value("kalman.resetEstimation", 1)
+                time.sleep(0.1)
+                cf.param.set_value("kalman.resetEstimation", 0)
+                self._stats["kalman_resets"] += 1
+        except Exception as exc:  # a link closing under the writes; the link state reports it
+            logger.warning("%s: estimator not set up for external poses: %s", self.name, exc)
 
     def _send_external_pending(self) -> None:
         """Worker thread: send the latest queued external pose, if still fresh."""

@@ -129,7 +129,7 @@ async def test_toc_cache_skips_toc_download(peer, tmp_path):
     async with flying_setup(peer, toc_cache=str(tmp_path)):
         pass
     first = peer.counts["toc_items"]
-    assert first == 15  # 8 log + 7 param entries
+    assert first == 16  # 8 log + 8 param entries
     assert len(list(tmp_path.glob("*.json"))) == 2
     async with flying_setup(peer, toc_cache=str(tmp_path)):
         pass

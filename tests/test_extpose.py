@@ -425,3 +425,31 @@ async def test_daemon_pose_source_reaches_the_autopilot(autopilot) -> None:
         assert rx.rpy[:2] == pytest.approx((0.0, 0.0), abs=1e-6)
         assert 0.0 < math.pi / 2 - rx.rpy[2] - 0.2 < 0.001 * len(sent) + 1e-6
     assert sink.poses and all(p.position[1:] == (-0.25, 0.75) for p in sink.poses)
+
+
+async def test_crazyflie_selects_the_kalman_estimator_and_resets_it_on_the_ground() -> None:
+    """Without a positioning deck the firmware runs the complementary estimator, which drops
+    external poses: the first pose switches to the Kalman estimator and resets it (landed), so
+    the poses after it are used."""
+    peer = FakeCrazyflie(estimator=1).start()
+    try:
+        async with flying_setup(peer, external_pose_stale_s=2.0) as (robot, _sink):
+            await feed(robot, 30, 0.02, cf_pose)
+            await wait_until(lambda: peer.ext_poses and peer.ext_poses[-1].fused, 10.0, "fused")
+            stats = robot.stats
+    finally:
+        peer.stop()
+    assert peer.params["stabilizer.estimator"][1] == 2
+    assert peer.counts["kalman_resets"] == 1 and peer.params["kalman.resetEstimation"][1] == 0
+    assert stats["estimator_switched"] == 1 and stats["kalman_resets"] == 1
+    assert sum(rx.fused for rx in peer.ext_poses) >= 20
+
+
+async def test_crazyflie_does_not_reset_the_estimator_in_the_air(peer) -> None:
+    async with flying_setup(peer, external_pose_stale_s=2.0) as (robot, _sink):
+        await robot.takeoff(0.4)
+        await feed(robot, 20, 0.02, cf_pose)
+        await wait_until(lambda: len(peer.ext_poses) >= 15, 10.0, "the poses")
+        await robot.land()
+        assert robot.stats["kalman_resets"] == 0
+    assert peer.counts["kalman_resets"] == 0

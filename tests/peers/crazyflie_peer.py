@@ -46,8 +46,12 @@ from data[1]) and src/modules/interface/crtp_localization_service.h (`struct Crt
 {float x, y, z} and `struct CrtpExtPose` {float x, y, z, qx, qy, qz, qw}, both packed, little
 endian: 12 and 28 bytes). The firmware does not check the length; here a short packet is
 counted (`ext_pose_short`) and not recorded. Each decoded one becomes an `ExtPoseRx` (arrival
-time, kind, position, quaternion (qx, qy, qz, qw) or None) in `ext_poses`, in the firmware's
-world frame, which is the frame the log block's stateEstimate is in.
+time, kind, position, quaternion (qx, qy, qz, qw) or None, and whether the estimator used
+it) in `ext_poses`, in the firmware's world frame, which is the frame the log block's
+stateEstimate is in. Only the Kalman estimator (stabilizer.estimator = 2, `estimator=`; the
+firmware's default without a positioning deck is the complementary one, 1, which drops them:
+src/modules/src/estimator/estimator_complementary.c, estimator.c DEFAULT_ESTIMATOR) uses them;
+kalman.resetEstimation = 1 counts a reset (`kalman_resets`).
 
 Faults on request: `silent = True` (sends nothing, ignores what arrives) and
 `send_malformed()`. Run standalone (`python -m tests.peers.crazyflie_peer --seconds 60`)
@@ -126,6 +130,7 @@ class ExtPoseRx(NamedTuple):
     kind: str  # "position" (EXT_POSITION) or "pose" (EXT_POSE)
     position: tuple[float, float, float]
     quaternion: tuple[float, float, float, float] | None  # (qx, qy, qz, qw), as on the wire
+    fused: bool  # the Kalman estimator ran (stabilizer.estimator = 2), so it was used
 
 
 def toc_crc(entries: list[tuple[str, str, int]]) -> int:
@@ -181,6 +186,7 @@ class FakeCrazyflie:
         tau_s: float = 0.12,
         tick_hz: float = 200.0,
         require_arming: bool = False,
+        estimator: int = 2,
     ) -> None:
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind((host, port))
@@ -226,7 +232,8 @@ class FakeCrazyflie:
             "ring.solidBlue": [0x08, 0],
             "deck.bcLedRing": [0x08 | PARAM_RO, 1 if led_deck else 0],
             "commander.enHighLevel": [0x08, 1],
-            "stabilizer.estimator": [0x08, 2],
+            "stabilizer.estimator": [0x08, estimator],
+            "kalman.resetEstimation": [0x08, 0],
         }
         self._param_names = list(self.params)
         self._blocks: dict[int, _LogBlock] = {}
@@ -251,6 +258,7 @@ class FakeCrazyflie:
                 "ext_position",
                 "ext_pose",
                 "ext_pose_short",
+                "kalman_resets",
             ),
             0,
         )
@@ -593,6 +601,8 @@ class FakeCrazyflie:
                 (new,) = struct.unpack(code, payload[2 : 2 + struct.calcsize(code)])
                 self.params[name][1] = new
                 self.counts["param_writes"] += 1
+                if name == "kalman.resetEstimation" and new:
+                    self.counts["kalman_resets"] += 1
             self._send(
                 P_PARAM, 2, struct.pack("<H", ident) + struct.pack(code, self.params[name][1])
             )
@@ -697,16 +707,23 @@ class FakeCrazyflie:
                 return
             x, y, z = EXT_POSITION_STRUCT.unpack_from(payload)
             self.counts["ext_position"] += 1
-            self.ext_poses.append(ExtPoseRx(now, "position", (x, y, z), None))
+            self.ext_poses.append(ExtPoseRx(now, "position", (x, y, z), None, self._kalman()))
         elif ch == LOC_CH_GENERIC and payload and payload[0] == LOC_EXT_POSE:
             if len(payload) < 1 + EXT_POSE_STRUCT.size:
                 self.counts["ext_pose_short"] += 1
                 return
             x, y, z, qx, qy, qz, qw = EXT_POSE_STRUCT.unpack_from(payload, 1)
             self.counts["ext_pose"] += 1
-            self.ext_poses.append(ExtPoseRx(now, "pose", (x, y, z), (qx, qy, qz, qw)))
+            self.ext_poses.append(
+                ExtPoseRx(now, "pose", (x, y, z), (qx, qy, qz, qw), self._kalman())
+            )
         elif ch == LOC_CH_GENERIC and payload and payload[0] == 3:  # deprecated emergency stop
             self._emergency_stop()
+
+    def _kalman(self) -> bool:
+        """Whether external poses are used: only the Kalman estimator (2) takes position and
+        pose measurements; the complementary one (1) drops them (estimator_complementary.c)."""
+        return self.params["stabilizer.estimator"][1] == 2
 
     def _emergency_stop(self) -> None:
         self.counts["emergency_stops"] += 1
