@@ -68,36 +68,44 @@ def _summary(
     }
 
 
-async def bench_crazyflie(seconds: float) -> dict:
-    peer = FakeCrazyflie().start()
-    robot = create_crazyflie({"name": "cf1", "kind": "crazyflie", "uri": peer.uri})
+async def _bench(name: str, peer: object, robot: object, ready, arrivals, seconds: float) -> dict:
+    """Run `robot` against the started `peer` until `ready()`, drive it, then summarize."""
     task = asyncio.create_task(robot.run(RobotRecorder()))
     try:
-        await wait_until(lambda: robot.flight_state is FlightState.LANDED, 10.0, "connect")
+        await wait_until(ready, 10.0, "connect")
         sent = await _drive(robot, seconds)
         await asyncio.sleep(0.5)
-        arrivals = [(rx.t, rx.position[0]) for rx in peer.ext_poses]
-        return _summary("crazyflie", robot.stats, sent, arrivals)
+        return _summary(name, robot.stats, sent, arrivals())
     finally:
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
         peer.stop()
 
 
+async def bench_crazyflie(seconds: float) -> dict:
+    peer = FakeCrazyflie().start()
+    robot = create_crazyflie({"name": "cf1", "kind": "crazyflie", "uri": peer.uri})
+    return await _bench(
+        "crazyflie",
+        peer,
+        robot,
+        lambda: robot.flight_state is FlightState.LANDED,
+        lambda: [(rx.t, rx.position[0]) for rx in peer.ext_poses],
+        seconds,
+    )
+
+
 async def bench_mavlink(seconds: float) -> dict:
     vehicle = MavlinkVehicle("ardupilot").start()
     robot = create_mavlink({"name": "m1", "kind": "mavlink", "uri": vehicle.uri})
-    task = asyncio.create_task(robot.run(RobotRecorder()))
-    try:
-        await wait_until(lambda: robot.link_state is LinkState.CONNECTED, 10.0, "connect")
-        sent = await _drive(robot, seconds)
-        await asyncio.sleep(0.5)
-        arrivals = [(rx.t, _f32(rx.position_ned[1])) for rx in vehicle.vision]  # E = x
-        return _summary("mavlink", robot.stats, sent, arrivals)
-    finally:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
-        vehicle.stop()
+    return await _bench(
+        "mavlink",
+        vehicle,
+        robot,
+        lambda: robot.link_state is LinkState.CONNECTED,
+        lambda: [(rx.t, _f32(rx.position_ned[1])) for rx in vehicle.vision],  # E = x
+        seconds,
+    )
 
 
 def main() -> None:

@@ -13,7 +13,6 @@ import struct
 import time
 
 import pytest
-import zenoh
 from hypothesis import given
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mav2
@@ -33,7 +32,7 @@ from pointd.runtime.poses import ExternalPose, ExternalPoseRobot, parse_pose_mes
 from tests.peers import RobotRecorder, wait_until
 from tests.peers.crazyflie_peer import FakeCrazyflie
 from tests.peers.mavlink_vehicle import MavlinkVehicle
-from tests.test_bus import free_port
+from tests.peers.mocap_bridge import mocap_bridge
 from tests.test_crazyflie import FAST as CF_FAST
 from tests.test_crazyflie import flying_setup
 from tests.test_mavlink import FAST as MAV_FAST
@@ -326,21 +325,6 @@ async def test_mavlink_caps_the_rate() -> None:
 
 
 # ---------------------------------------------------------------------- the daemon path
-@contextlib.contextmanager
-def bridge():
-    """A mocap bridge: a Zenoh peer listening on loopback that publishes mocap/<name>."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"peer"')
-    cfg.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    session = zenoh.open(cfg)
-    try:
-        yield session, endpoint
-    finally:
-        session.close()
-
-
 def daemon_robot(table: dict, endpoint: str):
     pose = {"source": f"zenoh:mocap/{table['name']}", "connect": [endpoint], "stale_s": 1.0}
     cfg = {
@@ -367,22 +351,27 @@ async def publish_until(pub, done, k0: float = 0.0) -> list[dict]:
     return sent
 
 
-async def test_daemon_pose_source_reaches_the_crazyflie_firmware(peer) -> None:
-    with bridge() as (session, endpoint):
-        pub = session.declare_publisher("mocap/cf1")
-        table = {"name": "cf1", "kind": "crazyflie", "uri": peer.uri, **CF_FAST}
+async def run_from_bridge(table: dict, done) -> tuple[ExternalPoseRobot, RobotRecorder, list]:
+    """Build the robot as the daemon does, with a `[robots.pose]` source on a mocap bridge,
+    run it, and publish until `done()`; the robot, what reached the engine, the messages."""
+    with mocap_bridge() as (session, endpoint):
+        pub = session.declare_publisher(f"mocap/{table['name']}")
         robot = daemon_robot(table, endpoint)
         sink = RobotRecorder()
         task = asyncio.create_task(robot.run(sink))
         try:
             await wait_until(lambda: robot.inner.link_state.value == "connected", 10.0, "connect")
-            sent = await asyncio.wait_for(
-                publish_until(pub, lambda: len(peer.ext_poses) >= 20), 30.0
-            )
+            sent = await asyncio.wait_for(publish_until(pub, done), 30.0)
         finally:
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await task
+    return robot, sink, sent
+
+
+async def test_daemon_pose_source_reaches_the_crazyflie_firmware(peer) -> None:
+    table = {"name": "cf1", "kind": "crazyflie", "uri": peer.uri, **CF_FAST}
+    robot, sink, sent = await run_from_bridge(table, lambda: len(peer.ext_poses) >= 20)
     published = {tuple(f32(v) for v in m["position"]): m for m in sent}
     for rx in peer.ext_poses:
         m = published[rx.position]  # each one is a published pose, bit for bit in float32
@@ -398,23 +387,8 @@ async def test_daemon_pose_source_reaches_the_crazyflie_firmware(peer) -> None:
 async def test_daemon_pose_source_reaches_the_autopilot(autopilot) -> None:
     vehicle = MavlinkVehicle(autopilot).start()
     try:
-        with bridge() as (session, endpoint):
-            pub = session.declare_publisher("mocap/m1")
-            table = {"name": "m1", "kind": "mavlink", "uri": vehicle.uri, **MAV_FAST}
-            robot = daemon_robot(table, endpoint)
-            sink = RobotRecorder()
-            task = asyncio.create_task(robot.run(sink))
-            try:
-                await wait_until(
-                    lambda: robot.inner.link_state.value == "connected", 10.0, "connect"
-                )
-                sent = await asyncio.wait_for(
-                    publish_until(pub, lambda: len(vehicle.vision) >= 10), 30.0
-                )
-            finally:
-                task.cancel()
-                with contextlib.suppress(asyncio.CancelledError):
-                    await task
+        table = {"name": "m1", "kind": "mavlink", "uri": vehicle.uri, **MAV_FAST}
+        _robot, sink, sent = await run_from_bridge(table, lambda: len(vehicle.vision) >= 10)
     finally:
         vehicle.stop()
     xs = {f32(m["position"][0]) for m in sent}

@@ -10,7 +10,6 @@ import time
 from types import SimpleNamespace
 
 import pytest
-import zenoh
 
 from pointd.core.types import Pose
 from pointd.runtime.config import ConfigError, build_robots, parse_config
@@ -27,7 +26,7 @@ from pointd.runtime.poses import (
 )
 from pointd.sim import devices as sim_devices
 from tests.peers import RobotRecorder, wait_until
-from tests.test_bus import free_port
+from tests.peers.mocap_bridge import mocap_bridge
 
 
 def _config(pose: dict) -> dict:
@@ -114,39 +113,33 @@ async def test_zenoh_bridge_poses_replace_odometry_and_stop_when_the_bridge_stop
     """A mocap bridge on loopback publishes the robot's pose; the engine-side sink sees those
     poses and none of the simulated odometry; bad messages are counted; when the bridge stops
     the feed goes stale (and the sink gets no further pose)."""
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    bcfg = zenoh.Config()
-    bcfg.insert_json5("mode", '"peer"')
-    bcfg.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    bcfg.insert_json5("scouting/multicast/enabled", "false")
-    bridge = zenoh.open(bcfg)
-    pub = bridge.declare_publisher("mocap/cf1")
-    table = {"name": "cf1", "kind": "sim", "position": [5.0, 5.0, 0.0]}
-    robot = wrap_robot(sim_devices.create_robot, table, {"source": "zenoh:mocap/cf1", "connect": [endpoint]}, "cf1")
-    sink = RobotRecorder()
-    task = asyncio.create_task(robot.run(sink))
-    try:
-        async def publish_until_seen() -> None:
-            k = 0
-            while not sink.poses:
-                pub.put(json.dumps({"position": [1.0, 2.0, 0.5 + 0.001 * k], "yaw": 0.25}))
-                pub.put(b"garbage")
-                k += 1
-                await asyncio.sleep(0.02)
+    with mocap_bridge() as (bridge, endpoint):
+        pub = bridge.declare_publisher("mocap/cf1")
+        table = {"name": "cf1", "kind": "sim", "position": [5.0, 5.0, 0.0]}
+        robot = wrap_robot(sim_devices.create_robot, table, {"source": "zenoh:mocap/cf1", "connect": [endpoint]}, "cf1")
+        sink = RobotRecorder()
+        task = asyncio.create_task(robot.run(sink))
+        try:
+            async def publish_until_seen() -> None:
+                k = 0
+                while not sink.poses:
+                    pub.put(json.dumps({"position": [1.0, 2.0, 0.5 + 0.001 * k], "yaw": 0.25}))
+                    pub.put(b"garbage")
+                    k += 1
+                    await asyncio.sleep(0.02)
 
-        await asyncio.wait_for(publish_until_seen(), timeout=30.0)
-        await wait_until(lambda: robot.feed.bad >= 1, 10.0, "a bad message counted")
-        assert sink.states, "the driver's own flight state still reaches the engine"
-        assert all(p.position[:2] == (1.0, 2.0) and p.yaw == 0.25 for p in sink.poses), "no odometry pose"
-        seen = len(sink.poses)
-        bridge.close()
-        await wait_until(lambda: robot.feed(time.monotonic()) is None, 10.0, "the feed going stale")
-        assert len(sink.poses) == seen or all(p.position[:2] == (1.0, 2.0) for p in sink.poses)
-    finally:
-        task.cancel()
-        with pytest.raises(asyncio.CancelledError):
-            await task
+            await asyncio.wait_for(publish_until_seen(), timeout=30.0)
+            await wait_until(lambda: robot.feed.bad >= 1, 10.0, "a bad message counted")
+            assert sink.states, "the driver's own flight state still reaches the engine"
+            assert all(p.position[:2] == (1.0, 2.0) and p.yaw == 0.25 for p in sink.poses), "no odometry pose"
+            seen = len(sink.poses)
+            bridge.close()
+            await wait_until(lambda: robot.feed(time.monotonic()) is None, 10.0, "the feed going stale")
+            assert len(sink.poses) == seen or all(p.position[:2] == (1.0, 2.0) for p in sink.poses)
+        finally:
+            task.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await task
 
 
 async def test_mocap_source_reads_the_rigid_body() -> None:
@@ -186,3 +179,4 @@ async def test_mocap_source_reads_the_rigid_body() -> None:
     assert opened == [("optitrack", {"hostname": "10.0.0.2"})]
     assert feed.latest.yaw == pytest.approx(yaw)
     assert feed.latest.position[1:] == (0.0, 1.0)
+    assert feed.latest.orientation == pytest.approx((math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)))
