@@ -68,6 +68,26 @@ Frames: the pose and setpoints are in the robot frame {R} (x east, y north,
 z up, yaw counter-clockwise from x); MAVLink's local frame is NED. The one
 conversion is `ned_to_enu` / `enu_to_ned` (and the yaw pair) below.
 
+External pose (`[robots.pose]`, pointd.runtime.poses): `send_external_pose` sends each
+motion-capture pose as VISION_POSITION_ESTIMATE (#102), the message both autopilots take
+for external navigation: ArduPilot's GCS_Common.cpp handle_vision_position_estimate ->
+AP_VisualOdom (VISO_TYPE = 1 MAVLink; EKF3 fuses it with EK3_SRC1_POSXY / POSZ / YAW = 6
+ExternalNav), PX4's mavlink_receiver.cpp handle_message_vision_position_estimate ->
+vehicle_visual_odometry (EKF2 fuses it per EKF2_EV_CTRL). (Both also take ATT_POS_MOCAP,
+which has no reset counter.) Position NED (`enu_to_ned`), attitude as NED/FRD Euler
+angles (`attitude_enu_to_ned`: from the pose's quaternion when the source gave one, else
+level, roll = pitch = 0, at the pose's yaw),
+usec = the pose's arrival on the host's monotonic clock (time since its boot; ArduPilot
+corrects the offset with its jitter filter; PX4's Timesync maps it once synced on our
+answers to its TIMESYNC requests, which the driver gives, and stamps arrival until then), covariance[0] = NaN (unknown, as the message definition says: the autopilot uses
+its own noise parameters), reset_counter 0. At most `external_pose_rate_hz` (the message is
+about 50 bytes on the wire after MAVLink 2's trailing-zero truncation; a mocap system's
+100-200 Hz would cost the link more than the setpoints) and none older than
+`external_pose_stale_s`; `stats` counts external_poses_in / sent / stale / rate_limited /
+no_link / nonfinite / dropped. From the first pose on, the link plan counts the message in
+the up direction (`plan_link`): on a budgeted link it gets at most half of what the setpoints
+could have had, and the setpoints the rest.
+
 Config (a ``[[robots]]`` table; unknown keys raise ValueError naming the key):
   frame                          the runtime's T_hr (read by pointd.runtime.config, ignored here)
   name, kind ("mavlink"), uri    pymavlink-style: ``udpout:HOST:PORT`` (send to
@@ -98,6 +118,8 @@ Config (a ``[[robots]]`` table; unknown keys raise ValueError naming the key):
   reconnect_max_s = 5.0          reconnect backoff ceiling.
   radio_air_kbps = 64            a SiK radio's AIR_SPEED (SiK's default); used once
                                  RADIO_STATUS shows a SiK radio. Halve it with ECC on.
+  external_pose_rate_hz = 30     most VISION_POSITION_ESTIMATE per second ([robots.pose]).
+  external_pose_stale_s = 0.1    an external pose older than this (s) is not sent.
 The vehicle has no LED: `set_led` is a no-op that logs once.
 """
 
@@ -118,6 +140,7 @@ from typing import Any
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
+from pointd.core.extpose import ExternalPoseGate
 from pointd.core.types import (
     Battery,
     FlightState,
@@ -147,6 +170,9 @@ COPTER_TYPES = frozenset(
 )
 SIK_SYSID, SIK_COMPID = 51, 68  # SiK's RADIO_SOURCE_SYSTEM '3', RADIO_SOURCE_COMPONENT 'D'
 MAVLINK2_OVERHEAD = 12  # 10-byte header and 2-byte CRC around the payload
+# VISION_POSITION_ESTIMATE as sent: usec, x..yaw and covariance[0] = NaN; MAVLink 2 drops the
+# trailing zeros (covariance[1:], reset_counter), so 36 of its 117 payload bytes go out.
+VISION_PAYLOAD_BYTES = 8 + 4 * 7
 SIGNATURE_BYTES = 13
 LINK_HEADROOM = 0.8  # plan streams to at most this share of the link
 MIN_STREAM_HZ = 5.0  # PX4 needs > 2 Hz of setpoints to stay in OFFBOARD
@@ -175,6 +201,29 @@ def yaw_ned_to_enu(yaw: float) -> float:
 
 
 yaw_enu_to_ned = yaw_ned_to_enu
+
+
+def attitude_enu_to_ned(
+    q: tuple[float, float, float, float] | None, yaw: float
+) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) of the body in NED, body FRD, from a unit quaternion (w, x, y, z) of
+    the body (x forward, y left, z up) in {R}; without one, a level body at `yaw` about z up.
+
+    R_ned = T R_enu B with T swapping x/y and negating z (ENU -> NED) and B = diag(1, -1, -1)
+    (FRD -> FLU); then the ZYX Euler angles MAVLink uses."""
+    if q is None:
+        return (0.0, 0.0, yaw_enu_to_ned(yaw))
+    w, x, y, z = q
+    r = (
+        (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+        (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+        (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
+    )
+    t = (r[1], r[0], tuple(-v for v in r[2]))  # T @ R: rows swapped, z row negated
+    n = tuple((row[0], -row[1], -row[2]) for row in t)  # @ B: columns 1 and 2 negated
+    roll = math.atan2(n[2][1], n[2][2])
+    pitch = math.asin(max(-1.0, min(1.0, -n[2][0])))
+    return (roll, pitch, math.atan2(n[1][0], n[0][0]))
 
 
 def type_name(mav_type: int | None) -> str:
@@ -219,6 +268,7 @@ class LinkPlan:
     down_bytes_s: float
     budget_bytes_s: float | None
     source: str
+    vision_hz: float = 0.0
 
 
 def plan_link(
@@ -228,13 +278,18 @@ def plan_link(
     *,
     signed: bool = False,
     source: str = "",
+    vision_hz: float = 0.0,
 ) -> LinkPlan:
-    """The setpoint and pose rates (at most `loop_rate_hz`) that fit a per-direction budget.
+    """The setpoint, pose and external-pose rates (at most `loop_rate_hz` and `vision_hz`)
+    that fit a per-direction budget.
 
-    Up: setpoints plus the GCS HEARTBEAT and TIMESYNC at 1 Hz. Down: LOCAL_POSITION_NED and
-    ATTITUDE at the pose rate, SYS_STATUS and BATTERY_STATUS at the battery rate,
-    EXTENDED_SYS_STATE at least 5 Hz, HEARTBEAT and TIMESYNC at 1 Hz. Each direction gets
-    `LINK_HEADROOM` of the budget; neither rate goes below `MIN_STREAM_HZ`.
+    Up: setpoints plus the GCS HEARTBEAT and TIMESYNC at 1 Hz, plus VISION_POSITION_ESTIMATE
+    at `vision_hz` while a `[robots.pose]` source feeds the vehicle (given at most half of what
+    the setpoints could have, never below `MIN_STREAM_HZ`: the estimator needs it, and the
+    setpoints keep the rest). Down: LOCAL_POSITION_NED and ATTITUDE at the pose rate,
+    SYS_STATUS and BATTERY_STATUS at the battery rate, EXTENDED_SYS_STATE at least 5 Hz,
+    HEARTBEAT and TIMESYNC at 1 Hz. Each direction gets `LINK_HEADROOM` of the budget;
+    neither stream rate goes below `MIN_STREAM_HZ`.
     """
     ids = mav2
 
@@ -251,19 +306,25 @@ def plan_link(
         + max(battery_rate_hz, 5.0) * size(ids.MAVLINK_MSG_ID_EXTENDED_SYS_STATE)
     )
     down_per_hz = size(ids.MAVLINK_MSG_ID_LOCAL_POSITION_NED) + size(ids.MAVLINK_MSG_ID_ATTITUDE)
+    vision_bytes = MAVLINK2_OVERHEAD + VISION_PAYLOAD_BYTES + (SIGNATURE_BYTES if signed else 0)
     setpoint_hz = pose_hz = loop_rate_hz
     if budget_bytes_s is not None:
         room = LINK_HEADROOM * budget_bytes_s
-        setpoint_hz = min(loop_rate_hz, max(MIN_STREAM_HZ, (room - up_fixed) / up_per_hz))
+        if vision_hz > 0:
+            share = max(MIN_STREAM_HZ, 0.5 * (room - up_fixed) / vision_bytes)
+            vision_hz = float(math.floor(min(vision_hz, share)))
+        up_room = room - up_fixed - vision_hz * vision_bytes
+        setpoint_hz = min(loop_rate_hz, max(MIN_STREAM_HZ, up_room / up_per_hz))
         pose_hz = min(loop_rate_hz, max(MIN_STREAM_HZ, (room - down_fixed) / down_per_hz))
         setpoint_hz, pose_hz = math.floor(setpoint_hz), math.floor(pose_hz)
     return LinkPlan(
         float(setpoint_hz),
         float(pose_hz),
-        up_fixed + up_per_hz * setpoint_hz,
+        up_fixed + up_per_hz * setpoint_hz + vision_bytes * vision_hz,
         down_fixed + down_per_hz * pose_hz,
         budget_bytes_s,
         source,
+        float(vision_hz),
     )
 
 
@@ -323,6 +384,8 @@ class MavlinkOptions:
     target_system: int = 0
     reconnect_max_s: float = 5.0
     radio_air_kbps: int = 64
+    external_pose_rate_hz: float = 30.0
+    external_pose_stale_s: float = 0.1
 
     @classmethod
     def from_config(cls, cfg: dict) -> MavlinkOptions:
@@ -561,6 +624,10 @@ class MavlinkRobot:
         self._writer = _Writer()
         self._mav = _MAVLink(self._writer, options.source_system, options.source_component)
         self._mav.robust_parsing = True
+        self._ext_gate = ExternalPoseGate(
+            options.external_pose_rate_hz, options.external_pose_stale_s
+        )
+        self._ext_active = False  # external poses flow: the link plan makes room for them
         if options.signing_key_file:
             key = load_signing_key(options.signing_key_file)
             sig = self._mav.signing
@@ -633,7 +700,7 @@ class MavlinkRobot:
     @property
     def stats(self) -> dict[str, int]:
         """Counters: received, malformed and badly signed frames, setpoints sent, ..."""
-        return dict(self._stats)
+        return {**self._stats, **self._ext_gate.stats()}
 
     @property
     def autopilot(self) -> str | None:
@@ -691,6 +758,7 @@ class MavlinkRobot:
             budget,
             signed=self.options.signing_key_file is not None,
             source=source,
+            vision_hz=self.options.external_pose_rate_hz if self._ext_active else 0.0,
         )
 
     def _replan(self) -> None:
@@ -719,7 +787,7 @@ class MavlinkRobot:
         )
         log.warning(
             "%s: rates reduced to fit the link (%s, %.0f B/s each way, %.0f%% used): "
-            "setpoints %.0f Hz, pose %.0f Hz instead of %.0f Hz%s",
+            "setpoints %.0f Hz, pose %.0f Hz instead of %.0f Hz%s%s",
             self.name,
             plan.source,
             plan.budget_bytes_s or 0.0,
@@ -727,6 +795,7 @@ class MavlinkRobot:
             plan.setpoint_hz,
             plan.pose_hz,
             self.options.loop_rate_hz,
+            f"; external pose {plan.vision_hz:.0f} Hz" if plan.vision_hz else "",
             hint,
         )
 
@@ -928,7 +997,13 @@ class MavlinkRobot:
             fut.set_result(msg.result)
 
     def _on_timesync(self, msg: Any, now: float) -> None:
-        if msg.tc1 != 0 and msg.ts1 > 0:
+        """A vehicle's request is answered with our monotonic clock (the clock of the
+        VISION_POSITION_ESTIMATE usec: PX4's Timesync maps those stamps only once it has
+        synced on such answers); a reply to ours measures the latency."""
+        if msg.tc1 == 0:
+            self._mav.timesync_send(time.monotonic_ns(), msg.ts1)
+            return
+        if msg.ts1 > 0:
             rtt_ns = time.monotonic_ns() - msg.ts1
             if 0 <= rtt_ns < 10_000_000_000:
                 self._latency_ms = rtt_ns / 2e6
@@ -1423,6 +1498,35 @@ class MavlinkRobot:
         self._target = tuple(float(v) for v in setpoint.position)  # type: ignore[assignment]
         self._target_yaw = setpoint.yaw
 
+    def send_external_pose(self, pose: Pose) -> None:
+        """Send one motion-capture pose as VISION_POSITION_ESTIMATE (see the module
+        docstring); never blocks. Dropped, and counted in `stats`, when the link is down, the
+        pose is stale or non-finite, or the rate budget has no room."""
+        gate = self._ext_gate
+        if not self._ext_active:  # plan the link for them from now on, connected or not
+            self._ext_active = True
+            self._replan()
+        if not self._connected.is_set() or self._writer.transport is None:
+            gate.counts["in"] += 1
+            gate.counts["no_link"] += 1
+            return
+        q = getattr(pose, "orientation", None)
+        if not all(math.isfinite(v) for v in (*pose.position, pose.yaw, pose.t, *(q or ()))):
+            gate.counts["in"] += 1
+            gate.counts["nonfinite"] += 1
+            return
+        if self._plan.vision_hz > 0:  # the link's share, at most external_pose_rate_hz
+            gate.period = 1.0 / self._plan.vision_hz
+        if not gate.admit(pose.t, self._clock()):
+            return
+        n, e, d = enu_to_ned(pose.position)
+        roll, pitch, yaw = attitude_enu_to_ned(q, pose.yaw)
+        covariance = [math.nan] + [0.0] * 20  # unknown: the autopilot's own noise parameters
+        self._mav.vision_position_estimate_send(
+            max(0, int(pose.t * 1e6)), n, e, d, roll, pitch, yaw, covariance, 0
+        )
+        gate.counts["sent"] += 1
+
     async def hover(self) -> None:
         """Hold the current position (a new send_setpoint moves on again).
 
@@ -1510,6 +1614,7 @@ __all__ = [
     "MavlinkRobot",
     "ClockMap",
     "create_robot",
+    "attitude_enu_to_ned",
     "enu_to_ned",
     "ned_to_enu",
     "yaw_enu_to_ned",

@@ -17,12 +17,16 @@ with an optional "t" (the bridge's clock; ignored: the daemon stamps arrival wit
 monotonic clock, as it does for odometry) and "frame_id" (ignored). Metres, z up. Anything else
 is counted (`bad`) and dropped, never raised.
 
+An "orientation" is kept (`ExternalPose.orientation`, as is a mocap rigid body's) for the
+drivers that forward it; the engine gets a plain Pose.
+
 Frames are handled like odometry: the source's frame is the robot's frame {R}; localization
 (or a configured `frame`) finds T_hr for it. The vehicle must fly in that frame too: a driver
 that closes the position loop itself takes the feed as its feedback (the Bebop's
 `pose_source`), one whose autopilot estimates its own position receives every pose
-(`send_external_pose`: the Crazyflie's extpos, MAVLink's VISION_POSITION_ESTIMATE). A driver that
-can do neither is refused at start. Staleness: when the source stops, no pose reaches the
+(`send_external_pose`, rate-limited and stale poses dropped by the driver: the Crazyflie's
+CRTP EXT_POSE with the orientation, or EXT_POSITION without one; MAVLink's
+VISION_POSITION_ESTIMATE, NED). A driver that can do neither is refused at start. Staleness: when the source stops, no pose reaches the
 engine, so the robot goes stale and then LOST exactly as when odometry stops
 (`robot_stale_timeout_s`), and the feed stops giving a pose to the driver after `stale_s`.
 """
@@ -51,6 +55,19 @@ log = logging.getLogger(__name__)
 
 MOCAP_SYSTEMS = ("vicon", "optitrack", "qualisys", "vrpn")
 POSE_KEYS = {"source", "host", "body", "stale_s", "connect"}
+
+
+@dataclass(frozen=True, slots=True)
+class ExternalPose(Pose):
+    """A Pose from an external source that also had the full attitude: `orientation` is the
+    unit quaternion (w, x, y, z) of the body in {R} (body x forward, y left, z up). Drivers
+    whose autopilot fuses attitude use it (send_external_pose); the engine gets the plain Pose."""
+
+    orientation: tuple[float, float, float, float] | None = None
+
+    def plain(self) -> Pose:
+        """The Pose without the orientation (what the engine and recorder see)."""
+        return Pose(self.t, self.position, self.yaw)
 
 
 class PoseMessageError(ValueError):
@@ -101,7 +118,8 @@ def parse_pose_message(payload: bytes, t: float) -> Pose:
     norm = math.sqrt(w * w + x * x + y * y + z * z)
     if not math.isfinite(norm) or abs(norm - 1.0) > 0.1:
         raise PoseMessageError("orientation: not a unit quaternion")
-    return Pose(t, position, yaw_of(w / norm, x / norm, y / norm, z / norm))
+    q = (w / norm, x / norm, y / norm, z / norm)
+    return ExternalPose(t, position, yaw_of(*q), q)
 
 
 class PoseFeed:
@@ -262,11 +280,15 @@ async def run_mocap_source(
             body = mc.rigidBodies.get(cfg.body)
             if body is None:
                 continue
-            q = body.rotation
+            r = body.rotation
             p = tuple(float(v) for v in body.position)
-            yaw = yaw_of(float(q.w), float(q.x), float(q.y), float(q.z))
-            if len(p) == 3 and all(math.isfinite(v) for v in p) and math.isfinite(yaw):
-                loop.call_soon_threadsafe(lambda p=p, yaw=yaw: feed.push(Pose(clock(), p, yaw)))
+            q = (float(r.w), float(r.x), float(r.y), float(r.z))
+            norm = math.sqrt(sum(v * v for v in q))
+            if len(p) == 3 and all(math.isfinite(v) for v in p) and math.isfinite(norm) and norm > 0.5:
+                q = tuple(v / norm for v in q)
+                loop.call_soon_threadsafe(
+                    lambda p=p, q=q: feed.push(ExternalPose(clock(), p, yaw_of(*q), q))
+                )
 
     thread = asyncio.ensure_future(asyncio.to_thread(reader))
     try:
@@ -322,7 +344,7 @@ class ExternalPoseRobot:
         """Run the driver and the pose source together; either failing restarts both."""
 
         def to_engine(pose: Pose) -> None:
-            sink.on_pose(pose)
+            sink.on_pose(pose.plain() if isinstance(pose, ExternalPose) else pose)
 
         self.feed.listeners.append(to_engine)
         try:
