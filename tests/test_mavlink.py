@@ -91,6 +91,33 @@ async def running(uri: str, vehicle: MavlinkVehicle):
         vehicle.stop()
 
 
+async def hop(r, v: MavlinkVehicle, attempts: int = 3) -> tuple[float, float]:
+    """(hop height, height change after it) of one `r.jump()`, measured while the setpoints
+    kept flowing.
+
+    The vehicle holds its last setpoint, velocity feed-forward included, until the next one
+    (as an autopilot does): a hop during which a loaded machine stalled the stream for 0.1 s
+    measures the machine, not the driver, so it is measured again, `attempts` times at most.
+    """
+    gaps = []
+    for _ in range(attempts):
+        await wait_until(lambda: abs(v.velocity[2]) < 0.01, 10.0, "settled")
+        z0, zs = vehicle_enu(v)[2], []
+        t0 = time.monotonic()
+        jump = asyncio.create_task(r.jump())
+        while not jump.done():
+            zs.append(vehicle_enu(v)[2])
+            await asyncio.sleep(0.01)
+        await jump
+        t1 = time.monotonic()
+        times = [t for t in list(v._setpoint_times) if t0 - 0.05 <= t <= t1]
+        gap = max((b - a for a, b in zip(times, times[1:], strict=False)), default=math.inf)
+        if gap < 0.1:
+            return max(zs) - z0, vehicle_enu(v)[2] - z0
+        gaps.append(round(gap, 3))
+    raise AssertionError(f"the setpoint stream stalled in every hop (longest gaps {gaps} s)")
+
+
 async def stop(f: Flight) -> None:
     f.task.cancel()
     with pytest.raises(asyncio.CancelledError):
@@ -230,15 +257,9 @@ async def test_takeoff_follow_jump_led_land(autopilot, caplog):
         assert math.dist(r.pose.position, vehicle_enu(v)) < 0.1
         # jump: a few centimetres up, then back
         await r.hover()
-        z0 = vehicle_enu(v)[2]
-        zs = []
-        jump = asyncio.create_task(r.jump())
-        while not jump.done():
-            zs.append(vehicle_enu(v)[2])
-            await asyncio.sleep(0.01)
-        await jump
-        assert 0.04 <= max(zs) - z0 <= 0.12, max(zs) - z0
-        assert abs(vehicle_enu(v)[2] - z0) < 0.02
+        height, back = await hop(r, v)
+        assert 0.04 <= height <= 0.12, height
+        assert abs(back) < 0.02, back
         # LED: a documented no-op that logs once
         with caplog.at_level("INFO", logger="drivers.mavlink"):
             await r.set_led(Led((255, 0, 0), LedMode.SOLID))
@@ -260,22 +281,15 @@ async def test_a_late_jump_phase_holds_the_hop_height(monkeypatch):
     try:
         await r.takeoff(1.0)
         await r.hover()
-        await wait_until(lambda: abs(v.velocity[2]) < 0.01, 5.0, "settled")
-        z0 = vehicle_enu(v)[2]
         real = asyncio.sleep
 
         async def late(delay, *a, **k):  # the up phase's sleep returns 0.4 s late
             return await real(delay + 0.4 if delay == r.options.jump_up_s else delay, *a, **k)
 
         monkeypatch.setattr(asyncio, "sleep", late)
-        zs = []
-        jump = asyncio.create_task(r.jump())
-        while not jump.done():
-            zs.append(vehicle_enu(v)[2])
-            await real(0.01)
-        await jump
+        height, _ = await hop(r, v)
         monkeypatch.undo()
-        assert 0.04 <= max(zs) - z0 <= 0.12, max(zs) - z0
+        assert 0.04 <= height <= 0.12, height
     finally:
         await stop(f)
 
