@@ -16,6 +16,7 @@ from pointd.core.engine import CommandError
 from pointd.runtime.bus import Bus, dumps, key, parse_args, zenoh_config
 from pointd.runtime.daemon import Supervisor
 from pointd.runtime.sdnotify import Notifier
+from pointd.runtime.wire import MAX_BUS_MESSAGE_BYTES, limit_intake
 from tests.test_daemon import FakeImu, FakeRobot, make_config
 
 
@@ -220,3 +221,18 @@ async def test_bus_lays_its_settings_over_a_zenoh_config_file(tmp_path):
         await asyncio.to_thread(sess.close)
     finally:
         bus.close()
+
+
+def test_the_intake_cap_applies_unless_the_config_file_sets_its_own(tmp_path):
+    # The daemon's session reassembles at most MAX_BUS_MESSAGE_BYTES and takes nothing through
+    # shared memory (which would hand it a 10 MB command past that cap); a value in the
+    # operator's own Zenoh file is theirs to choose.
+    capped = limit_intake(zenoh_config("peer"), MAX_BUS_MESSAGE_BYTES)
+    assert json.loads(capped.get_json("transport/link/rx/max_message_size")) == MAX_BUS_MESSAGE_BYTES
+    assert json.loads(capped.get_json("transport/shared_memory/enabled")) is False
+    base = tmp_path / "zenoh.json5"
+    base.write_text(
+        "{ transport: { link: { rx: { max_message_size: 4194304 } }, shared_memory: { enabled: false } } }"
+    )
+    own = limit_intake(zenoh_config("peer", base_file=str(base)), MAX_BUS_MESSAGE_BYTES)
+    assert json.loads(own.get_json("transport/link/rx/max_message_size")) == 4194304

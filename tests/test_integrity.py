@@ -255,15 +255,49 @@ async def test_a_deeply_nested_command_is_refused_and_not_executed(rig):
         nested = '{"robot": "r0", "extra": ' + "[" * 900 + "]" * 900 + "}"
         reply = await asyncio.to_thread(get, s, "takeoff", nested)
         assert reply["_err"] and "nests deeper" in reply["error"], reply
-        big = b'{"robot": "r0", "pad": "' + b"x" * 9_000_000 + b'"}'
-        t0 = time.monotonic()
-        reply = await asyncio.to_thread(get, s, "takeoff", big, 10.0)
+        big = b'{"robot": "r0", "pad": "' + b"x" * 60_000 + b'"}'  # one batch: not fragmented
+        reply = await asyncio.to_thread(get, s, "takeoff", big)
         assert reply["_err"] and "more than the 16384 allowed" in reply["error"], reply
-        took = time.monotonic() - t0
     finally:
         await asyncio.to_thread(s.close)
     assert not any(c[0] == "takeoff" for c in rig.sup.robots["r0"].calls)
-    assert rig.sup.engine.core.robots["r0"].mode == "landed", took
+    assert rig.sup.engine.core.robots["r0"].mode == "landed"
+
+
+async def test_a_10_mb_command_is_dropped_inside_zenoh_and_every_link_stays_up(rig):
+    """Past MAX_BUS_MESSAGE_BYTES Zenoh drops a command while reassembling it: the bus's
+    callback never sees it (before, it was handed over whole, through shared memory), and the
+    sender's link, other operators' and the fleet's are untouched."""
+    attacker = await asyncio.to_thread(open_client, rig.local)
+    operator = await asyncio.to_thread(open_client, rig.local)
+    try:
+        refused = rig.bus.commands_refused
+        huge = b'{"robot": "r0", "pad": "' + b"x" * 10_000_000 + b'"}'
+
+        def send_huge() -> list[bytes]:
+            att = CommandMeta.here(3.0).encode()
+            replies = attacker.get(key(NODE, "cmd", "takeoff"), payload=huge, attachment=att, timeout=3.0)
+            return [(r.ok or r.err).payload.to_bytes() for r in replies]
+
+        replies = await asyncio.to_thread(send_huge)
+        # no answer from the daemon, only Zenoh's own timeout: it never reached the callback
+        assert all(not r.startswith(b"{") for r in replies), replies
+        assert rig.bus.commands_refused == refused
+        # 64 KiB to 256 KiB: fragmented, reassembled, refused by the callback with a reason
+        mid = b'{"robot": "r0", "pad": "' + b"x" * 200_000 + b'"}'
+        reply = await asyncio.to_thread(get, attacker, "takeoff", mid)
+        assert reply["_err"] and "more than the 16384 allowed" in reply["error"], reply
+        assert rig.bus.commands_refused == refused + 1
+        for s in (attacker, operator):  # the same session and another one still command
+            reply = await asyncio.to_thread(get, s, "status")
+            assert reply is not None and not reply["_err"], reply
+            reply = await asyncio.to_thread(get, s, "estop")
+            assert reply is not None and not reply["_err"], reply
+    finally:
+        await asyncio.to_thread(attacker.close)
+        await asyncio.to_thread(operator.close)
+    assert not any(c[0] == "takeoff" for c in rig.sup.robots["r0"].calls)
+    assert sum(c[0] == "estop" for c in rig.sup.robots["r0"].calls) == 2
 
 
 # -- 5: a command the client gave up on never runs later ----------------------------------

@@ -52,6 +52,7 @@ from pointd.runtime.security import (
 )
 from pointd.runtime.wire import (
     DAEMON_COMMANDS,
+    MAX_BUS_MESSAGE_BYTES,
     MAX_COMMAND_BYTES,
     REQUEST,
     CommandMeta,
@@ -59,6 +60,7 @@ from pointd.runtime.wire import (
     Signer,
     dumps,
     key,
+    limit_intake,
     parse_args,
     payload_size,
     versioned,
@@ -147,12 +149,15 @@ class Bus:
 
         self._session = s = open_daemon_session(
             self._security,
-            zenoh_config(
-                mode,
-                listen=listen,
-                connect=connect,
-                multicast_scouting=scouting,
-                base_file=self._zenoh_file,
+            limit_intake(
+                zenoh_config(
+                    mode,
+                    listen=listen,
+                    connect=connect,
+                    multicast_scouting=scouting,
+                    base_file=self._zenoh_file,
+                ),
+                MAX_BUS_MESSAGE_BYTES,
             ),
         )
         self._state_pub = s.declare_publisher(key(self.node, "state"))

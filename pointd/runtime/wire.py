@@ -41,6 +41,9 @@ from pointd.core.engine import CommandError
 MAX_COMMAND_BYTES = 16 * 1024
 """A command's arguments are a handful of names and numbers; anything larger is refused unread."""
 MAX_COMMAND_DEPTH = 8
+MAX_BUS_MESSAGE_BYTES = 256 * 1024
+"""What the daemon's bus session reassembles at most (`limit_intake`): it only receives
+commands (MAX_COMMAND_BYTES); anything up to one 64 KiB batch is not fragmented and not capped."""
 MAX_STATE_BYTES = 4 * 1024 * 1024
 """A state snapshot of a large fleet stays far below this; subscribers skip what is larger."""
 MAX_STATE_DEPTH = 32
@@ -86,6 +89,32 @@ def zenoh_config(
     if connect:
         cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
     cfg.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
+    return cfg
+
+
+_RX_MAX = "transport/link/rx/max_message_size"
+_SHM = "transport/shared_memory/enabled"
+_ZENOH_DEFAULTS = zenoh.Config()
+
+
+def limit_intake(cfg: zenoh.Config, max_message_bytes: int) -> zenoh.Config:
+    """Make `cfg`'s session refuse what no peer of it has reason to send, inside Zenoh.
+
+    A message larger than one batch (64 KiB) arrives in fragments; past `max_message_bytes`
+    Zenoh drops it during reassembly and keeps the link (eclipse-zenoh/zenoh,
+    io/zenoh-transport/src/common/defragmentation.rs `DefragBuffer::push`, and
+    unicast/universal/rx.rs `handle_fragment`: "Defrag errors don't close transport"), so it
+    never reaches a callback, is never assembled, never taken into Python. Shared memory is
+    turned off because it bypasses that cap: with it on, a local sender hands over any message
+    above 3 KiB as a reference into a segment of its own (`transport/shared_memory/
+    transport_optimization`), which the receiver maps whole, and which the sender can still
+    write to after it was checked. A value set in the base config file (`bus.zenoh_config`)
+    for either key wins.
+    """
+    if cfg.get_json(_RX_MAX) == _ZENOH_DEFAULTS.get_json(_RX_MAX):
+        cfg.insert_json5(_RX_MAX, json.dumps(int(max_message_bytes)))
+    if cfg.get_json(_SHM) == _ZENOH_DEFAULTS.get_json(_SHM):
+        cfg.insert_json5(_SHM, "false")
     return cfg
 
 
