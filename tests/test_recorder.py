@@ -346,3 +346,18 @@ def test_a_non_finite_value_is_recorded_as_null_and_the_recording_goes_on(tmp_pa
         {"t": 1.0, "kind": "x", "data": {"v": None, "w": None}},
         {"t": 2.0, "kind": "y", "data": {"v": 2.5}},
     ]
+
+
+def test_a_wide_command_is_recorded_whole_and_logged_in_brief(tmp_path: Path) -> None:
+    # A 15 KB status with 7,501 numbers is within the bus's limits; formatting all of them into
+    # its /log line (and copying them twice first) cost the tick ~12 ms per command.
+    rec = Recorder(tmp_path / "wide.mcap")
+    wide = {"name": "status", "args": {"robot": "r0", "x": [0] * 7501}}
+    rec.on_events([Event(1.0, "command", wide), Event(1.0, "nan", {"v": float("nan")})])
+    rec.close()
+    recording = read_recording(tmp_path / "wide.mcap")
+    events = [m.data for m in recording.iter(["/events"])]
+    assert events[0]["data"] == wide
+    assert events[1]["data"] == {"v": None}  # NaN is null, as before
+    [line, _] = [m.data for m in recording.iter(["/log"])]
+    assert b"robot" in line and b"r0" in line and b"..." in line and len(line) < 500, line

@@ -11,6 +11,7 @@ import dataclasses
 import datetime as _dt
 import json
 import math
+import reprlib
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
@@ -102,6 +103,18 @@ def _plain(obj: object) -> Any:
 
 
 _ENCODE = msgspec.json.Encoder(enc_hook=_plain).encode
+
+_BRIEF = reprlib.Repr()  # (keyword arguments only from Python 3.12)
+_BRIEF.maxlevel, _BRIEF.maxstring, _BRIEF.maxother = 3, 120, 120
+_BRIEF.maxdict = _BRIEF.maxlist = _BRIEF.maxtuple = _BRIEF.maxset = 8
+_BRIEF_CHARS = 240
+
+
+def _brief(value: object) -> str:
+    """A value as a log line shows it, cut short: the whole of a wide command's arguments is in
+    /events; formatting 7,500 numbers into each of /log's lines cost the tick 0.5 ms apiece."""
+    text = value if isinstance(value, str) else _BRIEF.repr(value)
+    return text if len(text) <= _BRIEF_CHARS else text[: _BRIEF_CHARS - 1] + "\u2026"
 
 
 def input_message(kind: str, obj: object, rx_t: float) -> dict:
@@ -426,8 +439,11 @@ class Telemetry:
     def on_events(self, events: Sequence[Event]) -> None:
         """Record engine/daemon events, each also as a log line."""
         for e in events:
-            self.log("/events", e.t, {"t": e.t, "kind": e.kind, "data": _jsonable(e.data)})
-            detail = ", ".join(f"{k}={v}" for k, v in e.data.items())
+            try:  # msgspec encodes the data as it is, 100 times faster than copying it first
+                self.log("/events", e.t, {"t": e.t, "kind": e.kind, "data": e.data})
+            except (TypeError, ValueError, msgspec.EncodeError):
+                self.log("/events", e.t, {"t": e.t, "kind": e.kind, "data": _jsonable(e.data)})
+            detail = ", ".join(f"{k}={_brief(v)}" for k, v in e.data.items())
             self.log_line(
                 e.t, _LEVELS.get(e.kind, "info"), f"{e.kind}: {detail}" if detail else e.kind
             )
