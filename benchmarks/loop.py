@@ -88,7 +88,11 @@ class Hostile:
 
 def hostile_client(endpoint: str, seconds: float) -> dict:
     """Each second: one 10 MB command, ten 900-deep ones (all must be refused) and ten 15 KB
-    status requests (within the limit: answered)."""
+    status requests (within the limit: answered).
+
+    The 10 MB one is sent without waiting for its answer, as a flood would: a daemon that
+    drops it unanswered must not slow the attack down (it counts as refused when no `ok`
+    reply came within its 5 s timeout)."""
     import zenoh
 
     s = zenoh.open(client_config(endpoint))
@@ -97,14 +101,18 @@ def hostile_client(endpoint: str, seconds: float) -> dict:
     wide = b'{"x": [' + b"0," * 7_500 + b"0]}"
     sent = refused = answered = size = 0
     reply_s: list[float] = []
+    huge_ok: list[bool] = []
+    huge_open = threading.Semaphore(0)  # released as each 10 MB query ends (reply or timeout)
+
+    def meta() -> bytes:
+        return CommandMeta("loop benchmark hostile client", time.time(), 5.0).encode()
 
     def ask(name: str, payload: bytes) -> bool:
         nonlocal sent, size
         t0 = time.monotonic()
-        meta = CommandMeta("loop benchmark hostile client", time.time(), 5.0).encode()
         ok = False
         for reply in s.get(
-            f"pointd/bench/cmd/{name}", payload=payload, attachment=meta, timeout=5.0
+            f"pointd/bench/cmd/{name}", payload=payload, attachment=meta(), timeout=5.0
         ):
             ok = reply.ok is not None
         reply_s.append(time.monotonic() - t0)
@@ -112,16 +120,34 @@ def hostile_client(endpoint: str, seconds: float) -> dict:
         size += len(payload)
         return ok
 
+    def flood(payload: bytes) -> None:
+        nonlocal sent, size
+        i = len(huge_ok)
+        huge_ok.append(False)
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            huge_ok[i] = huge_ok[i] or reply.ok is not None
+
+        s.get(
+            "pointd/bench/cmd/status", payload=payload, attachment=meta(), timeout=5.0,
+            handler=zenoh.handlers.Callback(on_reply, huge_open.release),
+        )  # fmt: skip
+        sent += 1
+        size += len(payload)
+
     huge_at: list[float] = []
     end = time.monotonic() + seconds
     while time.monotonic() < end:
         t0 = time.monotonic()
         huge_at.append(t0)
-        refused += not ask("status", huge)
+        flood(huge)
         for _ in range(10):
             refused += not ask("takeoff", deep)
             answered += ask("status", wide)
         time.sleep(max(0.0, 1.0 - (time.monotonic() - t0)))
+    for _ in huge_ok:
+        huge_open.acquire(timeout=10.0)
+    refused += sum(not ok for ok in huge_ok)
     s.close()
     return {
         "commands": sent,
@@ -486,6 +512,7 @@ async def run_case(
         ]
         hostile_stats["late_ticks"] = int(len(late))
         hostile_stats["huge_callback_ms"] = {"p50": pct(intake, 50), "max": pct(intake, 100)}
+        hostile_stats["huge_reached_callback"] = len(intake)  # 0: Zenoh dropped them all
         hostile_stats["late_ticks_within_250ms_of_a_10MB_command"] = len(near)
     t0 = probe.ticks[0]
     lateness = [((t - t0) % period) for t in probe.ticks]
@@ -792,8 +819,9 @@ def main() -> None:
                 f"hostile client: {h['commands']} commands ({h['megabytes']} MB), "
                 f"{h['refused']} of {h['hostile']} hostile ones refused, "
                 f"{h['late_ticks_within_250ms_of_a_10MB_command']} of {h['late_ticks']} late ticks"
-                f" within 250 ms of a 10 MB one, 10 MB callback p50"
-                f" {h['huge_callback_ms']['p50']:.2f} / max {h['huge_callback_ms']['max']:.2f} ms,"
+                f" within 250 ms of a 10 MB one, {h['huge_reached_callback']} 10 MB ones reached"
+                f" the callback (p50"
+                f" {h['huge_callback_ms']['p50']:.2f} / max {h['huge_callback_ms']['max']:.2f} ms),"
                 f" reply p50 {h['reply_ms']['p50']:.1f} / max "
                 f"{h['reply_ms']['max']:.1f} ms"
             )
