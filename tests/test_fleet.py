@@ -6,11 +6,13 @@ lab serves cf1, field serves bb1, ops has the person alice and uses both as remo
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 import time
 
 import numpy as np
 import pytest
+import zenoh
 
 from pointd.core.types import FlightState
 from pointd.runtime.devices import DeviceError
@@ -323,3 +325,29 @@ async def test_keep_out_around_a_person_of_a_third_daemon():
         assert lab.fleet.server.gates["cf1"].clipped > 0
         assert closest > keep_out - 0.1, (closest, keep_out)
         assert bob.fleet.remotes["c1"].people  # crew reports bob for cf1
+
+
+async def test_a_10_mb_setpoint_is_dropped_inside_zenoh_and_the_lease_flies_on():
+    # A fleet member's session reassembles at most MAX_FLEET_MESSAGE_BYTES: a 10 MB put on a
+    # setpoint key never reaches the subscriber (before, it was copied into Python and counted
+    # rejected); the holder's setpoints, over the same router, go on being applied.
+    async with FleetRig() as rig:
+        lab, _field, ops = await three(rig)
+        await fly(ops, "r1", lab, "cf1")
+        await engage(ops, "r1", lab, "cf1")
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", '"client"')
+        cfg.insert_json5("connect/endpoints", json.dumps([rig.endpoint]))
+        intruder = await asyncio.to_thread(zenoh.open, cfg)
+        try:
+            server = lab.fleet.server
+            setpoint = "pointd/lab/fleet/robots/cf1/setpoint"
+            await asyncio.to_thread(intruder.put, setpoint, b'{"pad": "' + b"x" * 10_000_000 + b'"}')
+            await asyncio.to_thread(intruder.put, setpoint, b"{}")  # small: reaches it, refused
+            await wait_until(lambda: server.rejected >= 1, 10, "the small bogus setpoint rejected")
+            accepted = server.accepted
+            await wait_until(lambda: server.accepted > accepted + 10, 10, "alice's setpoints applied")
+            assert server.rejected == 1
+            assert server.leases["cf1"].holder == "ops/alice"
+        finally:
+            await asyncio.to_thread(intruder.close)

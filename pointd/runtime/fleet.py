@@ -60,7 +60,7 @@ from pointd.core.types import (
 )
 from pointd.runtime.devices import DeviceError, DeviceTimeout, Robot, RobotSink
 from pointd.runtime.security import tls_section
-from pointd.runtime.wire import dumps, zenoh_config
+from pointd.runtime.wire import MAX_FLEET_MESSAGE_BYTES, dumps, limit_intake, zenoh_config
 
 log = logging.getLogger(__name__)
 
@@ -134,8 +134,12 @@ class FleetConfig:
         return cls(mode=mode, role=role, **out, **tls)
 
     def zenoh(self) -> zenoh.Config:
-        """The fleet session's Zenoh config: endpoints, scouting off, mTLS when configured."""
-        cfg = zenoh_config(self.mode, listen=self.listen, connect=self.connect)
+        """The fleet session's Zenoh config: endpoints, scouting off, mTLS when configured, and
+        nothing reassembled past MAX_FLEET_MESSAGE_BYTES (`limit_intake`)."""
+        cfg = limit_intake(
+            zenoh_config(self.mode, listen=self.listen, connect=self.connect),
+            MAX_FLEET_MESSAGE_BYTES,
+        )
         if self.tls_ca is not None or self.tls_cert is not None:
             tls = tls_section(self.tls_ca, self.tls_cert, self.tls_key, mtls=True, listen=bool(self.listen))
             cfg.insert_json5("transport/link/tls", json.dumps(tls))

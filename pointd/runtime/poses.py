@@ -46,6 +46,7 @@ import zenoh
 from pointd.core.types import Battery, FlightState, LinkStatus, Pose, Setpoint
 from pointd.runtime import versions
 from pointd.runtime.devices import Robot, RobotSink
+from pointd.runtime.wire import MAX_POSE_MESSAGE_BYTES, limit_intake
 
 log = logging.getLogger(__name__)
 
@@ -205,7 +206,7 @@ async def run_zenoh_source(
     if cfg.connect:
         zcfg.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
     zcfg.insert_json5("scouting/multicast/enabled", "false")
-    session = await asyncio.to_thread(zenoh.open, zcfg)
+    session = await asyncio.to_thread(zenoh.open, limit_intake(zcfg, MAX_POSE_MESSAGE_BYTES))
 
     def on_sample(sample: zenoh.Sample) -> None:  # a Zenoh thread
         payload = bytes(sample.payload.to_bytes())

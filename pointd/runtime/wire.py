@@ -44,6 +44,12 @@ MAX_COMMAND_DEPTH = 8
 MAX_BUS_MESSAGE_BYTES = 256 * 1024
 """What the daemon's bus session reassembles at most (`limit_intake`): it only receives
 commands (MAX_COMMAND_BYTES); anything up to one 64 KiB batch is not fragmented and not capped."""
+MAX_FLEET_MESSAGE_BYTES = 1024 * 1024
+"""What a fleet session reassembles at most: the largest message in `pointd sim fleet` (three
+daemons) is a robot's state, 417 bytes; a daemon's 1 Hz `node` message grows by ~100 bytes per
+user or robot, so this leaves room for thousands."""
+MAX_POSE_MESSAGE_BYTES = 256 * 1024
+"""What an external pose source's session reassembles at most (a pose message is <= 4 KiB)."""
 MAX_STATE_BYTES = 4 * 1024 * 1024
 """A state snapshot of a large fleet stays far below this; subscribers skip what is larger."""
 MAX_STATE_DEPTH = 32
