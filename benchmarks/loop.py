@@ -13,7 +13,9 @@ Cases (`--cases`, all by default, `--seconds` each, 60):
            ArduPilot copters (pymavlink) and 1 Bebop 2 (ARSDK3), real drivers in the daemon,
            loopback peers in processes of their own (benchmarks/_peer_host.py);
   hostile  1x1 with a hostile client on the command socket (an operator's login: one 10 MB
-           command per second, ten 900-deep nested ones, ten 15 KB ones that are answered).
+           command per second, sent without waiting for an answer, ten 900-deep nested ones,
+           ten 15 KB ones of 7,501 numbers that are answered). The 10 MB ones must not reach
+           the bus callback (Zenoh drops them, `wire.limit_intake`).
 Measured: tick period jitter |period - 1/tick_hz| (p50/p99/max), overruns (missed tick
 slots), sample-to-setpoint latency (the engaged user's sample arrival to the setpoint's
 hand-over to the driver; with the fast path each sample's setpoint goes out on arrival),
