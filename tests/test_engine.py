@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pointd.core.actions import Hover, Land, SendSetpoint, Takeoff
 from pointd.core.engine import (
@@ -213,3 +215,24 @@ def test_engine_is_deterministic():
         return [(e.t, e.kind) for e in out] + [tuple(np.round(w.robot_h("cf1"), 12))]
 
     assert run() == run()
+
+
+_ARGS = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=8),
+    lambda inner: st.lists(inner, max_size=4)
+    | st.tuples(inner, inner)
+    | st.dictionaries(st.text(max_size=4), inner, max_size=4),
+    max_leaves=30,
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.dictionaries(st.text(max_size=6), _ARGS, max_size=5))
+def test_command_event_args_are_the_same_copy_either_way(args):
+    # The command event copies its arguments through C JSON (fast) and falls back to the walk;
+    # both give the same plain copy of what arrives from the bus (tuples become lists).
+    from pointd.core.engine import _jsonable, _walk
+
+    assert _jsonable(args) == _walk(args)
+    odd = {"k": {1: (2, {"x"})}, "f": float("inf")}  # what JSON refuses or spells differently
+    assert _jsonable(odd) == _walk(odd) == {"k": {"1": [2, "{'x'}"]}, "f": float("inf")}
