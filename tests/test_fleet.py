@@ -6,11 +6,13 @@ lab serves cf1, field serves bb1, ops has the person alice and uses both as remo
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 import time
 
 import numpy as np
 import pytest
+import zenoh
 
 from pointd.core.types import FlightState
 from pointd.runtime.devices import DeviceError
@@ -446,3 +448,29 @@ async def test_a_discovered_robot_whose_daemon_dies_while_engaged_holds_then_is_
         assert alice.robot is None and "lab.cf1" not in ops.sup.robots
         assert "lab.cf1" in seen_engaged_when_gone  # it was still engaged when its token went: kept until released
         assert ops.sup.tick_errors == 0
+
+
+async def test_a_10_mb_setpoint_is_dropped_inside_zenoh_and_the_lease_flies_on():
+    # A fleet member's session reassembles at most MAX_FLEET_MESSAGE_BYTES: a 10 MB put on a
+    # setpoint key never reaches the subscriber (before, it was copied into Python and counted
+    # rejected); the holder's setpoints, over the same router, go on being applied.
+    async with FleetRig() as rig:
+        lab, _field, ops = await three(rig)
+        await fly(ops, "r1", lab, "cf1")
+        await engage(ops, "r1", lab, "cf1")
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", '"client"')
+        cfg.insert_json5("connect/endpoints", json.dumps([rig.endpoint]))
+        intruder = await asyncio.to_thread(zenoh.open, cfg)
+        try:
+            server = lab.fleet.server
+            setpoint = "pointd/lab/fleet/robots/cf1/setpoint"
+            await asyncio.to_thread(intruder.put, setpoint, b'{"pad": "' + b"x" * 10_000_000 + b'"}')
+            await asyncio.to_thread(intruder.put, setpoint, b"{}")  # small: reaches it, refused
+            await wait_until(lambda: server.rejected >= 1, 10, "the small bogus setpoint rejected")
+            accepted = server.accepted
+            await wait_until(lambda: server.accepted > accepted + 10, 10, "alice's setpoints applied")
+            assert server.rejected == 1
+            assert server.leases["cf1"].holder == "ops/alice"
+        finally:
+            await asyncio.to_thread(intruder.close)

@@ -65,7 +65,15 @@ from pointd.core.types import (
 )
 from pointd.runtime.devices import DeviceError, DeviceTimeout, Robot, RobotSink
 from pointd.runtime.security import tls_section
-from pointd.runtime.wire import MAX_STATE_DEPTH, PayloadError, dumps, loads_object, zenoh_config
+from pointd.runtime.wire import (
+    MAX_FLEET_MESSAGE_BYTES,
+    MAX_STATE_DEPTH,
+    PayloadError,
+    dumps,
+    limit_intake,
+    loads_object,
+    zenoh_config,
+)
 
 log = logging.getLogger(__name__)
 
@@ -143,8 +151,12 @@ class FleetConfig:
         return cls(mode=mode, role=role, discover=discover, **out, **tls)
 
     def zenoh(self) -> zenoh.Config:
-        """The fleet session's Zenoh config: endpoints, scouting off, mTLS when configured."""
-        cfg = zenoh_config(self.mode, listen=self.listen, connect=self.connect)
+        """The fleet session's Zenoh config: endpoints, scouting off, mTLS when configured, and
+        nothing reassembled past MAX_FLEET_MESSAGE_BYTES (`limit_intake`)."""
+        cfg = limit_intake(
+            zenoh_config(self.mode, listen=self.listen, connect=self.connect),
+            MAX_FLEET_MESSAGE_BYTES,
+        )
         if self.tls_ca is not None or self.tls_cert is not None:
             tls = tls_section(self.tls_ca, self.tls_cert, self.tls_key, mtls=True, listen=bool(self.listen))
             cfg.insert_json5("transport/link/tls", json.dumps(tls))
