@@ -15,8 +15,9 @@ from pathlib import Path
 
 import pytest
 
-from pointd.client import AsyncClient, Client, NoAnswer, NotRunning
+from pointd.client import AsyncClient, Client, NoAnswer, NotRunning, TooLarge
 from pointd.client.types import SchemaMismatch, State
+from pointd.runtime.wire import MAX_COMMAND_BYTES
 from tests.test_bus_schema import free_port, sim_config, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
@@ -74,6 +75,20 @@ def test_nodes_state_and_a_true_command_reply(daemon):
         wait_for(lambda: any(e.kind == "command" for e in events), 10, "the command event")
         sub.close()
         assert c.command("estop").ok
+
+
+def test_oversized_arguments_are_refused_before_sending(daemon):
+    """The daemon's session drops a command over its limit unanswered: the client says so at
+    once instead of waiting for the deadline."""
+    cfg, _ = daemon
+    with Client.from_config(cfg) as c:
+        big = {"robot": "sim1", "pad": "x" * (MAX_COMMAND_BYTES + 1)}
+        t0 = time.monotonic()
+        for send in (c.command, c.command_every):
+            with pytest.raises(TooLarge, match=f"the daemon takes at most {MAX_COMMAND_BYTES}"):
+                send("takeoff", big, deadline_s=5.0)
+        assert time.monotonic() - t0 < 4.0  # not one deadline passed
+        assert TooLarge("x").exit_code == 2
 
 
 def test_tcp_reads_but_cannot_command(daemon):

@@ -26,6 +26,7 @@ from pointd.client.session import (
     Refused,
     SeveralNodes,
     Subscription,
+    TooLarge,
 )
 from pointd.client.types import Event, Localization, Reply, RobotState, State, UserState
 
@@ -43,5 +44,6 @@ __all__ = [
     "SeveralNodes",
     "State",
     "Subscription",
+    "TooLarge",
     "UserState",
 ]

@@ -29,6 +29,7 @@ from pointd.runtime.security import (
     socket_path,
 )
 from pointd.runtime.wire import (
+    MAX_COMMAND_BYTES,
     MAX_STATE_BYTES,
     MAX_STATE_DEPTH,
     CommandMeta,
@@ -69,6 +70,25 @@ class NoAnswer(ClientError):
 
 class Refused(ClientError):
     """The command socket, the TLS handshake or the login was refused: a daemon may be there."""
+
+
+class TooLarge(ClientError):
+    """Arguments over the daemon's command limit: refused here, as the daemon's bus session
+    drops them unanswered: a client would otherwise only see its deadline pass."""
+
+    status = "refused"
+    exit_code = 2
+
+
+def _payload(name: str, args: dict | None) -> bytes:
+    """`args` encoded for command `name`; TooLarge past MAX_COMMAND_BYTES."""
+    data = dumps(args or {})
+    if len(data) > MAX_COMMAND_BYTES:
+        raise TooLarge(
+            f"{name}: arguments are {len(data)} bytes, the daemon takes at most "
+            f"{MAX_COMMAND_BYTES}; send less"
+        )
+    return data
 
 
 class SeveralNodes(ClientError):
@@ -518,10 +538,11 @@ class Client:
         it could not start in time (an estop excepted: it is queued) and says so. The reply is
         size- and depth-checked; one that cannot be read is a refusal saying so.
         """
+        payload = _payload(name, args)
         node = node or self.node()
         meta = CommandMeta.here(deadline_s).encode()
         for reply in self.session.get(
-            key(node, "cmd", name), payload=dumps(args or {}), attachment=meta, timeout=deadline_s
+            key(node, "cmd", name), payload=payload, attachment=meta, timeout=deadline_s
         ):
             return _decode_reply(name, reply)
         raise NoAnswer(
@@ -544,12 +565,13 @@ class Client:
         (from the reply's key, else its body's `node`, else "?N") and the daemons alive that
         did not answer by the deadline.
         """
+        payload = _payload(name, args)
         began = time.monotonic()
         meta = CommandMeta.here(deadline_s).encode()
         replies: dict[str, Reply] = {}
         for reply in self.session.get(
             key(node or "*", "cmd", name),
-            payload=dumps(args or {}),
+            payload=payload,
             attachment=meta,
             target=zenoh.QueryTarget.ALL,
             consolidation=zenoh.ConsolidationMode.NONE,
