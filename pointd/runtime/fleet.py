@@ -681,7 +681,7 @@ class RemoteRobot:
             return
         self.seq += 1
         msg = {"lease": self.lease, "seq": self.seq, "p": list(setpoint.position), "people": self.people, "t": setpoint.t}
-        self.fleet.put(self.key("setpoint"), dumps(msg))
+        self.fleet.put(self.key("setpoint"), dumps(msg), control=True)
         self.sent += 1
 
     def _theirs(self) -> bool:
@@ -828,8 +828,14 @@ class FleetNode:
         finally:
             query.drop()
 
-    def put(self, key_expr: str, payload: str) -> None:
-        if self.session is not None:
+    def put(self, key_expr: str, payload: str, *, control: bool = False) -> None:
+        """Publish `payload`; a `control` message (a setpoint) goes express at real-time
+        priority: not held back for Zenoh's batching, and ahead of state and events."""
+        if self.session is None:
+            return
+        if control:
+            self.session.put(key_expr, payload, express=True, priority=zenoh.Priority.REAL_TIME)
+        else:
             self.session.put(key_expr, payload)
 
     async def query(self, key_expr: str, args: dict) -> dict:
