@@ -54,7 +54,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks._profile import PARTS, Profiler, thread_cpu
-from benchmarks._remote_sim import RemoteFleet, SimWorker
+from benchmarks._remote_sim import RemoteFleet, SimWorker, proc_cpu
 from pointd.core.engine import Engine
 from pointd.record.live import LiveView
 from pointd.record.recorder import Recorder
@@ -387,6 +387,7 @@ async def run_case(
     record: bool = True,
     live: bool = True,
     profile: bool = False,
+    inline_scene: bool = False,
 ) -> dict:
     raw = make_config(users, robots, tick_phase)
     config = parse_config(raw)
@@ -409,8 +410,9 @@ async def run_case(
     observers: list = [probe, bus]
     tmp = Path(tempfile.mkdtemp(prefix="pointd-loop-"))
     recorder = None
-    if record:  # the daemon's own recorder, with its flush_s of 1 s
-        recorder = Recorder(tmp / "loop.mcap", engine_config=config.engine)
+    if record:  # the daemon's own recorder (flush_s 1 s, the scene in a worker process)
+        recorder = Recorder(tmp / "loop.mcap", engine_config=config.engine,
+                            scene_process=not inline_scene)  # fmt: skip
         observers.append(recorder)
     view = None
     if live:  # served on loopback, sharing the recorder's context, no viewer connected
@@ -457,9 +459,12 @@ async def run_case(
     gc_pauses = GcPauses()
     threads0 = thread_cpu()
     worker0 = worker.cpu_seconds() if worker is not None else 0.0
+    scene_pid = None if recorder is None else recorder.scene_worker_pid
+    scene0 = proc_cpu(scene_pid) if scene_pid else 0.0
     cpu0, wall0 = time.process_time(), time.monotonic()
     await asyncio.sleep(seconds)
     cpu1, wall1 = time.process_time(), time.monotonic()
+    scene_cpu = proc_cpu(scene_pid) - scene0 if scene_pid else 0.0
     gc_pauses.stop()
     worker_cpu = worker.cpu_seconds() - worker0 if worker is not None else None
     threads = {k: v - threads0.get(k, 0.0) for k, v in thread_cpu().items()}
@@ -490,8 +495,9 @@ async def run_case(
     t0 = probe.ticks[0]
     lateness = [((t - t0) % period) for t in probe.ticks]
     lateness = [min(x, period - x) for x in lateness]
-    cores = (cpu1 - cpu0) / (wall1 - wall0)
     wall = wall1 - wall0
+    loop_cores = (cpu1 - cpu0) / wall
+    cores = loop_cores + scene_cpu / wall  # the scene worker is the daemon's too
     sample_hz = [n / wall for n in probe.samples.values()]
     setpoint_hz = [n / wall for n in probe.setpoints.values()]
     # Setpoints a robot got per sample of its user (<= 1: never two setpoints for one sample).
@@ -537,7 +543,8 @@ async def run_case(
         "recording": recorder is not None and recorder.messages > 0,
         "recorded_messages": 0 if recorder is None else recorder.messages,
         "live_view": view is not None,
-        "process_cpu_cores": round(cores, 3),
+        "process_cpu_cores": round(loop_cores, 3),
+        "scene_worker_cpu_cores": round(scene_cpu / wall, 3) if scene_pid else None,
         "daemon_cpu_cores": round(cores, 3),
         "device_worker_cpu_cores": None if worker_cpu is None else round(worker_cpu / wall, 3),
         "thread_cpu_cores": {
@@ -592,7 +599,7 @@ async def run_mixed(seconds: float, profile: bool = False) -> dict:
         probe = Probe({}, engine)
         bus = Bus.from_config(config)
         recorder = Recorder(Path(tempfile.mkdtemp(prefix="pointd-mixed-")) / "m.mcap",
-                            engine_config=config.engine)  # fmt: skip
+                            engine_config=config.engine, scene_process=True)  # fmt: skip
         view = LiveView(telemetry=recorder, engine_config=config.engine, port=0)
         sup = Supervisor(
             config, engine=engine, observers=[probe, bus, recorder, view], notifier=Notifier({}),
@@ -616,9 +623,12 @@ async def run_mixed(seconds: float, profile: bool = False) -> dict:
         probe.measuring = True
         spy = Profiler(seconds) if profile else None
         threads0 = thread_cpu()
+        scene_pid = recorder.scene_worker_pid
+        scene0 = proc_cpu(scene_pid) if scene_pid else 0.0
         cpu0, wall0 = time.process_time(), time.monotonic()
         await asyncio.sleep(seconds)
         cpu1, wall1 = time.process_time(), time.monotonic()
+        scene_cpu = proc_cpu(scene_pid) - scene0 if scene_pid else 0.0
         threads = {k: v - threads0.get(k, 0.0) for k, v in thread_cpu().items()}
         n_threads = threading.active_count()
         probe.measuring = False
@@ -636,7 +646,7 @@ async def run_mixed(seconds: float, profile: bool = False) -> dict:
     wall = wall1 - wall0
     periods = np.diff(np.asarray(probe.ticks))
     jitter = list(np.abs(periods - sup.period))
-    cores = (cpu1 - cpu0) / wall
+    cores = (cpu1 - cpu0 + scene_cpu) / wall  # the scene worker's CPU is the daemon's too
     return {
         "fleet": MIXED,
         "engaged": engaged,
@@ -647,6 +657,7 @@ async def run_mixed(seconds: float, profile: bool = False) -> dict:
         "jitter_ms": {"p50": pct(jitter, 50), "p99": pct(jitter, 99), "max": pct(jitter, 100)},
         "engine_cpu_per_tick_ms": {"mean": float(np.mean(engine.cpu) * 1000), "p99": pct(engine.cpu, 99)},
         "daemon_cpu_cores": round(cores, 3),
+        "scene_worker_cpu_cores": round(scene_cpu / wall, 3) if scene_pid else None,
         "threads": n_threads,
         "thread_cpu_cores": {
             k: round(v / wall, 3) for k, v in sorted(threads.items(), key=lambda kv: -kv[1]) if v > 0
@@ -670,7 +681,8 @@ def _line(name: str, r: dict) -> str:
         f"{r['users']:>2} users x {r['robots']:>2} robots{' (hostile)' if r['hostile'] else ''} "
         f"({r['engaged']} engaged, {r['ticks']} ticks, devices {r['devices']}, recording "
         f"{'on' if r['recording'] else 'off'}): daemon {r['daemon_cpu_cores']:.3f} cores "
-        f"(device worker {r['device_worker_cpu_cores']}), jitter p50 {r['jitter_ms']['p50']:.3f}"
+        f"(scene worker {r['scene_worker_cpu_cores']} of them; device worker "
+        f"{r['device_worker_cpu_cores']}), jitter p50 {r['jitter_ms']['p50']:.3f}"
         f" / p99 {r['jitter_ms']['p99']:.3f} / max {r['jitter_ms']['max']:.2f} ms, "
         f"sample->setpoint p50 {r['sample_to_setpoint_ms']['p50']:.2f} / "
         f"p99 {r['sample_to_setpoint_ms']['p99']:.2f} ms, "
@@ -746,6 +758,8 @@ def main() -> None:
     ap.add_argument("--inline-devices", action="store_true",
                     help="simulated devices inside the daemon's process (the old way)")
     ap.add_argument("--no-recording", action="store_true")
+    ap.add_argument("--inline-scene", action="store_true",
+                    help="build the 3D scene on the event loop (the old way), not in a worker")
     ap.add_argument("--profile", action="store_true",
                     help="attach py-spy and print where the time goes (targets not checked)")
     ap.add_argument("--cost", action="store_true",
@@ -785,6 +799,7 @@ def main() -> None:
                 users, robots, seconds, args.tick_phase, not args.no_fast_path, name == "hostile",
                 devices="inline" if args.inline_devices else "process",
                 record=not args.no_recording, live=not args.no_recording, profile=args.profile,
+                inline_scene=args.inline_scene,
             ))  # fmt: skip
         if name == "hostile":
             h = r["hostile"]

@@ -33,7 +33,8 @@ class LiveView:
     """Serves the daemon's channels to Foxglove over WebSocket (an Observer).
 
     `telemetry`: share an existing Telemetry/Recorder (it does the logging; this only adds
-    the server). Without it the view logs through its own Telemetry.
+    the server). Without it the view logs through its own Telemetry (`scene_process`: see
+    Telemetry).
     """
 
     def __init__(
@@ -45,6 +46,7 @@ class LiveView:
         port: int = DEFAULT_PORT,
         scene_hz: float = DEFAULT_SCENE_HZ,
         name: str = "pointd",
+        scene_process: bool = False,
     ) -> None:
         import foxglove
 
@@ -53,8 +55,9 @@ class LiveView:
             telemetry
             if telemetry is not None
             else Telemetry(
-                engine_config=engine_config, scene_hz=scene_hz, metadata={"kind": "live"}
-            )
+                engine_config=engine_config, scene_hz=scene_hz, metadata={"kind": "live"},
+                scene_process=scene_process,
+            )  # fmt: skip
         )
         if not self.owns and hasattr(self.telemetry, "shared"):
             self.telemetry.shared = True  # keep serving even if the recording fails
@@ -91,6 +94,7 @@ class LiveView:
             host=settings.host,
             port=settings.port,
             scene_hz=settings.scene_hz,
+            scene_process=True,  # the daemon's: the scene off its loop
         )
 
     @property

@@ -90,7 +90,8 @@ class Recorder(Telemetry):
     `target` is a path (must not exist yet; parent folders are created) or a writable,
     seekable binary file object. `flush_s`: flush chunks at least this often (wall time).
     `hold_open`: `close()` (the Supervisor's) only flushes; `finish()` ends the file, so a
-    caller can add the session's result after the Supervisor stopped.
+    caller can add the session's result after the Supervisor stopped. `scene_process`: see
+    Telemetry (the daemon's recorder builds the scene off its loop).
     Errors never propagate: they are logged, reported (`recording_failed` event through the
     supervisor, and in `errors`), and the recording stops.
     """
@@ -106,10 +107,12 @@ class Recorder(Telemetry):
         state_hz: float = DEFAULT_STATE_HZ,
         wall: Callable[[], float] = time.monotonic,
         hold_open: bool = False,
+        scene_process: bool = False,
     ) -> None:
         super().__init__(
-            engine_config=engine_config, metadata=metadata, scene_hz=scene_hz, state_hz=state_hz
-        )
+            engine_config=engine_config, metadata=metadata, scene_hz=scene_hz, state_hz=state_hz,
+            scene_process=scene_process,
+        )  # fmt: skip
         self.hold_open = hold_open
         self.path = None if hasattr(target, "write") else Path(target)
         self.flush_s = flush_s
@@ -155,7 +158,8 @@ class Recorder(Telemetry):
                 old,
                 old,
             )
-        return cls(path, flush_s=rec.flush_s, engine_config=config.engine, metadata=meta)
+        return cls(path, flush_s=rec.flush_s, engine_config=config.engine, metadata=meta,
+                   scene_process=True)  # fmt: skip
 
     @property
     def active(self) -> bool:
@@ -213,6 +217,15 @@ class Recorder(Telemetry):
         except Exception as exc:  # noqa: BLE001
             self._fail("write /scene", exc)
 
+    def _log_scene_bytes(self, ns: int, data: bytes) -> None:
+        """See Telemetry._log_scene_bytes; errors stop the recording."""
+        if not self._logging():
+            return
+        try:
+            super()._log_scene_bytes(ns, data)
+        except Exception as exc:  # noqa: BLE001
+            self._fail("write /scene", exc)
+
     def on_session(self, info: Mapping[str, object]) -> None:
         """Mirror the session info as the MCAP metadata record "pointd"."""
         if self._writer is not None:
@@ -248,6 +261,7 @@ class Recorder(Telemetry):
         if self.hold_open:
             self.flush()
             return
+        self._stop_scene_worker()  # its last scenes go into the file first
         writer, self._writer = self._writer, None
         self._closed = True
         if writer is None:

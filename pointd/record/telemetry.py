@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import datetime as _dt
 import json
+import logging
 import math
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -30,6 +31,8 @@ from pointd.core.pointing import BodyModel
 from pointd.record.scene import SceneBuilder, to_scene_update
 from pointd.record.schemas import schema_for
 from pointd.runtime.config import DEFAULT_SCENE_HZ
+
+log = logging.getLogger(__name__)
 
 DEFAULT_STATE_HZ = 10.0
 #: Input kinds recorded only when they change (the simulator re-sends them every tick).
@@ -189,6 +192,8 @@ class Telemetry:
     Sinks decide where messages go: `Recorder` adds an MCAP file, `pointd.record.live.LiveView` a
     WebSocket server; both can share one Telemetry (one context), so messages are built once.
     `engine_config` lets the scene draw the body model, geofence and keep-out zone.
+    `scene_process`: build the scene in a worker process when started by a daemon's
+    Supervisor (off the event loop; see pointd.record.scene_worker), else on the caller.
     """
 
     def __init__(
@@ -199,6 +204,7 @@ class Telemetry:
         scene_hz: float = DEFAULT_SCENE_HZ,
         state_hz: float = DEFAULT_STATE_HZ,
         context: object | None = None,
+        scene_process: bool = False,
     ) -> None:
         import foxglove
 
@@ -224,6 +230,9 @@ class Telemetry:
         self._states: dict[str, str] = {}
         self._closed = False
         self._last_t = 0.0
+        # Build /scene in a worker process (pointd.record.scene_worker) once started on a loop.
+        self.scene_process = scene_process
+        self._scene_worker: Any = None
 
     # -- channels ------------------------------------------------------------------------
 
@@ -313,6 +322,21 @@ class Telemetry:
             if isinstance(cfg, EngineConfig):
                 self.engine_config = cfg
                 self.scene = SceneBuilder.from_engine_config(cfg)
+        if self.scene_process and self._scene_worker is None and math.isfinite(self.scene_period):
+            from pointd.record.scene_worker import SceneProcess
+
+            worker = SceneProcess(self._log_scene_bytes)
+            try:
+                worker.start(self.scene)
+            except (OSError, RuntimeError) as exc:  # no loop, or no process to be had
+                log.warning("scene worker not started (%s); building the scene on the loop", exc)
+            else:
+                self._scene_worker = worker
+
+    @property
+    def scene_worker_pid(self) -> int | None:
+        """The scene worker's process id while it runs (its CPU is the daemon's too)."""
+        return None if self._scene_worker is None else self._scene_worker.pid
 
     def on_input(self, t: float, kind: str, name: str, obj: object) -> None:
         """Record one raw device input."""
@@ -455,22 +479,44 @@ class Telemetry:
         )
         self.messages += 1
 
-    def log_scene(self, t: float, snap: Mapping) -> None:
-        """Build and log the 3D scene for `snap` on /scene."""
-        from foxglove.channels import SceneUpdateChannel
+    def _scene_channel(self) -> Any:
+        import foxglove
+        from foxglove.messages import SceneUpdate
 
-        ns = self._ns(t)
-        ch = self._special(
+        return self._special(
             "/scene",
-            lambda: SceneUpdateChannel(
-                "/scene", context=self.context, metadata={"rate_hz": f"{self.rate_hz('/scene'):g}"}
+            lambda: foxglove.Channel(
+                "/scene",
+                message_encoding="protobuf",
+                schema=SceneUpdate.get_schema(),
+                context=self.context,
+                metadata={"rate_hz": f"{self.rate_hz('/scene'):g}"},
             ),
         )
-        if not ch.has_sinks():
+
+    def log_scene(self, t: float, snap: Mapping) -> None:
+        """Build and log the 3D scene for `snap` on /scene (in the worker, if one runs)."""
+        ns = self._ns(t)
+        if not self._scene_channel().has_sinks():
+            return
+        worker = self._scene_worker
+        if worker is not None and worker.submit(
+            t, ns, snap, self._setpoints, self.scene.truth, self.scene.markers
+        ):
             return
         entities = self.scene.update(t, snap, self._setpoints)
-        ch.log(to_scene_update(entities, ns / 1e9), log_time=ns)
+        self._log_scene_bytes(ns, to_scene_update(entities, ns / 1e9).encode())
+
+    def _log_scene_bytes(self, ns: int, data: bytes) -> None:
+        """Log one encoded foxglove.SceneUpdate at log time `ns` (the worker's, or our own)."""
+        self._scene_channel().log(data, log_time=ns)
         self.messages += 1
+
+    def _stop_scene_worker(self) -> None:
+        """Log the scenes the worker still has, then end it (before the sinks close)."""
+        worker, self._scene_worker = self._scene_worker, None
+        if worker is not None:
+            worker.close()
 
     # -- simulation extras ----------------------------------------------------------------
 
@@ -490,6 +536,7 @@ class Telemetry:
 
     def close(self) -> None:
         """Stop logging (subclasses release their sinks)."""
+        self._stop_scene_worker()
         self._closed = True
 
 
