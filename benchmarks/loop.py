@@ -8,7 +8,9 @@ Cases (`--cases`, all by default, `--seconds` each, 60):
            compare). The simulated wearables and robots run in a worker process of their own
            (benchmarks/_remote_sim.py) and reach the daemon as one UDP datagram per sample or
            pose, so the daemon's CPU is the daemon's: the simulators' is reported apart
-           (`--inline-devices` puts them back into the daemon's process, the old way);
+           (`--inline-devices` puts them back into the daemon's process, the old way). The
+           3D scene is built in the daemon's scene worker process (pointd.record.scene_worker),
+           whose CPU counts as the daemon's (`--inline-scene`: on the loop, the old way);
   mixed    3 operators (MetaWear boards over bleak + bumble), 10 Crazyflies (cflib), 2
            ArduPilot copters (pymavlink) and 1 Bebop 2 (ARSDK3), real drivers in the daemon,
            loopback peers in processes of their own (benchmarks/_peer_host.py);
@@ -18,7 +20,9 @@ Measured: tick period jitter |period - 1/tick_hz| (p50/p99/max), overruns (misse
 slots), sample-to-setpoint latency (the engaged user's sample arrival to the setpoint's
 hand-over to the driver; with the fast path each sample's setpoint goes out on arrival),
 daemon CPU (process time over wall time) and CPU per thread (Zenoh's and cflib's threads by
-name), engine CPU per tick and per fast-path call, garbage-collector pauses.
+name), engine CPU per tick and per fast-path call, the whole tick's CPU (engine, bus,
+recording, live view: p50/p99/max thread CPU, which a busy machine does not stretch as it
+does wall time), garbage-collector pauses.
 Targets: 10x30 daemon CPU <= 0.5 core, jitter p99 < 2 ms, 0 overruns, recording and state
 publishing on, every user still following at the end; mixed fleet within one core; 1x1 and
 hostile jitter p99 < 2 ms and sample-to-setpoint p99 < 5 ms; hostile 0 overruns and every
@@ -297,6 +301,25 @@ class Probe:
             self.processing.append(now - self.last_sample[user])
 
 
+def _time_ticks(sup: Supervisor, probe: Probe) -> list[float]:
+    """Times each whole daemon tick (engine, dispatch, bus, recording, live view) in thread
+    CPU seconds while measuring: the longest work on the loop in one piece, whatever the load
+    (a busy machine stretches the wall time of a tick, not its CPU)."""
+    cpu: list[float] = []
+    tick = sup.tick
+
+    def timed(t: float) -> list:
+        c0 = time.thread_time()
+        try:
+            return tick(t)
+        finally:
+            if probe.measuring:
+                cpu.append(time.thread_time() - c0)
+
+    sup.tick = timed
+    return cpu
+
+
 async def engage_all(sup: Supervisor, engine: Engine, pairs: dict[str, str]) -> int:
     """Engage each user with its robot once the robot hovers; re-engage any user that was
     released, until every pair has followed for a second in a row (at most a minute).
@@ -430,6 +453,7 @@ async def run_case(
         }
     sup = Supervisor(config, engine=engine, observers=observers, notifier=Notifier({}), **remote)
     sup.fast_path = fast_path
+    tick_cpu = _time_ticks(sup, probe)
     period = 1.0 / config.tick_hz
     sup.robots = {
         n: TimedRobot(d, probe, start_delay=j * period / robots)
@@ -538,6 +562,8 @@ async def run_case(
             "mean": float(np.mean(engine.fast_cpu) * 1000) if engine.fast_cpu else float("nan"),
             "calls_per_s": round(len(engine.fast_cpu) / wall, 1),
         },
+        "tick_cpu_ms": {"p50": pct(tick_cpu, 50), "p99": pct(tick_cpu, 99),
+                        "max": pct(tick_cpu, 100)},
         "gc_pauses": gc_pauses.summary(),
         "devices": devices,
         "recording": recorder is not None and recorder.messages > 0,
@@ -688,7 +714,9 @@ def _line(name: str, r: dict) -> str:
         f"p99 {r['sample_to_setpoint_ms']['p99']:.2f} ms, "
         f"setpoints {r['setpoint_hz_per_robot']['max']:.1f} Hz/robot, "
         f"engine {r['engine_cpu_per_tick_ms']['mean']:.3f} ms/tick "
-        f"+ {r['engine_cpu_per_fast_call_ms']['mean']:.3f} ms/sample, "
+        f"+ {r['engine_cpu_per_fast_call_ms']['mean']:.3f} ms/sample, whole tick CPU p50 "
+        f"{r['tick_cpu_ms']['p50']:.2f} / p99 {r['tick_cpu_ms']['p99']:.2f} / max "
+        f"{r['tick_cpu_ms']['max']:.2f} ms, "
         f"overruns {r['overruns_measured']} measured ({r['overruns']} in all), GC "
         f"{r['gc_pauses']['collections']} pauses ({r['gc_pauses']['full']} full), max "
         f"{r['gc_pauses']['max_ms']:.2f} ms"

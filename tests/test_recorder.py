@@ -346,3 +346,34 @@ def test_a_non_finite_value_is_recorded_as_null_and_the_recording_goes_on(tmp_pa
         {"t": 1.0, "kind": "x", "data": {"v": None, "w": None}},
         {"t": 2.0, "kind": "y", "data": {"v": 2.5}},
     ]
+
+
+class _Schedule(Recorder):
+    """A recorder that only notes at which ticks /state and /scene are due."""
+
+    def __init__(self) -> None:
+        super().__init__(io.BytesIO())
+        self.states: list[float] = []
+        self.scenes: list[float] = []
+
+    def log(self, topic: str, t: float, msg: object) -> None:
+        if topic == "/state":
+            self.states.append(t)
+
+    def log_scene(self, t: float, snap: object) -> None:
+        self.scenes.append(t)
+
+
+def test_state_and_scene_keep_their_rates_and_never_share_a_tick() -> None:
+    """Ticks come a few tenths of a millisecond early or late and their phase slides (the
+    daemon's phase lock): /state and /scene each stay at 10 Hz and half a period apart."""
+    rec = _Schedule()
+    rng = np.random.default_rng(0)
+    t = 100.0
+    for _ in range(3000):  # 60 s at 50 Hz
+        t += 0.02 + 0.0002 * np.sin(t / 3.0) + rng.uniform(-0.0003, 0.0003)
+        rec.on_tick(t, dict, [])
+    assert not set(rec.states) & set(rec.scenes)
+    assert 598 <= len(rec.states) <= 601 and 598 <= len(rec.scenes) <= 601
+    gaps = np.diff(rec.states)
+    assert gaps.min() > 0.079 and gaps.max() < 0.121  # never two at once, never a slot missed

@@ -225,8 +225,8 @@ class Telemetry:
         self._last: dict[str, object] = {}
         self._setpoints: dict[str, Any] = {}
         self._frames: dict[str, list[float]] = {}
-        self._scene_at = -math.inf
-        self._state_at = -math.inf
+        self._state_due: float | None = None  # set on the first tick
+        self._scene_due = math.inf
         self._states: dict[str, str] = {}
         self._closed = False
         self._last_t = 0.0
@@ -382,15 +382,17 @@ class Telemetry:
             self._robot_state(t, name, r)
         for a in actions:
             self._action(t, a)
-        if t - self._state_at >= self.state_period - 1e-9:
-            self._state_at = t
+        if self._state_due is None:
+            # the scene half a state period after the /state snapshot, both on fixed grids:
+            # the two heaviest messages of a tick never share one (a long tick delays the
+            # next one's inputs), however the ticks' phase moves
+            self._state_due = t
+            self._scene_due = t + self.state_period / 2 if math.isfinite(self.state_period) else t
+        if t >= self._state_due - 1e-9:
+            self._state_due = next_due(self._state_due, self.state_period, t)
             self.log("/state", t, snap)
-        if self._scene_at == -math.inf and math.isfinite(self.state_period):
-            # the scene half a state period after the /state snapshot: the two heaviest
-            # messages of a tick never share one (a long tick delays the next one's inputs)
-            self._scene_at = t - self.scene_period + self.state_period / 2
-        if t - self._scene_at >= self.scene_period - 1e-9:
-            self._scene_at = t
+        if t >= self._scene_due - 1e-9:
+            self._scene_due = next_due(self._scene_due, self.scene_period, t)
             self.log_scene(t, snap)
         self.after_tick(t)
 
@@ -538,6 +540,20 @@ class Telemetry:
         """Stop logging (subclasses release their sinks)."""
         self._stop_scene_worker()
         self._closed = True
+
+
+def next_due(due: float, period: float, t: float) -> float:
+    """The first time on the grid `due + k * period` (k >= 1) after `t`.
+
+    Why: a schedule kept on its grid runs at exactly 1/period on average and keeps its phase
+    to other schedules on the same clock (the scene stays half a state period after /state);
+    restarting it from the tick that logged drifts by a tick whenever a tick comes a hair
+    early, and after a stall it skips the missed slots instead of bursting.
+    """
+    nxt = due + period
+    if nxt > t:
+        return nxt
+    return due + (math.floor((t - due) / period) + 1) * period
 
 
 def _to_h(frame: Sequence[float], p_r: Sequence[float]) -> tuple[float, float, float]:
