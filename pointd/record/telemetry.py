@@ -383,11 +383,14 @@ class Telemetry:
         for a in actions:
             self._action(t, a)
         if self._state_due is None:
-            # the scene half a state period after the /state snapshot, both on fixed grids:
-            # the two heaviest messages of a tick never share one (a long tick delays the
-            # next one's inputs), however the ticks' phase moves
-            self._state_due = t
-            self._scene_due = t + self.state_period / 2 if math.isfinite(self.state_period) else t
+            # /state a quarter of its period after the first tick and the scene half a period
+            # after /state, both on fixed grids: the heaviest messages of a tick never share
+            # one, however the ticks' phase moves (a long tick delays the next one's inputs);
+            # nor do they share one with the bus's state (pointd.runtime.bus: 20 Hz from the
+            # first tick), for a state period of 100 ms
+            quarter = self.state_period / 4 if math.isfinite(self.state_period) else 0.0
+            self._state_due = t + quarter
+            self._scene_due = t + 3 * quarter
         if t >= self._state_due - 1e-9:
             self._state_due = next_due(self._state_due, self.state_period, t)
             self.log("/state", t, snap)
