@@ -92,3 +92,36 @@ async def test_a_worker_that_dies_is_replaced_by_the_loop(
     assert not rec.errors  # the recording went on
     scenes = _scenes(tmp_path / "run.mcap")
     assert len(scenes) == count["scenes"] >= killed[0] + 10
+
+
+async def test_a_sigterm_to_the_service_leaves_the_worker_to_the_daemon(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """systemd stops a service by sending SIGTERM to each of its processes: the worker waits for
+    the daemon to close it, so the daemon's last scenes still reach the file."""
+    config = parse_config(tomllib.loads(sim_toml(tmp_path)))
+    rec = Recorder(tmp_path / "run.mcap", engine_config=config.engine, scene_process=True)
+    sup = Supervisor(config, observers=[rec])
+    sent: list[int] = []
+    drawn: list[int] = []
+    deliver = rec._log_scene_bytes
+
+    def counting(ns: int, data: bytes) -> None:
+        drawn.append(ns)
+        deliver(ns, data)
+
+    rec._log_scene_bytes = counting  # type: ignore[method-assign]
+
+    def terminated_then_five_more() -> bool:  # once the worker runs: it has drawn a scene
+        if not sent and drawn and rec.scene_worker_pid is not None:
+            sent.append(sup.ticks)
+            os.kill(rec.scene_worker_pid, signal.SIGTERM)
+        return bool(sent) and sup.ticks >= sent[0] + 25
+
+    with caplog.at_level(logging.WARNING, logger="pointd.record.scene_worker"):
+        await _run(sup, terminated_then_five_more)
+    assert "scene worker stopped" not in caplog.text
+    assert not rec.errors
+    scenes = _scenes(tmp_path / "run.mcap")
+    ticks = len(list(read_recording(tmp_path / "run.mcap").iter(["/tick"])))
+    assert abs(len(scenes) - ticks / 5) <= 1  # every scene of the run, at 10 Hz of 50

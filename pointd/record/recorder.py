@@ -34,6 +34,7 @@ Engine outputs, every tick:
   /state                    the full `Engine.snapshot` at `state_hz`
 Views (Foxglove):
   /scene                    foxglove.SceneUpdate (protobuf) at `scene_hz`, see pointd.record.scene
+                            (the daemon builds it in a worker process: pointd.record.scene_worker)
   /log                      foxglove.Log (protobuf): events and state changes as log lines
 Session and ground truth:
   /meta/session             once: {t, epoch_offset, wall_time, engine_config, ...metadata}

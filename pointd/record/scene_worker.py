@@ -10,7 +10,8 @@ pictures are the ones the loop would have drawn.
 
 Frames on both pipes are a 4-byte little-endian length and a pickle: to the worker first
 `(safety, bodies, trail_s)`, then `(t, ns, snapshot, setpoints, truth, markers)` per scene and
-an empty frame at the end; from it `(ns, protobuf bytes)` per scene.
+an empty frame at the end; from it `(ns, protobuf bytes)` per scene, or `(ns, error text)`
+for a snapshot it could not draw (that scene is left out, with a warning, and the rest go on).
 The worker ends on None or when its input closes (the daemon died).
 """
 
@@ -21,14 +22,16 @@ import logging
 import os
 import pickle
 import selectors
+import signal
 import struct
 import subprocess
 import sys
 import time
 from collections.abc import Callable, Mapping
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
-from pointd.record.scene import SceneBuilder, to_scene_update
+if TYPE_CHECKING:
+    from pointd.record.scene import SceneBuilder
 
 log = logging.getLogger(__name__)
 
@@ -68,6 +71,7 @@ class SceneProcess:
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             close_fds=True,
+            start_new_session=True,  # a Ctrl-C in the daemon's terminal is the daemon's to handle
         )  # fmt: skip
         os.set_blocking(self.proc.stdout.fileno(), False)
         self._loop.add_reader(self.proc.stdout.fileno(), self._readable)
@@ -118,6 +122,9 @@ class SceneProcess:
             ns, data = pickle.loads(self._buf[_LEN.size : _LEN.size + n])
             del self._buf[: _LEN.size + n]
             self.pending -= 1
+            if isinstance(data, str):  # the worker could not draw this one
+                log.warning("scene at log time %d not drawn: %s", ns, data)
+                continue
             self.on_scene(ns, data)
 
     def _lost(self, why: str) -> None:
@@ -197,6 +204,8 @@ def _yield_to_the_loop() -> None:
 
 def serve(src: IO[bytes], dst: IO[bytes]) -> None:
     """The worker: read the builder, then scenes until the end; write each one encoded."""
+    from pointd.record.scene import SceneBuilder, to_scene_update  # after the signals are set
+
     _yield_to_the_loop()
     setup = _read_frame(src)
     if setup is None:
@@ -207,11 +216,18 @@ def serve(src: IO[bytes], dst: IO[bytes]) -> None:
         t, ns, snap, setpoints, truth, markers = job
         builder.truth = truth
         builder.markers = markers
-        entities = builder.update(t, snap, setpoints)
-        data = pickle.dumps((ns, to_scene_update(entities, ns / 1e9).encode()), protocol=5)
+        try:
+            out: bytes | str = to_scene_update(builder.update(t, snap, setpoints), ns / 1e9).encode()
+        except Exception as exc:  # noqa: BLE001 - one bad snapshot costs its scene, not the rest
+            out = f"{type(exc).__name__}: {exc}"
+        data = pickle.dumps((ns, out), protocol=5)
         dst.write(_LEN.pack(len(data)) + data)
         dst.flush()
 
 
 if __name__ == "__main__":
+    # The worker ends when the daemon closes its input (or dies): a SIGTERM to the service's
+    # whole control group, or a Ctrl-C, must not cut off the scenes the daemon still drains.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     serve(sys.stdin.buffer, sys.stdout.buffer)
