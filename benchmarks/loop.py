@@ -8,7 +8,9 @@ Cases (`--cases`, all by default, `--seconds` each, 60):
            compare). The simulated wearables and robots run in a worker process of their own
            (benchmarks/_remote_sim.py) and reach the daemon as one UDP datagram per sample or
            pose, so the daemon's CPU is the daemon's: the simulators' is reported apart
-           (`--inline-devices` puts them back into the daemon's process, the old way);
+           (`--inline-devices` puts them back into the daemon's process, the old way). The
+           3D scene is built in the daemon's scene worker process (pointd.record.scene_worker),
+           whose CPU counts as the daemon's (`--inline-scene`: on the loop, the old way);
   mixed    3 operators (MetaWear boards over bleak + bumble), 10 Crazyflies (cflib), 2
            ArduPilot copters (pymavlink) and 1 Bebop 2 (ARSDK3), real drivers in the daemon,
            loopback peers in processes of their own (benchmarks/_peer_host.py);
@@ -20,7 +22,9 @@ Measured: tick period jitter |period - 1/tick_hz| (p50/p99/max), overruns (misse
 slots), sample-to-setpoint latency (the engaged user's sample arrival to the setpoint's
 hand-over to the driver; with the fast path each sample's setpoint goes out on arrival),
 daemon CPU (process time over wall time) and CPU per thread (Zenoh's and cflib's threads by
-name), engine CPU per tick and per fast-path call, garbage-collector pauses.
+name), engine CPU per tick and per fast-path call, the whole tick's CPU (engine, bus,
+recording, live view: p50/p99/max thread CPU, which a busy machine does not stretch as it
+does wall time), garbage-collector pauses.
 Targets: 10x30 daemon CPU <= 0.5 core, jitter p99 < 2 ms, 0 overruns, recording and state
 publishing on, every user still following at the end; mixed fleet within one core; 1x1 and
 hostile jitter p99 < 2 ms and sample-to-setpoint p99 < 5 ms; hostile 0 overruns and every
@@ -56,7 +60,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks._profile import PARTS, Profiler, thread_cpu
-from benchmarks._remote_sim import RemoteFleet, SimWorker
+from benchmarks._remote_sim import RemoteFleet, SimWorker, proc_cpu
 from pointd.core.engine import Engine
 from pointd.record.live import LiveView
 from pointd.record.recorder import Recorder
@@ -325,6 +329,25 @@ class Probe:
             self.processing.append(now - self.last_sample[user])
 
 
+def _time_ticks(sup: Supervisor, probe: Probe) -> list[float]:
+    """Times each whole daemon tick (engine, dispatch, bus, recording, live view) in thread
+    CPU seconds while measuring: the longest work on the loop in one piece, whatever the load
+    (a busy machine stretches the wall time of a tick, not its CPU)."""
+    cpu: list[float] = []
+    tick = sup.tick
+
+    def timed(t: float) -> list:
+        c0 = time.thread_time()
+        try:
+            return tick(t)
+        finally:
+            if probe.measuring:
+                cpu.append(time.thread_time() - c0)
+
+    sup.tick = timed
+    return cpu
+
+
 async def engage_all(sup: Supervisor, engine: Engine, pairs: dict[str, str]) -> int:
     """Engage each user with its robot once the robot hovers; re-engage any user that was
     released, until every pair has followed for a second in a row (at most a minute).
@@ -415,6 +438,7 @@ async def run_case(
     record: bool = True,
     live: bool = True,
     profile: bool = False,
+    inline_scene: bool = False,
 ) -> dict:
     raw = make_config(users, robots, tick_phase)
     config = parse_config(raw)
@@ -437,8 +461,9 @@ async def run_case(
     observers: list = [probe, bus]
     tmp = Path(tempfile.mkdtemp(prefix="pointd-loop-"))
     recorder = None
-    if record:  # the daemon's own recorder, with its flush_s of 1 s
-        recorder = Recorder(tmp / "loop.mcap", engine_config=config.engine)
+    if record:  # the daemon's own recorder (flush_s 1 s, the scene in a worker process)
+        recorder = Recorder(tmp / "loop.mcap", engine_config=config.engine,
+                            scene_process=not inline_scene)  # fmt: skip
         observers.append(recorder)
     view = None
     if live:  # served on loopback, sharing the recorder's context, no viewer connected
@@ -456,6 +481,7 @@ async def run_case(
         }
     sup = Supervisor(config, engine=engine, observers=observers, notifier=Notifier({}), **remote)
     sup.fast_path = fast_path
+    tick_cpu = _time_ticks(sup, probe)
     period = 1.0 / config.tick_hz
     sup.robots = {
         n: TimedRobot(d, probe, start_delay=j * period / robots)
@@ -485,9 +511,12 @@ async def run_case(
     gc_pauses = GcPauses()
     threads0 = thread_cpu()
     worker0 = worker.cpu_seconds() if worker is not None else 0.0
+    scene_pid = None if recorder is None else recorder.scene_worker_pid
+    scene0 = proc_cpu(scene_pid) if scene_pid else 0.0
     cpu0, wall0 = time.process_time(), time.monotonic()
     await asyncio.sleep(seconds)
     cpu1, wall1 = time.process_time(), time.monotonic()
+    scene_cpu = proc_cpu(scene_pid) - scene0 if scene_pid else 0.0
     gc_pauses.stop()
     worker_cpu = worker.cpu_seconds() - worker0 if worker is not None else None
     threads = {k: v - threads0.get(k, 0.0) for k, v in thread_cpu().items()}
@@ -519,8 +548,9 @@ async def run_case(
     t0 = probe.ticks[0]
     lateness = [((t - t0) % period) for t in probe.ticks]
     lateness = [min(x, period - x) for x in lateness]
-    cores = (cpu1 - cpu0) / (wall1 - wall0)
     wall = wall1 - wall0
+    loop_cores = (cpu1 - cpu0) / wall
+    cores = loop_cores + scene_cpu / wall  # the scene worker is the daemon's too
     sample_hz = [n / wall for n in probe.samples.values()]
     setpoint_hz = [n / wall for n in probe.setpoints.values()]
     # Setpoints a robot got per sample of its user (<= 1: never two setpoints for one sample).
@@ -561,12 +591,15 @@ async def run_case(
             "mean": float(np.mean(engine.fast_cpu) * 1000) if engine.fast_cpu else float("nan"),
             "calls_per_s": round(len(engine.fast_cpu) / wall, 1),
         },
+        "tick_cpu_ms": {"p50": pct(tick_cpu, 50), "p99": pct(tick_cpu, 99),
+                        "max": pct(tick_cpu, 100)},
         "gc_pauses": gc_pauses.summary(),
         "devices": devices,
         "recording": recorder is not None and recorder.messages > 0,
         "recorded_messages": 0 if recorder is None else recorder.messages,
         "live_view": view is not None,
-        "process_cpu_cores": round(cores, 3),
+        "process_cpu_cores": round(loop_cores, 3),
+        "scene_worker_cpu_cores": round(scene_cpu / wall, 3) if scene_pid else None,
         "daemon_cpu_cores": round(cores, 3),
         "device_worker_cpu_cores": None if worker_cpu is None else round(worker_cpu / wall, 3),
         "thread_cpu_cores": {
@@ -621,7 +654,7 @@ async def run_mixed(seconds: float, profile: bool = False) -> dict:
         probe = Probe({}, engine)
         bus = Bus.from_config(config)
         recorder = Recorder(Path(tempfile.mkdtemp(prefix="pointd-mixed-")) / "m.mcap",
-                            engine_config=config.engine)  # fmt: skip
+                            engine_config=config.engine, scene_process=True)  # fmt: skip
         view = LiveView(telemetry=recorder, engine_config=config.engine, port=0)
         sup = Supervisor(
             config, engine=engine, observers=[probe, bus, recorder, view], notifier=Notifier({}),
@@ -645,9 +678,12 @@ async def run_mixed(seconds: float, profile: bool = False) -> dict:
         probe.measuring = True
         spy = Profiler(seconds) if profile else None
         threads0 = thread_cpu()
+        scene_pid = recorder.scene_worker_pid
+        scene0 = proc_cpu(scene_pid) if scene_pid else 0.0
         cpu0, wall0 = time.process_time(), time.monotonic()
         await asyncio.sleep(seconds)
         cpu1, wall1 = time.process_time(), time.monotonic()
+        scene_cpu = proc_cpu(scene_pid) - scene0 if scene_pid else 0.0
         threads = {k: v - threads0.get(k, 0.0) for k, v in thread_cpu().items()}
         n_threads = threading.active_count()
         probe.measuring = False
@@ -665,7 +701,7 @@ async def run_mixed(seconds: float, profile: bool = False) -> dict:
     wall = wall1 - wall0
     periods = np.diff(np.asarray(probe.ticks))
     jitter = list(np.abs(periods - sup.period))
-    cores = (cpu1 - cpu0) / wall
+    cores = (cpu1 - cpu0 + scene_cpu) / wall  # the scene worker's CPU is the daemon's too
     return {
         "fleet": MIXED,
         "engaged": engaged,
@@ -676,6 +712,7 @@ async def run_mixed(seconds: float, profile: bool = False) -> dict:
         "jitter_ms": {"p50": pct(jitter, 50), "p99": pct(jitter, 99), "max": pct(jitter, 100)},
         "engine_cpu_per_tick_ms": {"mean": float(np.mean(engine.cpu) * 1000), "p99": pct(engine.cpu, 99)},
         "daemon_cpu_cores": round(cores, 3),
+        "scene_worker_cpu_cores": round(scene_cpu / wall, 3) if scene_pid else None,
         "threads": n_threads,
         "thread_cpu_cores": {
             k: round(v / wall, 3) for k, v in sorted(threads.items(), key=lambda kv: -kv[1]) if v > 0
@@ -699,13 +736,16 @@ def _line(name: str, r: dict) -> str:
         f"{r['users']:>2} users x {r['robots']:>2} robots{' (hostile)' if r['hostile'] else ''} "
         f"({r['engaged']} engaged, {r['ticks']} ticks, devices {r['devices']}, recording "
         f"{'on' if r['recording'] else 'off'}): daemon {r['daemon_cpu_cores']:.3f} cores "
-        f"(device worker {r['device_worker_cpu_cores']}), jitter p50 {r['jitter_ms']['p50']:.3f}"
+        f"(scene worker {r['scene_worker_cpu_cores']} of them; device worker "
+        f"{r['device_worker_cpu_cores']}), jitter p50 {r['jitter_ms']['p50']:.3f}"
         f" / p99 {r['jitter_ms']['p99']:.3f} / max {r['jitter_ms']['max']:.2f} ms, "
         f"sample->setpoint p50 {r['sample_to_setpoint_ms']['p50']:.2f} / "
         f"p99 {r['sample_to_setpoint_ms']['p99']:.2f} ms, "
         f"setpoints {r['setpoint_hz_per_robot']['max']:.1f} Hz/robot, "
         f"engine {r['engine_cpu_per_tick_ms']['mean']:.3f} ms/tick "
-        f"+ {r['engine_cpu_per_fast_call_ms']['mean']:.3f} ms/sample, "
+        f"+ {r['engine_cpu_per_fast_call_ms']['mean']:.3f} ms/sample, whole tick CPU p50 "
+        f"{r['tick_cpu_ms']['p50']:.2f} / p99 {r['tick_cpu_ms']['p99']:.2f} / max "
+        f"{r['tick_cpu_ms']['max']:.2f} ms, "
         f"overruns {r['overruns_measured']} measured ({r['overruns']} in all), GC "
         f"{r['gc_pauses']['collections']} pauses ({r['gc_pauses']['full']} full), max "
         f"{r['gc_pauses']['max_ms']:.2f} ms"
@@ -775,6 +815,8 @@ def main() -> None:
     ap.add_argument("--inline-devices", action="store_true",
                     help="simulated devices inside the daemon's process (the old way)")
     ap.add_argument("--no-recording", action="store_true")
+    ap.add_argument("--inline-scene", action="store_true",
+                    help="build the 3D scene on the event loop (the old way), not in a worker")
     ap.add_argument("--profile", action="store_true",
                     help="attach py-spy and print where the time goes (targets not checked)")
     ap.add_argument("--cost", action="store_true",
@@ -814,6 +856,7 @@ def main() -> None:
                 users, robots, seconds, args.tick_phase, not args.no_fast_path, name == "hostile",
                 devices="inline" if args.inline_devices else "process",
                 record=not args.no_recording, live=not args.no_recording, profile=args.profile,
+                inline_scene=args.inline_scene,
             ))  # fmt: skip
         if name == "hostile":
             h = r["hostile"]

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import datetime as _dt
 import json
+import logging
 import math
 import reprlib
 import time
@@ -31,6 +32,8 @@ from pointd.core.pointing import BodyModel
 from pointd.record.scene import SceneBuilder, to_scene_update
 from pointd.record.schemas import schema_for
 from pointd.runtime.config import DEFAULT_SCENE_HZ
+
+log = logging.getLogger(__name__)
 
 DEFAULT_STATE_HZ = 10.0
 #: Input kinds recorded only when they change (the simulator re-sends them every tick).
@@ -202,6 +205,8 @@ class Telemetry:
     Sinks decide where messages go: `Recorder` adds an MCAP file, `pointd.record.live.LiveView` a
     WebSocket server; both can share one Telemetry (one context), so messages are built once.
     `engine_config` lets the scene draw the body model, geofence and keep-out zone.
+    `scene_process`: build the scene in a worker process when started by a daemon's
+    Supervisor (off the event loop; see pointd.record.scene_worker), else on the caller.
     """
 
     def __init__(
@@ -212,6 +217,7 @@ class Telemetry:
         scene_hz: float = DEFAULT_SCENE_HZ,
         state_hz: float = DEFAULT_STATE_HZ,
         context: object | None = None,
+        scene_process: bool = False,
     ) -> None:
         import foxglove
 
@@ -232,11 +238,14 @@ class Telemetry:
         self._last: dict[str, object] = {}
         self._setpoints: dict[str, Any] = {}
         self._frames: dict[str, list[float]] = {}
-        self._scene_at = -math.inf
-        self._state_at = -math.inf
+        self._state_due: float | None = None  # set on the first tick
+        self._scene_due = math.inf
         self._states: dict[str, str] = {}
         self._closed = False
         self._last_t = 0.0
+        # Build /scene in a worker process (pointd.record.scene_worker) once started on a loop.
+        self.scene_process = scene_process
+        self._scene_worker: Any = None
 
     # -- channels ------------------------------------------------------------------------
 
@@ -326,6 +335,21 @@ class Telemetry:
             if isinstance(cfg, EngineConfig):
                 self.engine_config = cfg
                 self.scene = SceneBuilder.from_engine_config(cfg)
+        if self.scene_process and self._scene_worker is None and math.isfinite(self.scene_period):
+            from pointd.record.scene_worker import SceneProcess
+
+            worker = SceneProcess(self._log_scene_bytes)
+            try:
+                worker.start(self.scene)
+            except (OSError, RuntimeError) as exc:  # no loop, or no process to be had
+                log.warning("scene worker not started (%s); building the scene on the loop", exc)
+            else:
+                self._scene_worker = worker
+
+    @property
+    def scene_worker_pid(self) -> int | None:
+        """The scene worker's process id while it runs (its CPU is the daemon's too)."""
+        return None if self._scene_worker is None else self._scene_worker.pid
 
     def on_input(self, t: float, kind: str, name: str, obj: object) -> None:
         """Record one raw device input."""
@@ -371,15 +395,20 @@ class Telemetry:
             self._robot_state(t, name, r)
         for a in actions:
             self._action(t, a)
-        if t - self._state_at >= self.state_period - 1e-9:
-            self._state_at = t
+        if self._state_due is None:
+            # /state a quarter of its period after the first tick and the scene half a period
+            # after /state, both on fixed grids: the heaviest messages of a tick never share
+            # one, however the ticks' phase moves (a long tick delays the next one's inputs);
+            # nor do they share one with the bus's state (pointd.runtime.bus: 20 Hz from the
+            # first tick), for a state period of 100 ms
+            quarter = self.state_period / 4 if math.isfinite(self.state_period) else 0.0
+            self._state_due = t + quarter
+            self._scene_due = t + 3 * quarter
+        if t >= self._state_due - 1e-9:
+            self._state_due = next_due(self._state_due, self.state_period, t)
             self.log("/state", t, snap)
-        if self._scene_at == -math.inf and math.isfinite(self.state_period):
-            # the scene half a state period after the /state snapshot: the two heaviest
-            # messages of a tick never share one (a long tick delays the next one's inputs)
-            self._scene_at = t - self.scene_period + self.state_period / 2
-        if t - self._scene_at >= self.scene_period - 1e-9:
-            self._scene_at = t
+        if t >= self._scene_due - 1e-9:
+            self._scene_due = next_due(self._scene_due, self.scene_period, t)
             self.log_scene(t, snap)
         self.after_tick(t)
 
@@ -471,22 +500,44 @@ class Telemetry:
         )
         self.messages += 1
 
-    def log_scene(self, t: float, snap: Mapping) -> None:
-        """Build and log the 3D scene for `snap` on /scene."""
-        from foxglove.channels import SceneUpdateChannel
+    def _scene_channel(self) -> Any:
+        import foxglove
+        from foxglove.messages import SceneUpdate
 
-        ns = self._ns(t)
-        ch = self._special(
+        return self._special(
             "/scene",
-            lambda: SceneUpdateChannel(
-                "/scene", context=self.context, metadata={"rate_hz": f"{self.rate_hz('/scene'):g}"}
+            lambda: foxglove.Channel(
+                "/scene",
+                message_encoding="protobuf",
+                schema=SceneUpdate.get_schema(),
+                context=self.context,
+                metadata={"rate_hz": f"{self.rate_hz('/scene'):g}"},
             ),
         )
-        if not ch.has_sinks():
+
+    def log_scene(self, t: float, snap: Mapping) -> None:
+        """Build and log the 3D scene for `snap` on /scene (in the worker, if one runs)."""
+        ns = self._ns(t)
+        if not self._scene_channel().has_sinks():
+            return
+        worker = self._scene_worker
+        if worker is not None and worker.submit(
+            t, ns, snap, self._setpoints, self.scene.truth, self.scene.markers
+        ):
             return
         entities = self.scene.update(t, snap, self._setpoints)
-        ch.log(to_scene_update(entities, ns / 1e9), log_time=ns)
+        self._log_scene_bytes(ns, to_scene_update(entities, ns / 1e9).encode())
+
+    def _log_scene_bytes(self, ns: int, data: bytes) -> None:
+        """Log one encoded foxglove.SceneUpdate at log time `ns` (the worker's, or our own)."""
+        self._scene_channel().log(data, log_time=ns)
         self.messages += 1
+
+    def _stop_scene_worker(self) -> None:
+        """Log the scenes the worker still has, then end it (before the sinks close)."""
+        worker, self._scene_worker = self._scene_worker, None
+        if worker is not None:
+            worker.close()
 
     # -- simulation extras ----------------------------------------------------------------
 
@@ -506,7 +557,22 @@ class Telemetry:
 
     def close(self) -> None:
         """Stop logging (subclasses release their sinks)."""
+        self._stop_scene_worker()
         self._closed = True
+
+
+def next_due(due: float, period: float, t: float) -> float:
+    """The first time on the grid `due + k * period` (k >= 1) after `t`.
+
+    Why: a schedule kept on its grid runs at exactly 1/period on average and keeps its phase
+    to other schedules on the same clock (the scene stays half a state period after /state);
+    restarting it from the tick that logged drifts by a tick whenever a tick comes a hair
+    early, and after a stall it skips the missed slots instead of bursting.
+    """
+    nxt = due + period
+    if nxt > t:
+        return nxt
+    return due + (math.floor((t - due) / period) + 1) * period
 
 
 def _to_h(frame: Sequence[float], p_r: Sequence[float]) -> tuple[float, float, float]:
