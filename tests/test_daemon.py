@@ -534,3 +534,30 @@ def test_older_generations_wait_for_a_tick_with_time_to_spare():
         gc.callbacks.remove(on_gc)
         c.close()
     assert gc.isenabled()
+
+
+async def test_a_removed_robot_says_no_more(caplog):
+    """A robot that left while running (fleet discovery) is removed with its device task; what
+    that task still delivers on its way out (the link going down) is dropped, not a traceback."""
+    from pointd.core.settings import RobotSpec
+    from tests.peers import wait_until
+
+    sup = make_supervisor()
+    stop = asyncio.Event()
+    task = asyncio.create_task(sup.run(stop))
+    try:
+        await wait_until(lambda: sup.running, 10, "the daemon")
+        extra = FakeRobot("lab.cf2")
+        sup.add_robot(RobotSpec("lab.cf2"), extra)
+        await wait_until(lambda: extra.sink is not None, 10, "the added robot's device task")
+        await wait_until(lambda: "lab.cf2" in sup.engine.snapshot(sup.clock())["robots"], 10, "it")
+        sink = extra.sink
+        sup.remove_robot("lab.cf2")
+        with caplog.at_level("WARNING"):
+            sink.on_link(LinkStatus(LinkState.DISCONNECTED, detail="stopped"))
+            sink.on_pose(Pose(time.monotonic(), (0.0, 0.0, 0.0)))
+        assert not [r for r in caplog.records if "lab.cf2" in r.getMessage()], caplog.text
+        assert "lab.cf2" not in sup.engine.snapshot(sup.clock())["robots"]
+    finally:
+        stop.set()
+        await asyncio.wait_for(task, 30)

@@ -214,17 +214,23 @@ class _RobotSink:
         self._sup = sup
         self._name = name
 
+    def _feed(self, kind: str, obj: object, feed: Callable[[str, Any], None]) -> None:
+        # A robot removed while running (it left the fleet) says no more: its device task's
+        # last words (the link going down as it is cancelled) would be an unknown robot.
+        if self._name in self._sup.robots:
+            self._sup._input(kind, self._name, obj, feed)
+
     def on_pose(self, pose: Pose) -> None:
-        self._sup._input("pose", self._name, pose, self._sup.engine.on_pose)
+        self._feed("pose", pose, self._sup.engine.on_pose)
 
     def on_flight_state(self, state: FlightState) -> None:
-        self._sup._input("flight_state", self._name, state, self._sup.engine.on_flight_state)
+        self._feed("flight_state", state, self._sup.engine.on_flight_state)
 
     def on_link(self, status: LinkStatus) -> None:
-        self._sup._input("robot_link", self._name, status, self._sup.engine.on_robot_link)
+        self._feed("robot_link", status, self._sup.engine.on_robot_link)
 
     def on_battery(self, battery: Battery) -> None:
-        self._sup._input("robot_battery", self._name, battery, self._sup.engine.on_robot_battery)
+        self._feed("robot_battery", battery, self._sup.engine.on_robot_battery)
 
 
 class Supervisor:
