@@ -18,6 +18,8 @@ import json
 import sys
 import time
 
+from benchmarks._priority import as_hardware
+
 
 def _threads(kind: str, n: int) -> None:
     if kind == "crazyflie":
@@ -79,6 +81,7 @@ async def _metawears(n: int) -> None:
 
 def main() -> None:
     kind, n = sys.argv[1], int(sys.argv[2])
+    as_hardware()  # the peers stand for devices, which do not share the drivers' CPU
     c0 = time.process_time()
     if kind in ("crazyflie", "mavlink"):
         _threads(kind, n)

@@ -33,6 +33,7 @@ import sys
 import time
 from typing import Any
 
+from benchmarks._priority import as_hardware
 from pointd.core.types import Pose, Sample, Setpoint
 from pointd.runtime.devices import DeviceError
 
@@ -306,12 +307,22 @@ def proc_cpu(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def proc_rss_mb(pid: int) -> float:
+    """Resident memory of process `pid` in MB (Linux /proc VmRSS)."""
+    with open(f"/proc/{pid}/status") as fh:
+        for line in fh:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return 0.0
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("config")
     ap.add_argument("host")
     ap.add_argument("port", type=int)
     args = ap.parse_args()
+    as_hardware()  # it stands for wearables and drones, which do not share the daemon's CPU
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", 0))
     host, port = sock.getsockname()

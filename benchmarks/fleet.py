@@ -19,7 +19,9 @@ daemon's setpoint waits behind the other daemons' ticks, which is most of the ta
 `--processes` each daemon (with its robots and simulated people) runs in an OS process of its
 own and the router in another, as on a field team's laptops; it measures the streaming part
 (latency with its split, CPU of all processes together from /proc, per daemon with the worst
-next to the median), then the time to hold after a real SIGKILL of a user daemon's process and
+next to the median; the target is checked on that CPU less what the simulated people's and
+robots' models took, timed around each of their steps, since real devices do not run on the
+laptop; each daemon runs at its systemd unit's Nice= when allowed), then the time to hold after a real SIGKILL of a user daemon's process and
 then of the router's; races and repeated partitions stay with the in-process mode. Sender and
 receiver stamps are both CLOCK_MONOTONIC, which is one clock for every process of a machine.
 
@@ -44,6 +46,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from benchmarks._priority import as_the_unit
 from pointd.core.interaction import SELECTABLE
 from pointd.runtime.devices import DeviceError
 from pointd.sim.fleet import FleetRig, free_port, remote_robot, router_config, sim_robot, sim_user
@@ -317,6 +320,7 @@ async def daemon_main(args: argparse.Namespace) -> None:
     fleet = Fleet(rig, args.daemons, args.robots, args.users)
     i = args.index
     m = await fleet.start_one(i)
+    sims = SimClock.wrap(m.sup)
     _say(ready=m.node)
     stop = asyncio.Event()
     wig = None
@@ -331,11 +335,13 @@ async def daemon_main(args: argparse.Namespace) -> None:
             elif cmd == "record":
                 fleet.lat, fleet.wire, fleet.queue = [], [], []
                 fleet.recording = True
-                c0, w0 = time.process_time(), time.monotonic()
+                c0, w0, s0 = time.process_time(), time.monotonic(), sims.seconds
             elif cmd == "stop":
                 fleet.recording = False
-                cpu = (time.process_time() - c0) / (time.monotonic() - w0)
+                wall = time.monotonic() - w0
+                cpu = (time.process_time() - c0) / wall
                 _say(node=m.node, lat=fleet.lat, wire=fleet.wire, queue=fleet.queue, cpu_cores=cpu,
+                     sim_cpu_cores=(sims.seconds - s0) / wall, nice=os.nice(0),
                      streams=len(m.fleet.server.leases), rejected=m.fleet.server.rejected)  # fmt: skip
             elif cmd.startswith("arm "):  # a fault of this node (* any) comes: its streams now
                 who = cmd.split()[1]
@@ -353,6 +359,35 @@ async def daemon_main(args: argparse.Namespace) -> None:
         if wig is not None:
             await wig
         await rig.close()
+
+
+class SimClock:
+    """Thread CPU spent in the simulated people's and robots' models (`person.step`,
+    `robot.step`) of one daemon process: the simulators' cost, which real wearables and drones
+    do not put on the laptop. Their sinks' work (decoding, the engine) stays the daemon's."""
+
+    def __init__(self) -> None:
+        self.seconds = 0.0
+
+    @classmethod
+    def wrap(cls, sup) -> SimClock:
+        clock = cls()
+        for dev in [*sup.imus.values(), *sup.robots.values()]:
+            for attr in ("person", "robot"):
+                model = getattr(dev, attr, None)
+                if model is not None and callable(getattr(model, "step", None)):
+                    model.step = clock.timed(model.step)
+        return clock
+
+    def timed(self, step):
+        def run(*a):
+            c0 = time.thread_time()
+            try:
+                return step(*a)
+            finally:
+                self.seconds += time.thread_time() - c0
+
+        return run
 
 
 class _Child:
@@ -416,6 +451,7 @@ async def processes_main(args: argparse.Namespace) -> dict:
     out: dict = {"mode": "processes", "daemons": args.daemons, "robots_per_daemon": args.robots,
                  "users_per_daemon": args.users, "seconds": args.seconds, "host": platform.node(), "cpus": os.cpu_count()}  # fmt: skip
     common = ["--endpoint", endpoint, "--daemons", str(args.daemons), "--robots", str(args.robots), "--users", str(args.users)]
+    common += ["--as-is"] if args.as_is else []
     children: list[_Child] = []
     try:
         router = await _spawn("router", "--role", "router", *common)
@@ -454,10 +490,14 @@ async def processes_main(args: argparse.Namespace) -> dict:
     out["setpoints_per_s"] = len(lat) / args.seconds
     out["cpu_cores"] = cpu
     out["router_cpu_cores"] = router_cpu
+    out["daemon_nice"] = sorted({r["nice"] for r in per})
+    out["simulators_cpu_cores"] = sims = sum(r["sim_cpu_cores"] for r in per)
+    out["cpu_cores_less_simulators"] = cpu - sims
     out["streams"] = sum(r["streams"] for r in per)
     out["streams_engaged"] = args.daemons * args.users
     out["per_daemon"] = {r["node"]: {"sample_to_setpoint": _pct(r["lat"]), "sample_to_zenoh_callback": _pct(r["wire"]),
-                                     "loop_queue": _pct(r["queue"]), "cpu_cores": r["cpu_cores"], "streams": r["streams"],
+                                     "loop_queue": _pct(r["queue"]), "cpu_cores": r["cpu_cores"],
+                                     "cpu_cores_less_simulators": r["cpu_cores"] - r["sim_cpu_cores"], "streams": r["streams"],
                                      "rejected": r["rejected"]} for r in per}  # fmt: skip
     pd = out["per_daemon"]
     worst = max(pd, key=lambda n: pd[n]["sample_to_setpoint"].get("p99_ms", math.inf))
@@ -469,7 +509,8 @@ async def processes_main(args: argparse.Namespace) -> dict:
     print(f"{args.daemons} daemons x {args.robots} robots in {args.daemons} processes + a router process, "
           f"{out['streams']}/{out['streams_engaged']} cross-daemon streams: sample-to-setpoint p50 {s['p50_ms']:.2f} ms, "
           f"p99 {s['p99_ms']:.2f} ms, max {s['max_ms']:.2f} ms ({s['n']} setpoints); "
-          f"CPU {cpu:.2f} cores all processes (router {router_cpu:.2f})")  # fmt: skip
+          f"daemons at nice {out['daemon_nice']}; CPU {cpu:.2f} cores all processes (router {router_cpu:.2f}), {cpu - sims:.2f} less the "
+          f"simulated people's and robots' models ({sims:.2f})")  # fmt: skip
     print(f"  of which sample -> Zenoh callback p50 {w['p50_ms']:.2f} / p99 {w['p99_ms']:.2f} ms, "
           f"waiting for the robot daemon's loop p50 {q['p50_ms']:.2f} / p99 {q['p99_ms']:.2f} ms")  # fmt: skip
     dp, dc = out["daemon_p99_ms"], out["daemon_cpu_cores"]
@@ -481,7 +522,7 @@ async def processes_main(args: argparse.Namespace) -> dict:
     holds = [out["hold_after_kill"], out["hold_after_router_kill"]]
     out["targets"] = {
         "p99_below_10_ms": s.get("p99_ms", math.inf) < 10.0,
-        "within_one_core": cpu < 1.0,
+        "within_one_core": cpu - sims < 1.0,
         "every_stream_engaged": out["streams"] == out["streams_engaged"],
         "hold_below_500_ms": all(h["n"] == h["armed"] > 0 and h["max_ms"] < 500.0 for h in holds),
     }
@@ -498,6 +539,7 @@ def cli() -> None:
     p.add_argument("--partitions", type=int, default=5)
     p.add_argument("--quick", action="store_true", help="3 s, 200 races, 2 partitions")
     p.add_argument("--processes", action="store_true", help="each daemon and the router in an OS process of its own (streaming only)")
+    p.add_argument("--as-is", action="store_true", help="keep the daemons at this process's priority (default: the unit's Nice=)")
     p.add_argument("--out", default=None, help="JSON results (default results/fleet.json, with --processes results/fleet_processes.json)")
     p.add_argument("--role", choices=("router", "daemon"), help=argparse.SUPPRESS)
     p.add_argument("--index", type=int, default=0, help=argparse.SUPPRESS)
@@ -510,6 +552,8 @@ def cli() -> None:
     if args.role == "router":
         return asyncio.run(router_main(args.endpoint))
     if args.role == "daemon":
+        if not args.as_is:
+            as_the_unit()  # each daemon at its unit's Nice=, as on the team's laptops
         return asyncio.run(daemon_main(args))
     if args.quick:
         args.seconds, args.races, args.partitions = 3.0, 200, 2

@@ -25,6 +25,9 @@ daemon CPU (process time over wall time) and CPU per thread (Zenoh's and cflib's
 name), engine CPU per tick and per fast-path call, the whole tick's CPU (engine, bus,
 recording, live view: p50/p99/max thread CPU, which a busy machine does not stretch as it
 does wall time), garbage-collector pauses.
+Priorities (benchmarks/_priority.py): the daemon runs at its systemd unit's Nice= when this
+process may raise its priority (`--as-is` keeps it), the simulated devices and protocol peers,
+which stand for hardware that does not share the laptop's CPU, at nice 10 and SCHED_BATCH.
 Targets: 10x30 daemon CPU <= 0.5 core, jitter p99 < 2 ms, 0 overruns, recording and state
 publishing on, every user still following at the end; mixed fleet within one core; 1x1 and
 hostile jitter p99 < 2 ms and sample-to-setpoint p99 < 5 ms; hostile 0 overruns and every
@@ -36,7 +39,7 @@ runs 10x30 in simulated time (benchmarks/_loop_cost.py): the daemon's CPU per se
 operation whatever the machine's load, for comparing changes on a busy machine.
 
 Usage: python -m benchmarks.loop [--seconds 60] [--quick] [--cases 10x30,mixed] [--profile]
-       [--cost] [--no-fast-path] [--out results/loop.json]
+       [--cost] [--no-fast-path] [--as-is] [--out results/loop.json]
 """
 
 from __future__ import annotations
@@ -59,8 +62,9 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks._priority import HARDWARE_NICE, as_a_user, as_the_unit, unit_nice
 from benchmarks._profile import PARTS, Profiler, thread_cpu
-from benchmarks._remote_sim import RemoteFleet, SimWorker, proc_cpu
+from benchmarks._remote_sim import RemoteFleet, SimWorker, proc_cpu, proc_rss_mb
 from pointd.core.engine import Engine
 from pointd.record.live import LiveView
 from pointd.record.recorder import Recorder
@@ -517,6 +521,9 @@ async def run_case(
     await asyncio.sleep(seconds)
     cpu1, wall1 = time.process_time(), time.monotonic()
     scene_cpu = proc_cpu(scene_pid) - scene0 if scene_pid else 0.0
+    rss = {"daemon": proc_rss_mb(os.getpid())}
+    if scene_pid:
+        rss["scene_worker"] = proc_rss_mb(scene_pid)
     gc_pauses.stop()
     worker_cpu = worker.cpu_seconds() - worker0 if worker is not None else None
     threads = {k: v - threads0.get(k, 0.0) for k, v in thread_cpu().items()}
@@ -601,6 +608,7 @@ async def run_case(
         "process_cpu_cores": round(loop_cores, 3),
         "scene_worker_cpu_cores": round(scene_cpu / wall, 3) if scene_pid else None,
         "daemon_cpu_cores": round(cores, 3),
+        "rss_mb": {k: round(v, 1) for k, v in rss.items()},
         "device_worker_cpu_cores": None if worker_cpu is None else round(worker_cpu / wall, 3),
         "thread_cpu_cores": {
             k: round(v / wall, 3) for k, v in sorted(threads.items(), key=lambda kv: -kv[1]) if v > 0
@@ -748,7 +756,8 @@ def _line(name: str, r: dict) -> str:
         f"{r['tick_cpu_ms']['max']:.2f} ms, "
         f"overruns {r['overruns_measured']} measured ({r['overruns']} in all), GC "
         f"{r['gc_pauses']['collections']} pauses ({r['gc_pauses']['full']} full), max "
-        f"{r['gc_pauses']['max_ms']:.2f} ms"
+        f"{r['gc_pauses']['max_ms']:.2f} ms; RSS "
+        + ", ".join(f"{k} {v:.0f} MB" for k, v in r["rss_mb"].items())
     )
 
 
@@ -821,15 +830,19 @@ def main() -> None:
                     help="attach py-spy and print where the time goes (targets not checked)")
     ap.add_argument("--cost", action="store_true",
                     help="10x30 in simulated time: the daemon's CPU per second, whatever the load")
+    ap.add_argument("--as-is", action="store_true",
+                    help="keep this process's priority (default: the systemd unit's Nice=)")
     ap.add_argument("--hostile-client", metavar="ENDPOINT", help=argparse.SUPPRESS)
     args = ap.parse_args()
     seconds = 5.0 if args.quick else args.seconds
     if args.hostile_client:
+        as_a_user()  # an attacker is a user's process, not at the daemon's priority
         print(json.dumps(hostile_client(args.hostile_client, seconds)))
         return
+    nice = os.nice(0) if args.as_is else as_the_unit()
     results: dict = {
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
-                    "load_1min": os.getloadavg()[0]},
+                    "load_1min": os.getloadavg()[0], "nice": nice},
         "cases": {},
     }  # fmt: skip
     if args.cost:
@@ -846,7 +859,9 @@ def main() -> None:
         _write(args.out, results)
         return
     checked: list[tuple[str, str, str, bool]] = []
-    print(f"machine: {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f} (1 min)")
+    print(f"machine: {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f} (1 min); daemon at nice "
+          f"{nice} (the unit's Nice= is {unit_nice()}), simulated devices and peers at nice "
+          f"{HARDWARE_NICE}, SCHED_BATCH")  # fmt: skip
     for name in args.cases.split(","):
         if name == "mixed":
             r = asyncio.run(run_mixed(seconds, profile=args.profile))
