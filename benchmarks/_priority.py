@@ -18,6 +18,12 @@ from pathlib import Path
 
 UNIT = Path(__file__).resolve().parents[1] / "systemd" / "pointd.service"
 HARDWARE_NICE = 10
+#: How the stand-ins run (the benchmarks' `--stand-ins`): "hardware" (the default, as above),
+#: "user" (nice 0, the normal policy: like a dashboard on the same laptop that the daemon's
+#: messages wake) or "inherit" (the daemon's own priority). The last two are the controls that
+#: show what the stand-ins' priority changes.
+STAND_INS_ENV = "POINTD_BENCH_STAND_INS"
+STAND_INS = ("hardware", "user", "inherit")
 
 
 def unit_nice(unit: Path = UNIT) -> int:
@@ -37,12 +43,22 @@ def as_the_unit() -> int:
 
 
 def as_a_user() -> None:
-    """Run this process (an attacker, a client) at nice 0, whatever it inherited."""
-    os.nice(max(0, -os.nice(0)))  # raising niceness needs no privilege
+    """Run this process (an attacker, a client) at nice 0, whatever it inherited (from below
+    0 always; from above 0 only when allowed to raise its priority)."""
+    try:
+        os.nice(-os.nice(0))
+    except OSError:
+        pass
 
 
 def as_hardware() -> None:
     """Run this process (a stand-in for hardware) so it never preempts the daemon."""
+    mode = os.environ.get(STAND_INS_ENV, "hardware")
+    if mode == "inherit":
+        return
+    if mode == "user":
+        as_a_user()
+        return
     try:
         os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
     except (AttributeError, OSError):

@@ -39,13 +39,14 @@ runs 10x30 in simulated time (benchmarks/_loop_cost.py): the daemon's CPU per se
 operation whatever the machine's load, for comparing changes on a busy machine.
 
 Usage: python -m benchmarks.loop [--seconds 60] [--quick] [--cases 10x30,mixed] [--profile]
-       [--cost] [--no-fast-path] [--as-is] [--out results/loop.json]
+       [--cost] [--no-fast-path] [--as-is] [--stand-ins hardware|user|inherit] [--out results/loop.json]
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import collections
 import contextlib
 import gc
 import json
@@ -62,7 +63,14 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks._priority import HARDWARE_NICE, as_a_user, as_the_unit, unit_nice
+from benchmarks._priority import (
+    HARDWARE_NICE,
+    STAND_INS,
+    STAND_INS_ENV,
+    as_a_user,
+    as_the_unit,
+    unit_nice,
+)
 from benchmarks._profile import PARTS, Profiler, thread_cpu
 from benchmarks._remote_sim import RemoteFleet, SimWorker, proc_cpu, proc_rss_mb
 from pointd.core.engine import Engine
@@ -299,6 +307,7 @@ class Probe:
         self.setpoints: dict[str, int] = {}
         self.from_tick = 0
         self.measuring = False
+        self.releases: list[dict] = []  # while measuring: who lost their robot, when, and why
 
     def arrived(self, user: str, now: float) -> None:
         self.last_sample[user] = now
@@ -313,7 +322,12 @@ class Probe:
             self.ticks.append(t)
 
     def on_events(self, events) -> None:
-        pass
+        if self.measuring:
+            self.releases += [
+                {"t": e.t, "kind": e.kind, **e.data}
+                for e in events
+                if e.kind in ("released", "hold") and "user" in e.data
+            ]
 
     def close(self) -> None:
         pass
@@ -570,6 +584,7 @@ async def run_case(
         "hostile": hostile_stats,
         "engaged": engaged,
         "users_at_end": final_users,
+        "releases": probe.releases,
         "seconds": round(wall1 - wall0, 2),
         "ticks": len(probe.ticks),
         "overruns": sup.overruns,
@@ -768,7 +783,9 @@ def _targets(name: str, r: dict) -> list[tuple[str, str, bool]]:
         return [("daemon CPU <= 1 core", f"{r['daemon_cpu_cores']:.3f}", r["daemon_cpu_cores"] <= 1.0)]
     out = [("tick jitter p99 < 2 ms", f"{j99:.3f} ms", j99 < 2.0)]
     following = sum(1 for state, robot in r["users_at_end"].values() if robot is not None)
-    out.append(("every user still engaged at the end", f"{following} of {r['users']}",
+    why = collections.Counter(e.get("reason", "?") for e in r.get("releases", ()))
+    released = f"; released: {', '.join(f'{n} x {k}' for k, n in why.items())}" if why else ""
+    out.append(("every user still engaged at the end", f"{following} of {r['users']}{released}",
                 following == r["users"]))  # fmt: skip
     if name == "10x30":
         out += [
@@ -832,6 +849,9 @@ def main() -> None:
                     help="10x30 in simulated time: the daemon's CPU per second, whatever the load")
     ap.add_argument("--as-is", action="store_true",
                     help="keep this process's priority (default: the systemd unit's Nice=)")
+    ap.add_argument("--stand-ins", choices=STAND_INS, default="hardware",
+                    help="simulated devices' and peers' priority: hardware (nice 10, batch), "
+                         "user (nice 0) or inherit (the daemon's); the last two are controls")
     ap.add_argument("--hostile-client", metavar="ENDPOINT", help=argparse.SUPPRESS)
     args = ap.parse_args()
     seconds = 5.0 if args.quick else args.seconds
@@ -840,6 +860,7 @@ def main() -> None:
         print(json.dumps(hostile_client(args.hostile_client, seconds)))
         return
     nice = os.nice(0) if args.as_is else as_the_unit()
+    os.environ[STAND_INS_ENV] = args.stand_ins  # read by the device worker and the peers
     results: dict = {
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                     "load_1min": os.getloadavg()[0], "nice": nice},
@@ -859,9 +880,11 @@ def main() -> None:
         _write(args.out, results)
         return
     checked: list[tuple[str, str, str, bool]] = []
+    stand_ins = {"hardware": f"at nice {HARDWARE_NICE}, SCHED_BATCH", "user": "at nice 0",
+                 "inherit": "at the daemon's priority"}[args.stand_ins]  # fmt: skip
+    results["machine"]["stand_ins"] = stand_ins
     print(f"machine: {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f} (1 min); daemon at nice "
-          f"{nice} (the unit's Nice= is {unit_nice()}), simulated devices and peers at nice "
-          f"{HARDWARE_NICE}, SCHED_BATCH")  # fmt: skip
+          f"{nice} (the unit's Nice= is {unit_nice()}), simulated devices and peers {stand_ins}")
     for name in args.cases.split(","):
         if name == "mixed":
             r = asyncio.run(run_mixed(seconds, profile=args.profile))

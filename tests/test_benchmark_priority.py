@@ -43,6 +43,17 @@ def test_a_hardware_stand_in_runs_batch_at_nice_10():
     assert got == f"True {_priority.HARDWARE_NICE}"
 
 
+@pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="Linux's scheduler calls")
+def test_the_controls_run_a_stand_in_as_a_user_or_as_it_is():
+    code = ("import os; os.nice(3); os.environ['POINTD_BENCH_STAND_INS'] = {mode!r};"
+            "from benchmarks._priority import as_hardware; as_hardware();"
+            "print(os.sched_getscheduler(0) == os.SCHED_OTHER, os.nice(0))")  # fmt: skip
+    assert _in_child(code.format(mode="inherit")) == "True 3"
+    assert _in_child(code.format(mode="user")) in ("True 0", "True 3")  # 0 needs privilege
+    if os.geteuid() == 0:
+        assert _in_child(code.format(mode="user")) == "True 0"
+
+
 def test_the_daemon_gets_the_units_nice_when_allowed():
     got = _in_child(
         "import os; from benchmarks._priority import as_the_unit; n = as_the_unit();"
@@ -86,3 +97,28 @@ def test_simclock_times_only_the_models_steps():
     _burn(0.02)  # the daemon's own work is not the simulators'
     assert clock.seconds == before
     assert remote.robot.step is None
+
+
+def test_the_loop_benchmark_says_why_a_user_lost_their_robot():
+    from benchmarks import loop
+    from pointd.core.engine import Event
+
+    probe = loop.Probe({}, engine=None)
+    probe.on_events([Event(1.0, "hold", {"user": "u0", "reason": "imu stale"})])
+    assert probe.releases == []  # not measuring yet
+    probe.measuring = True
+    probe.on_events([
+        Event(2.0, "hold", {"user": "u1", "robot": "r1", "reason": "imu stale"}),
+        Event(2.0, "released", {"user": "u2", "robot": "r2", "reason": "robot link lost"}),
+        Event(2.0, "imu_fresh", {"user": "u1"}),
+        Event(2.0, "hold", {"robot": "r3", "reason": "link"}),  # a robot's, not a user's
+    ])  # fmt: skip
+    assert [(e["user"], e["reason"]) for e in probe.releases] == [
+        ("u1", "imu stale"), ("u2", "robot link lost")]  # fmt: skip
+    r = {"jitter_ms": {"p99": 1.0}, "users": 3, "releases": probe.releases,
+         "users_at_end": {"u0": ("following", "r0"), "u1": ("ready", None),
+                          "u2": ("ready", None)},
+         "sample_to_setpoint_ms": {"p99": 1.0}, "hostile": None}  # fmt: skip
+    (_, measured, met), *_ = [t for t in loop._targets("1x1", r) if "engaged" in t[0]]
+    assert not met
+    assert measured == "1 of 3; released: 1 x imu stale, 1 x robot link lost"
