@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -540,7 +541,9 @@ def test_report_json_has_no_nan(tmp_path):
         seg, "cf1", np.arange(3.0), np.zeros((3, 3)), np.ones(3), np.zeros(3), np.zeros(3)
     )
     a = SessionAnalysis("x.mcap", {}, "targets", "truth", "zone rule", [trace])
-    written = write_report([a], tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # an empty panel is drawn without a singular axis
+        written = write_report([a], tmp_path)
     doc = json.loads(written["json"].read_text())
     assert doc["sessions"][0]["segments"][0]["relative_length"] is None
     assert doc["sessions"][0]["summary"]["relative_length"]["n"] == 0

@@ -176,7 +176,9 @@ def _boxes(ax: Any, data: dict[str, list[float]], title: str) -> None:
     boxed = [i for i, v in enumerate(vals) if len(v) >= 2]
     if boxed:
         ax.boxplot([vals[i] for i in boxed], positions=[i + 1 for i in boxed], showmeans=True)
-    ax.set_xlim(0.5, len(names) + 0.5)
+    ax.set_xlim(0.5, max(len(names), 1) + 0.5)  # an empty panel says so, not a singular axis
+    if not names:
+        ax.text(0.5, 0.5, "no data", transform=ax.transAxes, ha="center", va="center")
     ax.set_xticks(
         range(1, len(names) + 1), [f"{n}\nn={len(v)}" for n, v in zip(names, vals, strict=True)],
         rotation=20,
