@@ -531,9 +531,9 @@ async def run_case(
     worker0 = worker.cpu_seconds() if worker is not None else 0.0
     scene_pid = None if recorder is None else recorder.scene_worker_pid
     scene0 = proc_cpu(scene_pid) if scene_pid else 0.0
-    cpu0, wall0 = time.process_time(), time.monotonic()
+    cpu0, wall0, stat0 = time.process_time(), time.monotonic(), machine_cpu()
     await asyncio.sleep(seconds)
-    cpu1, wall1 = time.process_time(), time.monotonic()
+    cpu1, wall1, stat1 = time.process_time(), time.monotonic(), machine_cpu()
     scene_cpu = proc_cpu(scene_pid) - scene0 if scene_pid else 0.0
     rss = {"daemon": proc_rss_mb(os.getpid())}
     if scene_pid:
@@ -624,6 +624,7 @@ async def run_case(
         "scene_worker_cpu_cores": round(scene_cpu / wall, 3) if scene_pid else None,
         "daemon_cpu_cores": round(cores, 3),
         "rss_mb": {k: round(v, 1) for k, v in rss.items()},
+        "machine": machine_share(stat0, stat1),
         "device_worker_cpu_cores": None if worker_cpu is None else round(worker_cpu / wall, 3),
         "thread_cpu_cores": {
             k: round(v / wall, 3) for k, v in sorted(threads.items(), key=lambda kv: -kv[1]) if v > 0
@@ -703,9 +704,9 @@ async def run_mixed(seconds: float, profile: bool = False) -> dict:
         threads0 = thread_cpu()
         scene_pid = recorder.scene_worker_pid
         scene0 = proc_cpu(scene_pid) if scene_pid else 0.0
-        cpu0, wall0 = time.process_time(), time.monotonic()
+        cpu0, wall0, stat0 = time.process_time(), time.monotonic(), machine_cpu()
         await asyncio.sleep(seconds)
-        cpu1, wall1 = time.process_time(), time.monotonic()
+        cpu1, wall1, stat1 = time.process_time(), time.monotonic(), machine_cpu()
         scene_cpu = proc_cpu(scene_pid) - scene0 if scene_pid else 0.0
         threads = {k: v - threads0.get(k, 0.0) for k, v in thread_cpu().items()}
         n_threads = threading.active_count()
@@ -736,6 +737,7 @@ async def run_mixed(seconds: float, profile: bool = False) -> dict:
         "engine_cpu_per_tick_ms": {"mean": float(np.mean(engine.cpu) * 1000), "p99": pct(engine.cpu, 99)},
         "daemon_cpu_cores": round(cores, 3),
         "scene_worker_cpu_cores": round(scene_cpu / wall, 3) if scene_pid else None,
+        "machine": machine_share(stat0, stat1),
         "threads": n_threads,
         "thread_cpu_cores": {
             k: round(v / wall, 3) for k, v in sorted(threads.items(), key=lambda kv: -kv[1]) if v > 0
@@ -743,6 +745,22 @@ async def run_mixed(seconds: float, profile: bool = False) -> dict:
         "recorded_messages": recorder.messages,
         "profile": profile_out,
     }
+
+
+def machine_cpu() -> list[int]:
+    """The machine's CPU time counters (Linux /proc/stat `cpu` line, in clock ticks)."""
+    with open("/proc/stat") as fh:
+        return [int(x) for x in fh.readline().split()[1:]]
+
+
+def machine_share(a: list[int], b: list[int]) -> dict:
+    """Shares of the machine's CPU time between two `machine_cpu()` readings: busy (user,
+    nice, system, irq, softirq) and steal (time the hypervisor ran another guest while this
+    one wanted to run), in % of all CPUs' time."""
+    d = [y - x for x, y in zip(a, b, strict=False)]
+    total = sum(d[:8]) or 1  # user nice system idle iowait irq softirq steal
+    return {"busy_pct": round(100 * (d[0] + d[1] + d[2] + d[5] + d[6]) / total, 1),
+            "steal_pct": round(100 * d[7] / total, 2)}  # fmt: skip
 
 
 def _line(name: str, r: dict) -> str:
@@ -753,7 +771,8 @@ def _line(name: str, r: dict) -> str:
             f"{r['ticks']} ticks): daemon {r['daemon_cpu_cores']:.3f} cores, jitter p50 "
             f"{r['jitter_ms']['p50']:.3f} / p99 {r['jitter_ms']['p99']:.3f} / max "
             f"{r['jitter_ms']['max']:.2f} ms, overruns {r['overruns_measured']}, "
-            f"{r['threads']} threads"
+            f"{r['threads']} threads; machine busy {r['machine']['busy_pct']} %, steal "
+            f"{r['machine']['steal_pct']} %"
         )
     return (
         f"{r['users']:>2} users x {r['robots']:>2} robots{' (hostile)' if r['hostile'] else ''} "
@@ -773,6 +792,7 @@ def _line(name: str, r: dict) -> str:
         f"{r['gc_pauses']['collections']} pauses ({r['gc_pauses']['full']} full), max "
         f"{r['gc_pauses']['max_ms']:.2f} ms; RSS "
         + ", ".join(f"{k} {v:.0f} MB" for k, v in r["rss_mb"].items())
+        + f"; machine busy {r['machine']['busy_pct']} %, steal {r['machine']['steal_pct']} %"
     )
 
 

@@ -122,3 +122,14 @@ def test_the_loop_benchmark_says_why_a_user_lost_their_robot():
     (_, measured, met), *_ = [t for t in loop._targets("1x1", r) if "engaged" in t[0]]
     assert not met
     assert measured == "1 of 3; released: 1 x imu stale, 1 x robot link lost"
+
+
+def test_the_machines_busy_and_stolen_shares():
+    from benchmarks.loop import machine_cpu, machine_share
+
+    a = [10, 0, 5, 100, 0, 0, 0, 0, 0, 0]
+    b = [110, 0, 55, 900, 0, 0, 0, 50, 0, 0]  # 100 user, 50 system, 800 idle, 50 stolen
+    assert machine_share(a, b) == {"busy_pct": 15.0, "steal_pct": 5.0}
+    now = machine_cpu()
+    assert len(now) >= 8 and all(x >= 0 for x in now)
+    assert machine_share(now, now) == {"busy_pct": 0.0, "steal_pct": 0.0}
