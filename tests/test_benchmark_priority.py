@@ -25,6 +25,12 @@ def _in_child(code: str) -> str:
     return out.stdout.strip()
 
 
+def _may_raise_priority() -> bool:
+    """Whether a process here may lower its niceness (root with CAP_SYS_NICE, or the cap)."""
+    code = "import os\ntry:\n    os.nice(-1)\n    print('yes')\nexcept OSError:\n    print('no')"
+    return _in_child(code) == "yes"
+
+
 def test_unit_nice_is_read_from_the_unit(tmp_path):
     assert _priority.unit_nice() == -5  # systemd/pointd.service
     unit = tmp_path / "x.service"
@@ -49,9 +55,8 @@ def test_the_controls_run_a_stand_in_as_a_user_or_as_it_is():
             "from benchmarks._priority import as_hardware; as_hardware();"
             "print(os.sched_getscheduler(0) == os.SCHED_OTHER, os.nice(0))")  # fmt: skip
     assert _in_child(code.format(mode="inherit")) == "True 3"
-    assert _in_child(code.format(mode="user")) in ("True 0", "True 3")  # 0 needs privilege
-    if os.geteuid() == 0:
-        assert _in_child(code.format(mode="user")) == "True 0"
+    want = "True 0" if _may_raise_priority() else "True 3"  # from 3 down to 0 needs privilege
+    assert _in_child(code.format(mode="user")) == want
 
 
 def test_the_daemon_gets_the_units_nice_when_allowed():
@@ -61,16 +66,13 @@ def test_the_daemon_gets_the_units_nice_when_allowed():
     )
     reported, actual = map(int, got.split())
     assert reported == actual  # what it reports is what the process runs at
-    if os.geteuid() == 0:
-        assert actual == _priority.unit_nice()
-    else:
-        assert actual in (os.nice(0), _priority.unit_nice())
+    assert actual == (_priority.unit_nice() if _may_raise_priority() else os.nice(0))
 
 
 def test_the_hostile_client_does_not_inherit_the_daemons_priority():
-    if os.geteuid() != 0:
-        pytest.skip("raising a priority needs root or CAP_SYS_NICE")  # not counted as a pass
-    got = _in_child("import os; from benchmarks._priority import as_a_user; os.nice(-5);"
+    if not _may_raise_priority():
+        pytest.skip("starting the child at nice -5 needs CAP_SYS_NICE")
+    got = _in_child("import os; from benchmarks._priority import as_a_user; os.nice(-5 - os.nice(0));"
                     "a = os.nice(0); as_a_user(); print(a, os.nice(0))")
     assert got == "-5 0"
 
