@@ -50,7 +50,7 @@ import zenoh
 from pointd.core.types import Battery, FlightState, LinkStatus, Pose, Setpoint
 from pointd.runtime import versions
 from pointd.runtime.devices import Robot, RobotSink
-from pointd.runtime.wire import MAX_POSE_MESSAGE_BYTES, limit_intake
+from pointd.runtime.wire import MAX_POSE_MESSAGE_BYTES, limit_intake, zenoh_config
 
 log = logging.getLogger(__name__)
 
@@ -219,12 +219,8 @@ async def run_zenoh_source(
     network is off, as everywhere in pointd, so a bridge must be reachable through those
     endpoints or listen on one the daemon connects to)."""
     loop = asyncio.get_running_loop()
-    zcfg = zenoh.Config()
-    zcfg.insert_json5("mode", json.dumps("peer"))
-    if cfg.connect:
-        zcfg.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
-    zcfg.insert_json5("scouting/multicast/enabled", "false")
-    session = await asyncio.to_thread(zenoh.open, limit_intake(zcfg, MAX_POSE_MESSAGE_BYTES))
+    zcfg = limit_intake(zenoh_config("peer", connect=cfg.connect), MAX_POSE_MESSAGE_BYTES)
+    session = await asyncio.to_thread(zenoh.open, zcfg)
 
     def on_sample(sample: zenoh.Sample) -> None:  # a Zenoh thread
         payload = bytes(sample.payload.to_bytes())
