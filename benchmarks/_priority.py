@@ -23,7 +23,11 @@ HARDWARE_NICE = 10
 #: messages wake) or "inherit" (the daemon's own priority). The last two are the controls that
 #: show what the stand-ins' priority changes.
 STAND_INS_ENV = "POINTD_BENCH_STAND_INS"
-STAND_INS = ("hardware", "user", "inherit")
+STAND_INS = {
+    "hardware": f"at nice {HARDWARE_NICE}, SCHED_BATCH",
+    "user": "at nice 0",
+    "inherit": "at the daemon's priority",
+}
 
 
 def unit_nice(unit: Path = UNIT) -> int:

@@ -48,6 +48,7 @@ import argparse
 import asyncio
 import collections
 import contextlib
+import dataclasses
 import gc
 import json
 import math
@@ -63,14 +64,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks._priority import (
-    HARDWARE_NICE,
-    STAND_INS,
-    STAND_INS_ENV,
-    as_a_user,
-    as_the_unit,
-    unit_nice,
-)
+from benchmarks._priority import STAND_INS, STAND_INS_ENV, as_a_user, as_the_unit, unit_nice
 from benchmarks._profile import PARTS, Profiler, thread_cpu
 from benchmarks._remote_sim import RemoteFleet, SimWorker, proc_cpu, proc_rss_mb
 from pointd.core.engine import Engine
@@ -527,20 +521,14 @@ async def run_case(
     engine.fast_cpu.clear()
     spy = Profiler(seconds) if profile else None
     gc_pauses = GcPauses()
-    threads0 = thread_cpu()
     worker0 = worker.cpu_seconds() if worker is not None else 0.0
     scene_pid = None if recorder is None else recorder.scene_worker_pid
-    scene0 = proc_cpu(scene_pid) if scene_pid else 0.0
-    cpu0, wall0, stat0 = time.process_time(), time.monotonic(), machine_cpu()
-    await asyncio.sleep(seconds)
-    cpu1, wall1, stat1 = time.process_time(), time.monotonic(), machine_cpu()
-    scene_cpu = proc_cpu(scene_pid) - scene0 if scene_pid else 0.0
+    window = await Window.measure(seconds, scene_pid)
     rss = {"daemon": proc_rss_mb(os.getpid())}
     if scene_pid:
         rss["scene_worker"] = proc_rss_mb(scene_pid)
     gc_pauses.stop()
     worker_cpu = worker.cpu_seconds() - worker0 if worker is not None else None
-    threads = {k: v - threads0.get(k, 0.0) for k, v in thread_cpu().items()}
     probe.measuring = False
     profile_out = None if spy is None else await asyncio.to_thread(spy.result)
     overruns = sup.overruns - overruns0
@@ -569,9 +557,7 @@ async def run_case(
     t0 = probe.ticks[0]
     lateness = [((t - t0) % period) for t in probe.ticks]
     lateness = [min(x, period - x) for x in lateness]
-    wall = wall1 - wall0
-    loop_cores = (cpu1 - cpu0) / wall
-    cores = loop_cores + scene_cpu / wall  # the scene worker is the daemon's too
+    wall = window.wall
     sample_hz = [n / wall for n in probe.samples.values()]
     setpoint_hz = [n / wall for n in probe.setpoints.values()]
     # Setpoints a robot got per sample of its user (<= 1: never two setpoints for one sample).
@@ -585,7 +571,7 @@ async def run_case(
         "engaged": engaged,
         "users_at_end": final_users,
         "releases": probe.releases,
-        "seconds": round(wall1 - wall0, 2),
+        "seconds": round(wall, 2),
         "ticks": len(probe.ticks),
         "overruns": sup.overruns,
         "overruns_measured": overruns,
@@ -620,22 +606,17 @@ async def run_case(
         "recording": recorder is not None and recorder.messages > 0,
         "recorded_messages": 0 if recorder is None else recorder.messages,
         "live_view": view is not None,
-        "process_cpu_cores": round(loop_cores, 3),
-        "scene_worker_cpu_cores": round(scene_cpu / wall, 3) if scene_pid else None,
-        "daemon_cpu_cores": round(cores, 3),
+        "process_cpu_cores": round(window.loop_cpu / wall, 3),
+        **window.cores(),
         "rss_mb": {k: round(v, 1) for k, v in rss.items()},
-        "machine": machine_share(stat0, stat1),
         "device_worker_cpu_cores": None if worker_cpu is None else round(worker_cpu / wall, 3),
-        "thread_cpu_cores": {
-            k: round(v / wall, 3) for k, v in sorted(threads.items(), key=lambda kv: -kv[1]) if v > 0
-        },
         "profile": profile_out,
-        "process_cpu_per_tick_ms": round((cpu1 - cpu0) / max(1, len(probe.ticks)) * 1000, 3),
+        "process_cpu_per_tick_ms": round(window.loop_cpu / max(1, len(probe.ticks)) * 1000, 3),
         "state_published": bus.published,
         "targets_met": {
             "jitter_p99_lt_2ms": pct(jitter, 99) < 2.0,
             "sample_to_setpoint_p99_lt_5ms": pct(probe.latency, 99) < 5.0,
-            "cpu_lt_half_core": cores <= 0.5,
+            "cpu_lt_half_core": window.daemon_cores <= 0.5,
             **(
                 {}
                 if hostile_stats is None
@@ -701,14 +682,7 @@ async def run_mixed(seconds: float, profile: bool = False) -> dict:
         overruns0 = sup.overruns
         probe.measuring = True
         spy = Profiler(seconds) if profile else None
-        threads0 = thread_cpu()
-        scene_pid = recorder.scene_worker_pid
-        scene0 = proc_cpu(scene_pid) if scene_pid else 0.0
-        cpu0, wall0, stat0 = time.process_time(), time.monotonic(), machine_cpu()
-        await asyncio.sleep(seconds)
-        cpu1, wall1, stat1 = time.process_time(), time.monotonic(), machine_cpu()
-        scene_cpu = proc_cpu(scene_pid) - scene0 if scene_pid else 0.0
-        threads = {k: v - threads0.get(k, 0.0) for k, v in thread_cpu().items()}
+        window = await Window.measure(seconds, recorder.scene_worker_pid)
         n_threads = threading.active_count()
         probe.measuring = False
         overruns = sup.overruns - overruns0
@@ -722,29 +696,62 @@ async def run_mixed(seconds: float, profile: bool = False) -> dict:
                 host.communicate("", timeout=30)
             except subprocess.TimeoutExpired:
                 host.kill()
-    wall = wall1 - wall0
     periods = np.diff(np.asarray(probe.ticks))
     jitter = list(np.abs(periods - sup.period))
-    cores = (cpu1 - cpu0 + scene_cpu) / wall  # the scene worker's CPU is the daemon's too
     return {
         "fleet": MIXED,
         "engaged": engaged,
         "airborne": len(airborne),
-        "seconds": round(wall, 2),
+        "seconds": round(window.wall, 2),
         "ticks": len(probe.ticks),
         "overruns_measured": overruns,
         "jitter_ms": {"p50": pct(jitter, 50), "p99": pct(jitter, 99), "max": pct(jitter, 100)},
         "engine_cpu_per_tick_ms": {"mean": float(np.mean(engine.cpu) * 1000), "p99": pct(engine.cpu, 99)},
-        "daemon_cpu_cores": round(cores, 3),
-        "scene_worker_cpu_cores": round(scene_cpu / wall, 3) if scene_pid else None,
-        "machine": machine_share(stat0, stat1),
+        **window.cores(),
         "threads": n_threads,
-        "thread_cpu_cores": {
-            k: round(v / wall, 3) for k, v in sorted(threads.items(), key=lambda kv: -kv[1]) if v > 0
-        },
         "recorded_messages": recorder.messages,
         "profile": profile_out,
     }
+
+
+@dataclasses.dataclass
+class Window:
+    """What the daemon's process, its scene worker, its threads and the machine spent while a
+    case was measured (`measure`: the daemon runs on while this waits)."""
+
+    wall: float
+    loop_cpu: float  # this process (the event loop, its threads), CPU seconds
+    scene_cpu: float | None  # the scene worker's CPU seconds, None without one
+    threads: dict[str, float]  # CPU seconds per named thread of this process
+    machine: dict
+
+    @classmethod
+    async def measure(cls, seconds: float, scene_pid: int | None) -> Window:
+        threads0 = thread_cpu()
+        scene0 = proc_cpu(scene_pid) if scene_pid else 0.0
+        cpu0, wall0, stat0 = time.process_time(), time.monotonic(), machine_cpu()
+        await asyncio.sleep(seconds)
+        cpu1, wall1, stat1 = time.process_time(), time.monotonic(), machine_cpu()
+        scene = proc_cpu(scene_pid) - scene0 if scene_pid else None
+        threads = {k: v - threads0.get(k, 0.0) for k, v in thread_cpu().items()}
+        return cls(wall1 - wall0, cpu1 - cpu0, scene, threads, machine_share(stat0, stat1))
+
+    @property
+    def daemon_cores(self) -> float:
+        """The daemon's CPU over wall time: this process and its scene worker."""
+        return (self.loop_cpu + (self.scene_cpu or 0.0)) / self.wall
+
+    def cores(self) -> dict:
+        """The result keys both cases report: the daemon's cores count the scene worker's."""
+        w = self.wall
+        return {
+            "daemon_cpu_cores": round(self.daemon_cores, 3),
+            "scene_worker_cpu_cores": None if self.scene_cpu is None else round(self.scene_cpu / w, 3),
+            "machine": self.machine,
+            "thread_cpu_cores": {
+                k: round(v / w, 3) for k, v in sorted(self.threads.items(), key=lambda kv: -kv[1]) if v > 0
+            },
+        }  # fmt: skip
 
 
 def machine_cpu() -> list[int]:
@@ -771,8 +778,7 @@ def _line(name: str, r: dict) -> str:
             f"{r['ticks']} ticks): daemon {r['daemon_cpu_cores']:.3f} cores, jitter p50 "
             f"{r['jitter_ms']['p50']:.3f} / p99 {r['jitter_ms']['p99']:.3f} / max "
             f"{r['jitter_ms']['max']:.2f} ms, overruns {r['overruns_measured']}, "
-            f"{r['threads']} threads; machine busy {r['machine']['busy_pct']} %, steal "
-            f"{r['machine']['steal_pct']} %"
+            f"{r['threads']} threads; {_machine_text(r)}"
         )
     return (
         f"{r['users']:>2} users x {r['robots']:>2} robots{' (hostile)' if r['hostile'] else ''} "
@@ -792,8 +798,12 @@ def _line(name: str, r: dict) -> str:
         f"{r['gc_pauses']['collections']} pauses ({r['gc_pauses']['full']} full), max "
         f"{r['gc_pauses']['max_ms']:.2f} ms; RSS "
         + ", ".join(f"{k} {v:.0f} MB" for k, v in r["rss_mb"].items())
-        + f"; machine busy {r['machine']['busy_pct']} %, steal {r['machine']['steal_pct']} %"
+        + f"; {_machine_text(r)}"
     )
+
+
+def _machine_text(r: dict) -> str:
+    return f"machine busy {r['machine']['busy_pct']} %, steal {r['machine']['steal_pct']} %"
 
 
 def _targets(name: str, r: dict) -> list[tuple[str, str, bool]]:
@@ -869,7 +879,7 @@ def main() -> None:
                     help="10x30 in simulated time: the daemon's CPU per second, whatever the load")
     ap.add_argument("--as-is", action="store_true",
                     help="keep this process's priority (default: the systemd unit's Nice=)")
-    ap.add_argument("--stand-ins", choices=STAND_INS, default="hardware",
+    ap.add_argument("--stand-ins", choices=list(STAND_INS), default="hardware",
                     help="simulated devices' and peers' priority: hardware (nice 10, batch), "
                          "user (nice 0) or inherit (the daemon's); the last two are controls")
     ap.add_argument("--hostile-client", metavar="ENDPOINT", help=argparse.SUPPRESS)
@@ -900,8 +910,7 @@ def main() -> None:
         _write(args.out, results)
         return
     checked: list[tuple[str, str, str, bool]] = []
-    stand_ins = {"hardware": f"at nice {HARDWARE_NICE}, SCHED_BATCH", "user": "at nice 0",
-                 "inherit": "at the daemon's priority"}[args.stand_ins]  # fmt: skip
+    stand_ins = STAND_INS[args.stand_ins]
     results["machine"]["stand_ins"] = stand_ins
     print(f"machine: {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f} (1 min); daemon at nice "
           f"{nice} (the unit's Nice= is {unit_nice()}), simulated devices and peers {stand_ins}")
