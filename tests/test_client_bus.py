@@ -101,7 +101,7 @@ async def test_command_every_reaches_every_daemon_and_names_the_silent(router):
         (("err", dumps(versioned({"ok": True, "result": {}})).encode()), "no reason given"),
     ],
 )
-def test_a_hostile_reply_is_a_refusal_never_a_success(router, reply, error):
+async def test_a_hostile_reply_is_a_refusal_never_a_success(router, reply, error):
     kind, payload = reply
     peer = router.peer()
 
@@ -115,6 +115,9 @@ def test_a_hostile_reply_is_a_refusal_never_a_success(router, reply, error):
     token = peer.liveliness().declare_token(key("h", "alive"))
     try:
         with Client(router.endpoint) as c:
+            # the token reaches the router after its declaration returns (the queryable, declared
+            # first on the same session, before it): asking at once can find no daemon alive
+            await wait_until(lambda: c.nodes() == ["h"], 10, "the hostile daemon alive")
             r = c.command("status", deadline_s=5.0)
             assert not r.ok and error in r.error, r
             assert r.raw["ok"] is False

@@ -466,7 +466,11 @@ async def test_a_10_mb_setpoint_is_dropped_inside_zenoh_and_the_lease_flies_on()
             server = lab.fleet.server
             setpoint = "pointd/lab/fleet/robots/cf1/setpoint"
             await asyncio.to_thread(intruder.put, setpoint, b'{"pad": "' + b"x" * 10_000_000 + b'"}')
-            await asyncio.to_thread(intruder.put, setpoint, b"{}")  # small: reaches it, refused
+            # small: reaches it, refused. Sent blocking, since the intruder's own queue may still
+            # hold the 10 MB one's fragments and a put that may drop (the default) is then lost
+            # before the wire: that is the sender's congestion, not the receiver's cap under test
+            await asyncio.to_thread(intruder.put, setpoint, b"{}",
+                                    congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
             await wait_until(lambda: server.rejected >= 1, 10, "the small bogus setpoint rejected")
             accepted = server.accepted
             await wait_until(lambda: server.accepted > accepted + 10, 10, "alice's setpoints applied")
